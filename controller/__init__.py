@@ -1,0 +1,1 @@
+"""The brain: perception, tasks, learners, control loop, policy files, MQTT link, CLI."""

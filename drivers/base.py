@@ -1,0 +1,140 @@
+"""The driver interface: what the controller knows of a robot's body.
+
+Every body (the pymunk twin, a Nomad 200 on a serial line) is driven through
+:class:`Driver`: one :class:`Observation` per tick in, one turn command per tick
+out. The linear velocity is fixed by the task (15.24 cm/s) and only the turn rate
+is chosen. Extra abilities are declared, not inferred from the class: a learner
+asks ``driver.capabilities.place`` before teleporting the robot.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+import numpy.typing as npt
+
+from sim.errors import NomadLearnError
+
+N_SONARS = 16
+N_BUMPERS = 20
+SONAR_SPACING_DEG = 22.5
+TICK_S = 0.3
+LINEAR_SPEED_M_S = 0.1524  # 6.0 in/s, the paper's constant velocity
+MAX_TURN_DEG_S = 60.0  # the Nomad 200's steering limit
+
+
+class DriverError(NomadLearnError):
+    """A body could not do what it was asked (lost link, refused command, ...)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """A planar pose: metres and radians, heading counter-clockwise from +x."""
+
+    x: float
+    y: float
+    heading: float
+
+    @classmethod
+    def from_deg(cls, x: float, y: float, heading_deg: float) -> Pose:
+        """Build a pose from a heading in degrees (as map files give it)."""
+        return cls(x, y, math.radians(heading_deg))
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """What the robot senses in one tick.
+
+    Attributes:
+        sonar_m: 16 ranges in metres, sonar 0 at the front, counter-clockwise.
+        bumpers: 20 switch states, True while in contact.
+        pose: odometry pose (on the twin: the true pose; on a robot: dead reckoning).
+        time_s: the robot's own clock.
+    """
+
+    sonar_m: npt.NDArray[np.float64]
+    bumpers: npt.NDArray[np.bool_]
+    pose: Pose
+    time_s: float
+
+    @property
+    def bumped(self) -> bool:
+        """True when any bumper switch is closed."""
+        return bool(self.bumpers.any())
+
+
+@dataclass(frozen=True, slots=True)
+class Capabilities:
+    """What a body can do beyond observe and command.
+
+    Attributes:
+        place: the body can be teleported to a pose (the twin); a real robot cannot,
+            so a learner that needs a start position retraces its path instead.
+        ground_truth: the body exposes the true pose and wall distance (tests only).
+    """
+
+    place: bool = False
+    ground_truth: bool = False
+
+
+class Driver(abc.ABC):
+    """An async robot body.
+
+    Use it as an async context manager: ``connect()`` on entry; ``stop()`` then
+    ``close()`` on every exit, whatever ended the block.
+    """
+
+    capabilities: Capabilities = Capabilities()
+
+    @abc.abstractmethod
+    async def connect(self) -> None:
+        """Open the link and bring the robot to a known, stopped state."""
+
+    @abc.abstractmethod
+    async def observe(self) -> Observation:
+        """Return this tick's sensor readings."""
+
+    @abc.abstractmethod
+    async def command(self, turn_deg_s: float) -> None:
+        """Move at the fixed linear speed turning at ``turn_deg_s`` (CCW positive).
+
+        The command holds until the next one; values beyond +-MAX_TURN_DEG_S are
+        clipped by the body.
+        """
+
+    @abc.abstractmethod
+    async def stop(self) -> None:
+        """Stop all motion now. Must be safe to call at any time, repeatedly."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Release the link. The robot has been stopped before this is called."""
+
+    async def place(self, pose: Pose) -> None:
+        """Teleport the robot to ``pose`` (only where ``capabilities.place``)."""
+        raise DriverError(f"{type(self).__name__} cannot place the robot; retrace instead")
+
+    async def __aenter__(self) -> Self:
+        await self.connect()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            await self.stop()
+        finally:
+            await self.close()
+
+
+def clip_turn(turn_deg_s: float) -> float:
+    """Clip a turn rate to what the Nomad 200 can steer."""
+    return max(-MAX_TURN_DEG_S, min(MAX_TURN_DEG_S, float(turn_deg_s)))
