@@ -58,10 +58,10 @@ def register(subparsers: Any) -> None:
 def handler(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; returns the exit code."""
     import numpy as np
-
     from drivers.nomad200.virtual_robot import VirtualNomad200, open_pty
-    from sim.maps import load_map
     from sim.twin import Twin
+
+    from sim.maps import load_map
 
     map_spec = load_map(args.map)
     if not 0 <= args.start < len(map_spec.starts):
@@ -87,8 +87,7 @@ def handler(args: argparse.Namespace) -> int:
     finally:
         robot.close()
     print(
-        f"virtual Nomad 200 served {robot.requests} requests, "
-        f"{robot.bad_packets} bad packets",
+        f"virtual Nomad 200 served {robot.requests} requests, {robot.bad_packets} bad packets",
         file=sys.stderr,
     )
     return 0
