@@ -1,0 +1,45 @@
+"""``nomad-learn bench learning``: the paper's table, measured over seeds."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    """Add ``bench learning`` to the CLI."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "learning", help="learning time over seeds per method, and test-map scores"
+    )
+    parser.add_argument(
+        "--task",
+        choices=("wall-following", "door-traversal"),
+        default="wall-following",
+        help="behaviour",
+    )
+    parser.add_argument("--seeds", type=int, default=19, metavar="N", help="runs per method")
+    parser.add_argument(
+        "--first-seed", type=int, default=0, metavar="N", help="seeds are first..first+N-1"
+    )
+    parser.add_argument(
+        "--methods",
+        default="rlga,ttd",
+        metavar="LIST",
+        help="comma list of rlga, ttd, rlga-no-markov, rlga-no-qbias, rlga-no-ga",
+    )
+    parser.add_argument("--workers", type=int, default=1, metavar="W", help="processes")
+    parser.add_argument(
+        "--max-minutes", type=float, default=300.0, metavar="M", help="robot-time cap per run"
+    )
+    parser.add_argument("--json", default=None, metavar="FILE", help="write the JSON result")
+    parser.add_argument("--markdown", default=None, metavar="FILE", help="write the table")
+    parser.add_argument("--plot", default=None, metavar="PNG", help="learning-curve figure")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.set_defaults(func=handler)
+
+
+def handler(args: argparse.Namespace) -> int:
+    """Run the benchmark and print its table."""
+    from controller.bench_learning_impl import bench_learning_command
+
+    return bench_learning_command(args)

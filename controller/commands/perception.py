@@ -1,0 +1,44 @@
+"""``nomad-learn perception check|fit``: can the states hold a wall follower?"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    """Add ``perception`` and its subcommands."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "perception", help="check or refit the sonar-to-state perception"
+    )
+    sub = parser.add_subparsers(dest="perception", required=True, metavar="ACTION")
+    check = sub.add_parser(
+        "check",
+        help="project a hand-written wall follower onto the states and run that table",
+    )
+    check.add_argument("--model", default=None, metavar="FILE", help="perception model file")
+    check.add_argument("--ticks", type=int, default=6000, metavar="N", help="ticks per map")
+    check.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    check.add_argument("--json", action="store_true", help="print one JSON object")
+    check.set_defaults(func=check_handler)
+    fit = sub.add_parser("fit", help="gather scans in the training map and fit the maps")
+    fit.add_argument("--out", required=True, metavar="FILE", help="model file to write")
+    fit.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    fit.add_argument("--ticks", type=int, default=30000, metavar="N", help="scans to gather")
+    fit.add_argument("--layers", type=int, choices=(1, 2), default=2, help="Kohonen layers")
+    fit.add_argument("--json", action="store_true", help="print one JSON object")
+    fit.set_defaults(func=fit_handler)
+
+
+def check_handler(args: argparse.Namespace) -> int:
+    """Run the perception gate."""
+    from controller.perception_check import check_command
+
+    return check_command(args)
+
+
+def fit_handler(args: argparse.Namespace) -> int:
+    """Fit a perception model."""
+    from controller.perception_check import fit_command
+
+    return fit_command(args)
