@@ -1,0 +1,173 @@
+"""A real Mosquitto broker for the MQTT tests, on a free loopback port.
+
+``mosquitto`` gives an anonymous broker; ``secure_mosquitto`` one with a password file and
+the shipped ACL (deploy/mosquitto/acl). Both can be killed and restarted on the same port
+mid-test (``broker.kill()``, ``broker.start()``) to test reconnection.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHIPPED_ACL = REPO / "deploy" / "mosquitto" / "acl"
+INSTALL_HINT = (
+    "the MQTT tests need the mosquitto broker: apt-get install mosquitto "
+    "(scripts/test installs it), or set NOMAD_LEARN_MOSQUITTO to its path"
+)
+
+# Users of the secure broker: an operator and two robots (username = robot id).
+SECURE_USERS = {"operator": "op-secret", "r1": "r1-secret", "r2": "r2-secret", "viewer": "v-secret"}
+
+
+def find_mosquitto() -> str | None:
+    """The broker binary: $NOMAD_LEARN_MOSQUITTO, PATH, or Debian's /usr/sbin."""
+    env = os.environ.get("NOMAD_LEARN_MOSQUITTO")
+    if env:
+        return env if os.access(env, os.X_OK) else None
+    return shutil.which("mosquitto") or (
+        "/usr/sbin/mosquitto" if os.access("/usr/sbin/mosquitto", os.X_OK) else None
+    )
+
+
+def free_port() -> int:
+    """A TCP port nothing listens on now (the broker binds it right after)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@dataclass
+class Broker:
+    """One Mosquitto process on 127.0.0.1:port with a generated config."""
+
+    binary: str
+    workdir: Path
+    port: int
+    config_lines: list[str] = field(default_factory=list)
+    process: subprocess.Popen[bytes] | None = None
+    starts: int = 0
+
+    @property
+    def url(self) -> str:
+        """``mqtt://127.0.0.1:<port>``."""
+        return f"mqtt://127.0.0.1:{self.port}"
+
+    @property
+    def log_path(self) -> Path:
+        """Where the broker logs (read it when a test fails)."""
+        return self.workdir / "mosquitto.log"
+
+    def start(self, timeout_s: float = 5.0) -> None:
+        """Start the broker and wait until it accepts connections."""
+        assert self.process is None, "broker already running"
+        conf = self.workdir / "mosquitto.conf"
+        conf.write_text(
+            "\n".join(
+                [
+                    f"listener {self.port} 127.0.0.1",
+                    "persistence false",
+                    f"log_dest file {self.log_path}",
+                    "log_type error",
+                    "log_type warning",
+                    "log_type notice",
+                    "log_type information",
+                    *self.config_lines,
+                ]
+            )
+            + "\n"
+        )
+        self.process = subprocess.Popen(
+            [self.binary, "-c", str(conf)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        self.starts += 1
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                err = self.process.stderr.read().decode() if self.process.stderr else ""
+                log = self.log_path.read_text() if self.log_path.exists() else ""
+                self.process = None
+                pytest.fail(f"mosquitto exited at start:\n{err}\n{log}")
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), timeout=0.2):
+                    return
+            except OSError:
+                time.sleep(0.02)
+        self.kill()
+        pytest.fail(f"mosquitto did not accept connections on port {self.port}")
+
+    def kill(self) -> None:
+        """SIGKILL the broker (no goodbye to clients) and reap it."""
+        if self.process is None:
+            return
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(timeout=5)
+        if self.process.stderr:
+            self.process.stderr.close()
+        self.process = None
+
+    def restart(self) -> None:
+        """Kill and start again on the same port."""
+        self.kill()
+        self.start()
+
+
+def _make_broker(tmp_path: Path, config_lines: list[str]) -> Broker:
+    binary = find_mosquitto()
+    if binary is None:
+        pytest.fail(INSTALL_HINT)
+    workdir = tmp_path / "broker"
+    workdir.mkdir(exist_ok=True)
+    return Broker(binary=binary, workdir=workdir, port=free_port(), config_lines=config_lines)
+
+
+@pytest.fixture
+def mosquitto(tmp_path: Path) -> Iterator[Broker]:
+    """An anonymous Mosquitto on a free loopback port, killed after the test."""
+    broker = _make_broker(tmp_path, ["allow_anonymous true"])
+    broker.start()
+    try:
+        yield broker
+    finally:
+        broker.kill()
+
+
+@pytest.fixture
+def secure_mosquitto(tmp_path: Path) -> Iterator[Broker]:
+    """Mosquitto with a password file (``SECURE_USERS``) and the shipped ACL."""
+    broker = _make_broker(tmp_path, [])
+    passwd = broker.workdir / "passwd"
+    passwd_tool = shutil.which("mosquitto_passwd") or "/usr/bin/mosquitto_passwd"
+    if not os.access(passwd_tool, os.X_OK):
+        pytest.fail("mosquitto_passwd is missing: " + INSTALL_HINT)
+    for i, (user, password) in enumerate(SECURE_USERS.items()):
+        # -b takes the password as an argument: fine for throwaway test users only.
+        args = [passwd_tool, "-b", str(passwd), user, password]
+        if i == 0:
+            args.insert(1, "-c")
+        subprocess.run(args, check=True, capture_output=True)
+    passwd.chmod(0o600)
+    acl = broker.workdir / "acl"
+    shutil.copyfile(SHIPPED_ACL, acl)
+    broker.config_lines = [
+        "allow_anonymous false",
+        f"password_file {passwd}",
+        f"acl_file {acl}",
+    ]
+    broker.start()
+    try:
+        yield broker
+    finally:
+        broker.kill()
