@@ -1,0 +1,576 @@
+"""The control loop: one 300 ms tick at a time, the same code on the twin and the robot.
+
+Each tick: wait for its deadline, run the tick-start hooks (where a deployment swaps the
+policy), observe, decide (a policy's ``decide`` or a learner's ``act``, which also
+learns), command, publish a :class:`TickRecord` to the sinks. Safety lives here, not in
+the brain:
+
+- a bumper contact commands stop in the same tick, whatever the brain chose;
+- a tick whose work is not done by the next tick's deadline (an overrun of more than one
+  period) commands stop and is counted; on a real clock a watchdog cancels such a tick
+  while it is still stuck in an await;
+- every way out of :meth:`ControlLoop.run` (the tick budget, :meth:`ControlLoop.request_stop`,
+  an exception, cancellation, which is how SIGINT and SIGTERM arrive) commands stop. The
+  loop does not close the driver: its owner does, after the loop has returned.
+
+Nothing here blocks: sinks only enqueue, and checkpoints are written by
+:class:`CheckpointWriter` in a worker thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import logging
+import math
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.clock import Clock, Ticker, TickStart
+from controller.retrace import Retracer, RetraceSettings
+from drivers.base import TICK_S, Driver, Observation, Pose, clip_turn
+
+log = logging.getLogger(__name__)
+
+
+@runtime_checkable
+class PolicyBrain(Protocol):
+    """A fixed policy: one turn rate per observation."""
+
+    def decide(self, obs: Observation) -> float:
+        """The turn rate (deg/s) for this tick."""
+        ...
+
+
+@runtime_checkable
+class LearnerBrain(Protocol):
+    """An online learner: acts, and learns from each observation it is given."""
+
+    def act(self, obs: Observation) -> Any:
+        """A turn rate (deg/s), or a relocation request (``pose``, ``path``)."""
+        ...
+
+    @property
+    def status(self) -> Any:
+        """The learner's stage, state, reward, convergence, ..."""
+        ...
+
+
+Brain = PolicyBrain | LearnerBrain
+Sink = Callable[["TickRecord"], None]
+TickHook = Callable[["ControlLoop"], Awaitable[None] | None]
+
+
+@dataclass(frozen=True, slots=True)
+class TickRecord:
+    """What happened in one tick (sent to every sink).
+
+    Attributes:
+        tick: ticks run by this loop before this one.
+        robot_time_s: robot time at the start of the tick (ticks x 300 ms).
+        state: the brain's perceptual state, if it has one.
+        action_deg_s: the turn commanded; None when the robot was stopped.
+        reward: this tick's reinforcement, if known.
+        stage: what the brain was doing ("run", a learner stage, "retrace", ...).
+        sonar_m: the 16 sonar ranges observed.
+        bumped: a bumper switch was closed.
+        policy_id: the running policy's id ("" while learning).
+        lateness_s: how late the tick began against its deadline.
+        events: safety events of this tick ("bumper_stop", "overrun_stop", ...).
+    """
+
+    tick: int
+    robot_time_s: float
+    state: int | None
+    action_deg_s: float | None
+    reward: float | None
+    stage: str
+    sonar_m: npt.NDArray[np.float64]
+    bumped: bool
+    policy_id: str
+    lateness_s: float
+    events: tuple[str, ...] = ()
+
+
+@dataclass(slots=True)
+class LoopStats:
+    """Counters a run ends with (also readable while it runs)."""
+
+    ticks: int = 0
+    overruns: int = 0
+    missed_ticks: int = 0
+    bumper_stops: int = 0
+    relocations: int = 0
+    retrace_ticks: int = 0
+    sink_errors: int = 0
+    max_lateness_s: float = 0.0
+    end_reason: str = ""
+
+
+class ControlLoop:
+    """Drive ``driver`` with ``brain`` on ``clock``, one tick per period.
+
+    Args:
+        driver: the body (connected by the caller, and closed by it afterwards).
+        clock: :class:`~controller.clock.RealClock` on a robot, a fast clock in the twin.
+        brain: a policy (``decide(obs) -> float``) or an online learner
+            (``act(obs) -> float | Relocate``). :attr:`brain` may be replaced between
+            ticks, for instance by a tick-start hook.
+        sinks: sync callables given each :class:`TickRecord`; they must not block.
+        on_tick_start: callables run at each tick boundary with the loop as argument
+            (a coroutine result is awaited).
+        max_ticks: end after this many ticks (None: run until stopped).
+        period_s: the tick period.
+        reward_fn: for a policy brain, the reinforcement of an observation (telemetry
+            only; a learner reports its own).
+        stop_when: end the run after a tick for which this returns True (for example,
+            the learner has converged).
+        retrace: settings of the odometry retrace used on bodies that cannot place.
+    """
+
+    def __init__(
+        self,
+        driver: Driver,
+        clock: Clock,
+        brain: Brain,
+        *,
+        sinks: Sequence[Sink] = (),
+        on_tick_start: Sequence[TickHook] = (),
+        max_ticks: int | None = None,
+        period_s: float = TICK_S,
+        reward_fn: Callable[[Observation], float] | None = None,
+        stop_when: Callable[[ControlLoop], bool] | None = None,
+        retrace: RetraceSettings | None = None,
+    ) -> None:
+        if max_ticks is not None and max_ticks < 0:
+            raise ValueError("max_ticks must be >= 0")
+        self.driver = driver
+        self.clock = clock
+        self.brain: Brain = brain
+        self.sinks: list[Sink] = list(sinks)
+        self.on_tick_start: list[TickHook] = list(on_tick_start)
+        self.max_ticks = max_ticks
+        self.period_s = float(period_s)
+        self.reward_fn = reward_fn
+        self.stop_when = stop_when
+        self.retrace_settings = retrace or RetraceSettings()
+        self.stats = LoopStats()
+        self._ticker = Ticker(clock, self.period_s)
+        self._stop_requested: str | None = None
+        self._retracer: Retracer | None = None
+        self._moving = False  # False once stop() was commanded, until the next command
+        self._bumper_latched = False
+        self._overrun_latched = False
+        self._brain_id_cache: tuple[int, str] = (0, "")
+
+    # ------------------------------------------------------------------ public
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """End the run after the current tick (the robot is stopped on the way out)."""
+        if self._stop_requested is None:
+            self._stop_requested = reason
+
+    @property
+    def retracing(self) -> bool:
+        """True while the robot is driving back to a learner's start pose."""
+        return self._retracer is not None
+
+    async def run(self) -> LoopStats:
+        """Tick until the budget, a stop request or ``stop_when``; always stop the robot."""
+        reason = "error"
+        try:
+            while True:
+                if self.max_ticks is not None and self.stats.ticks >= self.max_ticks:
+                    reason = f"tick budget reached ({self.max_ticks} ticks)"
+                    break
+                if self._stop_requested is not None:
+                    reason = self._stop_requested
+                    break
+                start = await self._ticker.next()
+                await self._tick(start)
+                if self.stop_when is not None and self.stop_when(self):
+                    reason = "the run's goal was reached"
+                    break
+        except asyncio.CancelledError:
+            reason = "cancelled"
+            raise
+        except BaseException as exc:
+            reason = f"error: {type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.stats.end_reason = reason
+            await self._final_stop(reason)
+        return self.stats
+
+    # ------------------------------------------------------------------ the tick
+
+    async def _tick(self, start: TickStart) -> None:
+        stats = self.stats
+        lateness = start.lateness_s
+        stats.max_lateness_s = max(stats.max_lateness_s, lateness)
+        events: list[str] = []
+        if start.missed:
+            stats.missed_ticks += start.missed
+            if not self._overrun_latched:
+                # The loop lost whole ticks without noticing inside one (the event loop was
+                # blocked between ticks): the last command is stale, so stop first.
+                await self._stop_for_overrun(
+                    start, late_by_s=lateness + start.missed * self.period_s
+                )
+                events.append("overrun_stop")
+        self._overrun_latched = False
+
+        for hook in self.on_tick_start:
+            result = hook(self)
+            if inspect.isawaitable(result):
+                await result
+
+        record: TickRecord | None = None
+        try:
+            async with self.clock.watchdog(start.deadline + self.period_s):
+                work = await self._work(start, events)
+        except TimeoutError:
+            # The watchdog cut a tick stuck in an await (a serial reply that never came).
+            await self._stop_for_overrun(start, late_by_s=self.clock.now() - start.deadline)
+            events.append("overrun_stop")
+            self._overrun_latched = True
+        else:
+            overran = self.clock.now() > start.deadline + self.period_s
+            if overran:
+                await self._stop_for_overrun(start, late_by_s=self.clock.now() - start.deadline)
+                events.append("overrun_stop")
+                self._overrun_latched = True
+            # The record says what the robot was left doing: stopped after an overrun.
+            record = _with_events(work, events, stopped=overran) if events else work
+
+        stats.ticks += 1
+        if record is not None:
+            self._publish(record)
+
+    async def _work(self, start: TickStart, events: list[str]) -> TickRecord:
+        """Observe, decide, command: the body of a tick."""
+        tick = self.stats.ticks
+        robot_time_s = tick * self.period_s
+        obs = await self.driver.observe()
+        bumped = obs.bumped
+
+        if self._retracer is not None:
+            turn = self._retracer.step(obs)
+            if turn is not None:
+                self.stats.retrace_ticks += 1
+                action = await self._command_safely(turn, bumped, tick, events)
+                return TickRecord(
+                    tick,
+                    robot_time_s,
+                    None,
+                    action,
+                    None,
+                    "retrace",
+                    obs.sonar_m,
+                    bumped,
+                    self._policy_id(),
+                    start.lateness_s,
+                )
+            self._finish_retrace(tick)
+
+        brain = self.brain
+        state: int | None = None
+        reward: float | None = None
+        if isinstance(brain, LearnerBrain):
+            decision = brain.act(obs)
+            status = brain.status
+            state = _opt_int(getattr(status, "state", None))
+            reward = _opt_float(getattr(status, "reward", None))
+            stage = str(getattr(status, "stage", "learn"))
+        else:
+            decision = brain.decide(obs)
+            state = self._policy_state(brain, obs)
+            reward = None if self.reward_fn is None else float(self.reward_fn(obs))
+            stage = "run"
+
+        if isinstance(decision, (int, float)):
+            action = await self._command_safely(float(decision), bumped, tick, events)
+        else:
+            action = None
+            await self._relocate(decision, obs, tick, events)
+        return TickRecord(
+            tick,
+            robot_time_s,
+            state,
+            action,
+            reward,
+            stage,
+            obs.sonar_m,
+            bumped,
+            self._policy_id(),
+            start.lateness_s,
+        )
+
+    async def _command_safely(
+        self, turn_deg_s: float, bumped: bool, tick: int, events: list[str]
+    ) -> float | None:
+        """Command ``turn_deg_s`` unless a bumper is closed; returns what was commanded."""
+        if bumped:
+            await self._stop()
+            self.stats.bumper_stops += 1
+            events.append("bumper_stop")
+            if not self._bumper_latched:
+                log.warning(
+                    "bumper contact at tick %d: stopped the robot; it stays stopped while "
+                    "the contact lasts",
+                    tick,
+                    extra={"event": "bumper_stop", "tick": tick},
+                )
+            self._bumper_latched = True
+            return None
+        if self._bumper_latched:
+            log.info(
+                "bumper contact cleared at tick %d: moving again",
+                tick,
+                extra={"event": "bumper_clear", "tick": tick},
+            )
+            self._bumper_latched = False
+        turn = clip_turn(turn_deg_s)
+        if not math.isfinite(turn):
+            raise ValueError(f"the brain chose a turn rate of {turn_deg_s!r} deg/s")
+        await self.driver.command(turn)
+        self._moving = True
+        return turn
+
+    async def _relocate(self, request: Any, obs: Observation, tick: int, events: list[str]) -> None:
+        """Put the robot at the learner's start pose: teleport if the body can, else retrace."""
+        pose: Pose = request.pose
+        path: Sequence[Pose] = tuple(request.path)
+        self.stats.relocations += 1
+        await self._stop()
+        if self.driver.capabilities.place:
+            await self.driver.place(pose)
+            events.append("placed")
+            log.debug(
+                "tick %d: placed the robot at the learner's start pose (%.2f, %.2f)",
+                tick,
+                pose.x,
+                pose.y,
+                extra={"event": "place", "tick": tick},
+            )
+            return
+        self._retracer = Retracer(pose, path, obs.pose, self.retrace_settings)
+        events.append("retrace_start")
+        log.info(
+            "tick %d: this body cannot be placed; driving back %.1f m along the recorded "
+            "path to the start pose (%.2f, %.2f)",
+            tick,
+            self._retracer.length_m,
+            pose.x,
+            pose.y,
+            extra={"event": "retrace_start", "tick": tick},
+        )
+
+    def _finish_retrace(self, tick: int) -> None:
+        retracer = self._retracer
+        assert retracer is not None
+        self._retracer = None
+        note = getattr(self.brain, "note_retrace_ticks", None)
+        if callable(note):
+            note(retracer.ticks)
+        log.info(
+            "tick %d: retrace %s after %d ticks, %.2f m and %.0f deg from the start pose",
+            tick,
+            "reached the start" if retracer.reached else "gave up",
+            retracer.ticks,
+            retracer.final_error_m,
+            math.degrees(retracer.final_heading_error),
+            extra={"event": "retrace_end", "tick": tick},
+        )
+
+    # ------------------------------------------------------------------ helpers
+
+    async def _stop(self) -> None:
+        await self.driver.stop()
+        self._moving = False
+
+    async def _stop_for_overrun(self, start: TickStart, *, late_by_s: float) -> None:
+        self.stats.overruns += 1
+        await self._stop()
+        log.warning(
+            "tick %d overran: its work ended %.0f ms after its deadline, more than one "
+            "%.0f ms period; stopped the robot (%d overruns so far)",
+            self.stats.ticks,
+            late_by_s * 1000,
+            self.period_s * 1000,
+            self.stats.overruns,
+            extra={"event": "overrun_stop", "tick": self.stats.ticks},
+        )
+
+    async def _final_stop(self, reason: str) -> None:
+        try:
+            # Shielded: a second cancellation must not cut the stop short.
+            await asyncio.shield(self.driver.stop())
+        except asyncio.CancelledError:
+            log.error("cancelled again while stopping the robot", extra={"event": "stop"})
+            raise
+        except Exception:
+            log.exception(
+                "could not command stop on the way out (%s); the robot's own watchdog must stop it",
+                reason,
+                extra={"event": "stop_failed"},
+            )
+            raise
+        self._moving = False
+        log.info(
+            "loop ended after %d ticks (%s): robot stopped; %d overruns, %d missed ticks, "
+            "%d bumper stops, max lateness %.1f ms",
+            self.stats.ticks,
+            reason,
+            self.stats.overruns,
+            self.stats.missed_ticks,
+            self.stats.bumper_stops,
+            self.stats.max_lateness_s * 1000,
+            extra={"event": "loop_end", "ticks": self.stats.ticks},
+        )
+
+    def _publish(self, record: TickRecord) -> None:
+        for sink in self.sinks:
+            try:
+                sink(record)
+            except Exception:
+                # A broken sink must not take the robot's loop down with it.
+                self.stats.sink_errors += 1
+                if self.stats.sink_errors <= 3:
+                    log.exception(
+                        "a tick sink failed at tick %d (the loop carries on)",
+                        record.tick,
+                        extra={"event": "sink_error", "tick": record.tick},
+                    )
+
+    def _policy_id(self) -> str:
+        brain = self.brain
+        key = id(brain)
+        if self._brain_id_cache[0] != key:
+            pid = getattr(brain, "policy_id", None)
+            if pid is None:
+                for attr in ("pf", "policy", "policy_file"):
+                    pid = getattr(getattr(brain, attr, None), "policy_id", None)
+                    if pid is not None:
+                        break
+            self._brain_id_cache = (key, "" if pid is None else str(pid))
+        return self._brain_id_cache[1]
+
+    @staticmethod
+    def _policy_state(brain: Any, obs: Observation) -> int | None:
+        last = getattr(brain, "last_state", None)
+        if last is not None:
+            return int(last)
+        state_of = getattr(brain, "state_of", None)
+        return None if state_of is None else int(state_of(obs))
+
+
+def _with_events(record: TickRecord, events: list[str], *, stopped: bool) -> TickRecord:
+    from dataclasses import replace
+
+    return replace(
+        record,
+        events=tuple(dict.fromkeys((*record.events, *events))),
+        action_deg_s=None if stopped else record.action_deg_s,
+    )
+
+
+def _opt_int(value: Any) -> int | None:
+    return None if value is None else int(value)
+
+
+def _opt_float(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+class CheckpointWriter:
+    """Save (and publish) a learner's checkpoints without blocking the loop.
+
+    Call it as a sink: every ``every_ticks`` ticks, and when the learner reports
+    convergence, it takes ``learner.checkpoint()`` (a cheap in-memory snapshot) and
+    hands the encoding, the file write and the fsync to a worker thread. At most one
+    write is in flight; a snapshot taken while one is still running replaces the waiting
+    one. :meth:`flush` writes the final checkpoint and waits for everything.
+
+    Args:
+        learner: the object with ``checkpoint()`` and ``status``.
+        path: the checkpoint file (written atomically by ``save``).
+        save: ``save(path, policy_file)``, run in a thread.
+        encode: ``encode(policy_file) -> bytes`` for ``publish`` (run in the same thread).
+        publish: non-blocking callable given the encoded bytes (the MQTT link).
+        every_ticks: how often to checkpoint.
+    """
+
+    def __init__(
+        self,
+        learner: Any,
+        path: Path,
+        *,
+        save: Callable[[Path, Any], None],
+        encode: Callable[[Any], bytes] | None = None,
+        publish: Callable[[bytes], None] | None = None,
+        every_ticks: int = 500,
+    ) -> None:
+        if every_ticks < 1:
+            raise ValueError("every_ticks must be >= 1")
+        self.learner = learner
+        self.path = Path(path)
+        self._save = save
+        self._encode = encode
+        self._publish = publish
+        self.every_ticks = every_ticks
+        self.written = 0
+        self.errors = 0
+        self._task: asyncio.Task[None] | None = None
+        self._pending: Any = None
+        self._was_converged = False
+
+    def __call__(self, record: TickRecord) -> None:
+        """Sink entry point: snapshot when due."""
+        converged = bool(getattr(self.learner.status, "converged", False))
+        due = (record.tick + 1) % self.every_ticks == 0
+        if converged and not self._was_converged:
+            due = True
+        self._was_converged = converged
+        if due:
+            self.snapshot()
+
+    def snapshot(self) -> None:
+        """Take a snapshot now and schedule its write."""
+        self._pending = self.learner.checkpoint()
+        if self._task is None or self._task.done():
+            self._task = asyncio.get_running_loop().create_task(self._drain())
+
+    async def _drain(self) -> None:
+        while self._pending is not None:
+            pf, self._pending = self._pending, None
+            try:
+                data = await asyncio.to_thread(self._write, pf)
+            except Exception:
+                self.errors += 1
+                log.exception(
+                    "could not write the checkpoint %s (learning carries on)",
+                    self.path,
+                    extra={"event": "checkpoint_error"},
+                )
+                continue
+            self.written += 1
+            if data is not None and self._publish is not None:
+                self._publish(data)
+            log.debug("checkpoint written to %s", self.path, extra={"event": "checkpoint"})
+
+    def _write(self, pf: Any) -> bytes | None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._save(self.path, pf)
+        return None if self._encode is None else self._encode(pf)
+
+    async def flush(self) -> None:
+        """Write a final snapshot and wait for every write to finish."""
+        self.snapshot()
+        while self._task is not None and not self._task.done():
+            await asyncio.shield(self._task)

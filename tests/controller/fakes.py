@@ -1,0 +1,74 @@
+"""A small recording body for tests of the loop's own behaviour (timing and safety)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from drivers.base import Capabilities, Driver, Observation, Pose
+
+
+class RecordingDriver(Driver):
+    """Records every command (a float turn, or None for stop) and every placement.
+
+    ``on_observe(tick)`` runs inside each ``observe`` (tests use it to advance a fake
+    clock, close a bumper, or raise); ``bumped_at`` closes a bumper on those ticks.
+    """
+
+    capabilities = Capabilities(place=True, ground_truth=False)
+
+    def __init__(
+        self,
+        *,
+        bumped_at: set[int] | None = None,
+        on_observe: Callable[[int], None] | None = None,
+    ) -> None:
+        self.commands: list[float | None] = []
+        self.placed: list[Pose] = []
+        self.events: list[str] = []
+        self.observed = 0
+        self.bumped_at = bumped_at or set()
+        self.on_observe = on_observe
+        self.pose = Pose(0.0, 0.0, 0.0)
+
+    async def connect(self) -> None:
+        self.events.append("connect")
+
+    async def observe(self) -> Observation:
+        tick = self.observed
+        self.observed += 1
+        if self.on_observe is not None:
+            self.on_observe(tick)
+        bumpers = np.zeros(20, dtype=bool)
+        if tick in self.bumped_at:
+            bumpers[0] = True
+        return Observation(np.full(16, 2.0), bumpers, self.pose, tick * 0.3)
+
+    async def command(self, turn_deg_s: float) -> None:
+        self.commands.append(float(turn_deg_s))
+
+    async def stop(self) -> None:
+        self.commands.append(None)
+        self.events.append("stop")
+
+    async def close(self) -> None:
+        self.events.append("close")
+
+    async def place(self, pose: Pose) -> None:
+        self.placed.append(pose)
+        self.pose = pose
+
+
+class ConstantPolicy:
+    """Always turns at the same rate."""
+
+    policy_id = "const"
+
+    def __init__(self, turn_deg_s: float = 10.0) -> None:
+        self.turn_deg_s = turn_deg_s
+        self.seen = 0
+
+    def decide(self, obs: Observation) -> float:
+        self.seen += 1
+        return self.turn_deg_s

@@ -1,0 +1,182 @@
+"""The control loop's own behaviour: timing, safety stops, and every way out."""
+
+import asyncio
+
+import pytest
+
+from controller.clock import FakeClock, RealClock
+from controller.loop import ControlLoop, TickRecord
+from drivers.base import Observation, Pose
+
+from .fakes import ConstantPolicy, RecordingDriver
+
+
+async def test_runs_the_tick_budget_and_stops_at_the_end() -> None:
+    driver = RecordingDriver()
+    records: list[TickRecord] = []
+    loop = ControlLoop(
+        driver, FakeClock(), ConstantPolicy(12.0), sinks=[records.append], max_ticks=5
+    )
+    stats = await loop.run()
+    assert stats.ticks == 5
+    assert driver.commands == [12.0] * 5 + [None]
+    assert [r.tick for r in records] == [0, 1, 2, 3, 4]
+    assert records[2].robot_time_s == pytest.approx(0.6)
+    assert records[0].policy_id == "const" and records[0].stage == "run"
+
+
+async def test_turns_beyond_the_robot_limit_are_clipped() -> None:
+    driver = RecordingDriver()
+    await ControlLoop(driver, FakeClock(), ConstantPolicy(500.0), max_ticks=1).run()
+    assert driver.commands == [60.0, None]
+
+
+async def test_a_bumper_commands_stop_in_the_same_tick() -> None:
+    driver = RecordingDriver(bumped_at={3})
+    records: list[TickRecord] = []
+    loop = ControlLoop(
+        driver, FakeClock(), ConstantPolicy(5.0), sinks=[records.append], max_ticks=6
+    )
+    stats = await loop.run()
+    # Tick 3 observed the contact: its command is a stop, not the policy's 5 deg/s.
+    assert driver.commands == [5.0, 5.0, 5.0, None, 5.0, 5.0, None]
+    assert records[3].bumped and records[3].action_deg_s is None
+    assert "bumper_stop" in records[3].events
+    assert stats.bumper_stops == 1
+
+
+async def test_an_overrun_tick_commands_stop() -> None:
+    clock = FakeClock()
+
+    def slow_tick(tick: int) -> None:
+        if tick == 2:
+            clock.advance(0.7)  # this tick's work runs past the next deadline
+
+    driver = RecordingDriver(on_observe=slow_tick)
+    records: list[TickRecord] = []
+    loop = ControlLoop(driver, clock, ConstantPolicy(7.0), sinks=[records.append], max_ticks=5)
+    stats = await loop.run()
+    # The overrun tick's late command is followed at once by a stop, in that tick.
+    assert driver.commands[:4] == [7.0, 7.0, 7.0, None]
+    assert driver.commands[4:] == [7.0, 7.0, None]
+    assert stats.overruns == 1
+    assert stats.missed_ticks == 1
+    assert "overrun_stop" in records[2].events and records[2].action_deg_s is None
+
+
+async def test_the_real_clock_watchdog_stops_a_tick_stuck_in_an_await() -> None:
+    class HangingDriver(RecordingDriver):
+        async def observe(self) -> Observation:
+            if self.observed == 1:
+                self.observed += 1
+                await asyncio.sleep(10)  # a serial reply that never comes
+            return await super().observe()
+
+    driver = HangingDriver()
+    loop = ControlLoop(driver, RealClock(), ConstantPolicy(3.0), max_ticks=3, period_s=0.05)
+    stats = await asyncio.wait_for(loop.run(), timeout=5)
+    assert stats.overruns == 1
+    assert driver.commands[:2] == [3.0, None]
+    assert driver.commands[-1] is None
+
+
+async def test_cancellation_commands_stop() -> None:
+    driver = RecordingDriver()
+    loop = ControlLoop(driver, RealClock(), ConstantPolicy(4.0), period_s=0.01)
+    task = asyncio.create_task(loop.run())
+    while driver.observed < 3:
+        await asyncio.sleep(0.005)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert driver.commands[-1] is None
+    assert loop.stats.end_reason == "cancelled"
+
+
+async def test_an_exception_in_the_brain_commands_stop() -> None:
+    class Broken(ConstantPolicy):
+        def decide(self, obs: Observation) -> float:
+            if self.seen == 2:
+                raise RuntimeError("perception model missing")
+            return super().decide(obs)
+
+    driver = RecordingDriver()
+    with pytest.raises(RuntimeError):
+        await ControlLoop(driver, FakeClock(), Broken(2.0), max_ticks=10).run()
+    assert driver.commands == [2.0, 2.0, None]
+
+
+async def test_the_driver_context_stops_after_the_loop_and_before_close() -> None:
+    driver = RecordingDriver()
+    async with driver:
+        await ControlLoop(driver, FakeClock(), ConstantPolicy(1.0), max_ticks=2).run()
+    assert driver.events == ["connect", "stop", "stop", "close"]
+
+
+async def test_tick_start_hooks_can_swap_the_brain_at_a_tick_boundary() -> None:
+    driver = RecordingDriver()
+    new = ConstantPolicy(-9.0)
+
+    def swap(loop: ControlLoop) -> None:
+        if loop.stats.ticks == 2:
+            loop.brain = new
+
+    await ControlLoop(
+        driver, FakeClock(), ConstantPolicy(9.0), on_tick_start=[swap], max_ticks=4
+    ).run()
+    assert driver.commands == [9.0, 9.0, -9.0, -9.0, None]
+
+
+async def test_a_failing_sink_does_not_stop_the_loop() -> None:
+    def broken(record: TickRecord) -> None:
+        raise OSError("queue gone")
+
+    driver = RecordingDriver()
+    stats = await ControlLoop(
+        driver, FakeClock(), ConstantPolicy(1.0), sinks=[broken], max_ticks=3
+    ).run()
+    assert stats.ticks == 3 and stats.sink_errors == 3
+
+
+class _Relocating:
+    """A learner-shaped brain that asks for a relocation on its third tick."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.seen: list[Pose] = []
+
+    def act(self, obs: Observation) -> object:
+        from dataclasses import dataclass
+
+        @dataclass(frozen=True)
+        class Relocate:
+            pose: Pose
+            path: tuple[Pose, ...]
+
+        self.n += 1
+        self.seen.append(obs.pose)
+        if self.n == 3:
+            return Relocate(Pose(1.0, 2.0, 0.5), ())
+        return 0.0
+
+    @property
+    def status(self) -> object:
+        class S:
+            stage = "explore"
+            state = 4
+            reward = -1.0
+            converged = False
+
+        return S()
+
+
+async def test_a_relocation_places_a_body_that_can_be_placed() -> None:
+    driver = RecordingDriver()
+    brain = _Relocating()
+    records: list[TickRecord] = []
+    await ControlLoop(driver, FakeClock(), brain, sinks=[records.append], max_ticks=4).run()
+    assert driver.placed == [Pose(1.0, 2.0, 0.5)]
+    assert brain.seen[3] == Pose(1.0, 2.0, 0.5)  # the next act sees the new pose
+    assert driver.commands == [0.0, 0.0, None, 0.0, None]
+    assert records[0].stage == "explore" and records[0].state == 4
+    assert records[0].reward == -1.0
