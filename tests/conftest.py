@@ -2,22 +2,32 @@
 
 ``mosquitto`` gives an anonymous broker; ``secure_mosquitto`` one with a password file and
 the shipped ACL (deploy/mosquitto/acl). Both can be killed and restarted on the same port
-mid-test (``broker.kill()``, ``broker.start()``) to test reconnection.
+mid-test (``broker.kill()``, ``broker.start()``) to test reconnection. ``mqtt_recorder``
+and ``mqtt_retained`` give tests a subscriber that records what the broker delivers.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import os
+import pwd
 import shutil
 import signal
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import TracebackType
+from typing import Any, Self
 
+import aiomqtt
+import msgpack
 import pytest
+
+from controller.mqtt_link import MqttSettings
 
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED_ACL = REPO / "deploy" / "mosquitto" / "acl"
@@ -77,6 +87,9 @@ class Broker:
                 [
                     f"listener {self.port} 127.0.0.1",
                     "persistence false",
+                    # Started as root, mosquitto would switch to its own user, which cannot
+                    # read this test's private temporary directory.
+                    *([f"user {pwd.getpwuid(os.getuid()).pw_name}"] if os.geteuid() == 0 else []),
                     f"log_dest file {self.log_path}",
                     "log_type error",
                     "log_type warning",
@@ -171,3 +184,115 @@ def secure_mosquitto(tmp_path: Path) -> Iterator[Broker]:
         yield broker
     finally:
         broker.kill()
+
+
+# -- a subscriber for assertions ------------------------------------------------------
+
+
+@dataclass
+class Received:
+    """One message as the subscriber saw it."""
+
+    topic: str
+    payload: bytes
+    retain: bool
+    at: float
+
+    @property
+    def value(self) -> Any:
+        """The decoded msgpack payload (None if it is not msgpack)."""
+        try:
+            return msgpack.unpackb(self.payload, raw=False)
+        except Exception:
+            return None
+
+
+@dataclass
+class Recorder:
+    """Subscribes to ``topic`` and keeps every message, reconnecting if the broker restarts."""
+
+    settings: MqttSettings
+    topic: str = "nomad/#"
+    messages: list[Received] = field(default_factory=list)
+    _task: asyncio.Task[None] | None = None
+    _ready: asyncio.Event = field(default_factory=asyncio.Event)
+
+    async def __aenter__(self) -> Self:
+        self._task = asyncio.create_task(self._run())
+        await asyncio.wait_for(self._ready.wait(), 5)
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        assert self._task is not None
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+
+    async def _run(self) -> None:
+        while True:
+            try:
+                async with self.settings.client() as client:
+                    await client.subscribe(self.topic, qos=1)
+                    self._ready.set()
+                    async for m in client.messages:
+                        payload = m.payload if isinstance(m.payload, bytes) else b""
+                        self.messages.append(
+                            Received(str(m.topic), payload, bool(m.retain), time.monotonic())
+                        )
+            except aiomqtt.MqttError:
+                await asyncio.sleep(0.1)
+
+    def on(self, topic: str) -> list[Received]:
+        """Messages on exactly ``topic``."""
+        return [m for m in self.messages if m.topic == topic]
+
+    def values(self, topic: str) -> list[Any]:
+        """Decoded payloads on ``topic``."""
+        return [m.value for m in self.on(topic)]
+
+    async def wait_for(self, predicate: Callable[[Recorder], bool], timeout_s: float = 5.0) -> None:
+        """Wait until ``predicate(self)`` holds; fail the test with what was seen if not."""
+        deadline = time.monotonic() + timeout_s
+        while not predicate(self):
+            if time.monotonic() > deadline:
+                seen = [(m.topic, str(m.value)[:60]) for m in self.messages[-10:]]
+                raise AssertionError(f"timed out after {timeout_s} s; last messages: {seen}")
+            await asyncio.sleep(0.01)
+
+
+@contextlib.asynccontextmanager
+async def recording(settings: MqttSettings, topic: str = "nomad/#") -> AsyncIterator[Recorder]:
+    """``async with recording(settings) as rec:`` a running :class:`Recorder`."""
+    async with Recorder(settings, topic) as rec:
+        yield rec
+
+
+async def retained(settings: MqttSettings, topic: str, timeout_s: float = 2.0) -> Any:
+    """The retained value on ``topic`` as a new subscriber gets it (None if none)."""
+    async with settings.client() as client:
+        await client.subscribe(topic, qos=1)
+        try:
+            async with asyncio.timeout(timeout_s):
+                async for m in client.messages:
+                    if m.retain and isinstance(m.payload, bytes):
+                        return msgpack.unpackb(m.payload, raw=False)
+        except TimeoutError:
+            return None
+    return None
+
+
+@pytest.fixture
+def mqtt_recorder() -> Callable[..., Any]:
+    """``async with mqtt_recorder(settings, topic) as rec:`` records deliveries on topic."""
+    return recording
+
+
+@pytest.fixture
+def mqtt_retained() -> Callable[..., Any]:
+    """``await mqtt_retained(settings, topic)``: the retained value a new subscriber gets."""
+    return retained
