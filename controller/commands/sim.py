@@ -2,15 +2,18 @@
 
 The virtual robot answers the Nomad 200 serial protocol from the twin, so that
 ``nomad-learn run --driver nomad200 --port <path>`` exercises the whole serial path,
-byte for byte as on the robot. The pty's path is the only line on stdout.
+byte for byte as on the robot. The pty's path (or ``--link``) is the only line on stdout.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
+import os
 import signal
 import sys
+from pathlib import Path
 from typing import Any
 
 from sim.errors import NomadLearnError
@@ -50,6 +53,11 @@ def register(subparsers: Any) -> None:
         help="behave as a Scout/N150: refuse ct, fixed mask, bumper bytes LSB first",
     )
     serve.add_argument(
+        "--link",
+        metavar="PATH",
+        help="also make PATH a symbolic link to the pty (a stable name, as /dev/serial/by-id/)",
+    )
+    serve.add_argument(
         "--no-noise", action="store_true", help="noise-free sonars (deterministic replies)"
     )
     serve.set_defaults(func=handler)
@@ -58,10 +66,10 @@ def register(subparsers: Any) -> None:
 def handler(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; returns the exit code."""
     import numpy as np
-    from drivers.nomad200.virtual_robot import VirtualNomad200, open_pty
-    from sim.twin import Twin
 
+    from drivers.nomad200.virtual_robot import VirtualNomad200, open_pty
     from sim.maps import load_map
+    from sim.twin import Twin
 
     map_spec = load_map(args.map)
     if not 0 <= args.start < len(map_spec.starts):
@@ -70,11 +78,25 @@ def handler(args: argparse.Namespace) -> int:
         )
     twin = Twin(map_spec, np.random.default_rng(args.seed), noise=not args.no_noise)
     x, y, heading_deg = map_spec.starts[args.start]
-    twin.place(x, y, np.radians(heading_deg))
-    master_fd, slave_path = open_pty()
+    twin.place(x, y, math.radians(heading_deg))
     robot = VirtualNomad200(twin, scout=args.scout)
-    print(slave_path, flush=True)
-    log.info("virtual Nomad 200 on %s (map %s, seed %d)", slave_path, map_spec.name, args.seed)
+    master_fd, slave_fd, slave_path = open_pty()
+    link = Path(args.link) if args.link else None
+    if link is not None:
+        if link.is_symlink():
+            link.unlink()
+        elif link.exists():
+            raise SimCommandError(f"--link {link}: exists and is not a symbolic link")
+        link.symlink_to(slave_path)
+    print(link if link is not None else slave_path, flush=True)
+    log.info(
+        "virtual Nomad 200 on %s (map %s, start %d, seed %d)%s",
+        slave_path,
+        map_spec.name,
+        args.start,
+        args.seed,
+        f", linked from {link}" if link else "",
+    )
 
     def _terminate(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
@@ -86,8 +108,13 @@ def handler(args: argparse.Namespace) -> int:
         pass
     finally:
         robot.close()
+        os.close(master_fd)
+        os.close(slave_fd)
+        if link is not None and link.is_symlink():
+            link.unlink()
     print(
-        f"virtual Nomad 200 served {robot.requests} requests, {robot.bad_packets} bad packets",
+        f"virtual Nomad 200 served {robot.requests} requests, "
+        f"ignored {robot.bad_packets} bad packets",
         file=sys.stderr,
     )
     return 0
