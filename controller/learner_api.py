@@ -1,0 +1,195 @@
+"""What a control loop needs of an on-line learner: push-style, no I/O, no sleeping.
+
+The loop calls :meth:`OnlineLearner.act` once per tick with the tick's observation and
+gets either a turn rate (deg/s) for this tick or a :class:`Relocate`: "put the robot at
+``pose`` before the next tick". The twin places the robot; a body that cannot place it
+drives back along ``path``. The learner computes its own reinforcement from the
+observation, so the same object learns inside the asyncio loop and in the synchronous
+training runner.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+from controller.ga import GASettings
+from controller.markov import MarkovSettings
+from controller.tasks import TaskSettings
+from controller.ttd import TTDSettings
+from drivers.base import Observation, Pose
+
+if TYPE_CHECKING:
+    from controller.perception import Perception
+    from controller.policy_file import PolicyFile
+    from sim.maps import MapSpec
+
+# 9 turn rates evenly spaced from -40 to +40 deg/s (positive = counter-clockwise).
+ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
+
+METHODS = ("rlga", "ttd", "rlga-no-markov", "rlga-no-qbias", "rlga-no-ga")
+
+
+@dataclass(frozen=True)
+class Relocate:
+    """Put the robot at ``pose`` before the next tick.
+
+    Attributes:
+        pose: start of the next episode (odometry frame).
+        path: odometry poses recorded from ``pose`` to here, oldest first, for a body
+            that cannot place: drive it back along them.
+    """
+
+    pose: Pose
+    path: tuple[Pose, ...] = ()
+
+
+Decision = float | Relocate
+
+
+@dataclass(frozen=True)
+class LearnerStatus:
+    """A learner's progress, for progress lines, telemetry and checkpoints.
+
+    Attributes:
+        stage: ``greedy`` (looking for a start / convergence), ``explore`` (GA),
+            ``ttd`` (baseline learning), ``trial`` (baseline greedy trial), ``converged``.
+        robot_time_s: robot time spent (ticks x 300 ms, retracing included).
+        ticks: control ticks.
+        population: chromosomes in the current population (0 outside the GA).
+        clean_run: ticks since the last failure under the greedy policy.
+        converged: the convergence criterion has been met.
+        state: perception state of the last observation.
+        reward: last reinforcement.
+        generation: GA generations so far.
+    """
+
+    stage: str
+    robot_time_s: float
+    ticks: int
+    population: int
+    clean_run: int
+    converged: bool
+    state: int
+    reward: float
+    generation: int
+
+
+@runtime_checkable
+class OnlineLearner(Protocol):
+    """A learner the control loop can drive tick by tick."""
+
+    def act(self, obs: Observation) -> Decision:
+        """Learn from ``obs`` (the result of the last decision) and decide this tick."""
+        ...
+
+    @property
+    def status(self) -> LearnerStatus:
+        """Progress so far."""
+        ...
+
+    def checkpoint(self) -> PolicyFile:
+        """A snapshot of what has been learnt (cheap, no I/O)."""
+        ...
+
+    def note_retrace_ticks(self, n: int) -> None:
+        """Count ``n`` ticks spent driving back to a start as robot time."""
+        ...
+
+
+@dataclass(frozen=True)
+class CycleSettings:
+    """Constants of the RL + GA cycle and of convergence (ours unless noted).
+
+    Attributes:
+        converge_ticks: greedy ticks without a failure that mean converged
+            (paper: 10 minutes = 2000 ticks).
+        k_back: the new starting position is this many ticks before the first
+            negative reinforcement of the failure.
+        k_learnt: states of the last ``k_learnt`` ticks before a failure stay mutable;
+            those of the proper part before them are learnt (paper's K).
+        clean_before_start: the starting position must follow at least this many
+            ticks with no negative reinforcement (the robot still has the wall).
+        replays: off-line replays of the best chromosome through TTD.
+        max_generations: generations per local problem before giving up on it.
+        trial_every: TTD baseline: a greedy trial every this many learning ticks.
+        max_robot_s: cap of a run; a capped run has not converged.
+        imprint: after a solved local problem, make the greedy policy take the best
+            chromosome's actions in the states it met (its Q raised just above the
+            row's maximum).
+    """
+
+    converge_ticks: int = 2000
+    k_back: int = 10
+    k_learnt: int = 20
+    clean_before_start: int = 3
+    replays: int = 10
+    max_generations: int = 8
+    trial_every: int = 200
+    max_robot_s: float = 300.0 * 60.0
+    imprint: bool = True
+
+
+@dataclass(frozen=True)
+class LearnerSettings:
+    """Every named setting of a learning run, grouped by part."""
+
+    ttd: TTDSettings = field(default_factory=TTDSettings)
+    ga: GASettings = field(default_factory=GASettings)
+    markov: MarkovSettings = field(default_factory=MarkovSettings)
+    task: TaskSettings = field(default_factory=TaskSettings)
+    cycle: CycleSettings = field(default_factory=CycleSettings)
+    use_markov: bool = True
+    use_ga: bool = True
+
+
+def settings_for_method(method: str, base: LearnerSettings | None = None) -> LearnerSettings:
+    """The settings of a named method or ablation."""
+    import dataclasses
+
+    s = base or LearnerSettings()
+    if method in ("rlga", "ttd"):
+        return s
+    if method == "rlga-no-markov":
+        return dataclasses.replace(s, use_markov=False)
+    if method == "rlga-no-qbias":
+        return dataclasses.replace(s, ga=dataclasses.replace(s.ga, q_bias=False))
+    if method == "rlga-no-ga":
+        return dataclasses.replace(s, use_ga=False)
+    raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+
+
+def make_learner(
+    task: str,
+    method: str,
+    seed: int,
+    map_spec: MapSpec,
+    settings: LearnerSettings | None = None,
+    *,
+    perception: Perception | None = None,
+    resume: PolicyFile | None = None,
+) -> OnlineLearner:
+    """Build the learner of a method for a task in a map.
+
+    Args:
+        task: ``"wall-following"`` or ``"door-traversal"``.
+        method: one of :data:`METHODS`.
+        seed: seeds the learner's generator (Q initial values, GA, exploration).
+        map_spec: the training map (start poses, the door).
+        settings: named settings; defaults are METHOD.md's.
+        perception: the state model (default: the shipped one).
+        resume: a checkpoint to continue from.
+    """
+    from controller.rlga import RLGALearner
+    from controller.ttd_learner import TTDLearner
+
+    cls: type[RLGALearner] | type[TTDLearner] = TTDLearner if method == "ttd" else RLGALearner
+    return cls(
+        task,
+        method,
+        seed,
+        map_spec,
+        settings_for_method(method, settings),
+        perception=perception,
+        resume=resume,
+    )

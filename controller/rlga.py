@@ -1,0 +1,229 @@
+"""The RL + GA + dynamic states learner: the paper's three-stage cycle.
+
+a) **Looking for a new starting position** (``greedy``): the greedy policy of Q drives
+   while TTD keeps learning. ``converge_ticks`` ticks without a failure is convergence.
+   On a failure, the pose ``k_back`` ticks before the first negative reinforcement of
+   the failure (moved back until the robot had ``clean_before_start`` clean ticks, so it
+   still had the wall) becomes the starting position; if the greedy policy ran ``M``
+   proper ticks, the states of the first ``M - K`` are labelled learnt, except those that
+   also occur in the last ``K`` ticks.
+b) **Exploration** (``explore``): each chromosome, the first always the greedy policy,
+   drives from the starting position until its first failure or ``max_fitness`` ticks;
+   fitness is the ticks it lasted. All experience feeds TTD; the best chromosome's
+   sequence is then replayed off-line ``replays`` times. A chromosome that lasts
+   ``max_fitness`` ticks solves the local problem: back to a).
+c) **New population**: tournament selection, uniform crossover and Q-biased mutation
+   over the mutable genes (active states of the local problem, not learnt), population
+   resized by ``clip(round(20 (1 - best/200)), 3, 20)``. After ``max_generations``
+   generations the local problem is given up and a) resumes from the starting position.
+
+The active states are the support of the steady vector of the transition chain
+(``controller.markov``), recomputed at the start of every exploration stage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from controller import ga
+from controller.learner_api import Decision, LearnerSettings
+from controller.learner_base import LearnerBase
+from controller.perception import Perception
+from controller.policy_file import PolicyFile
+from drivers.base import Observation, Pose
+from sim.maps import MapSpec
+
+IntArray = npt.NDArray[np.int64]
+
+
+class RLGALearner(LearnerBase):
+    """Reinforcement learning (TTD) + genetic algorithm + dynamic states."""
+
+    def __init__(
+        self,
+        task: str,
+        method: str,
+        seed: int,
+        map_spec: MapSpec,
+        settings: LearnerSettings,
+        *,
+        perception: Perception | None = None,
+        resume: PolicyFile | None = None,
+    ) -> None:
+        super().__init__(
+            task, method, seed, map_spec, settings, perception=perception, resume=resume
+        )
+        self.start_pose: Pose | None = None
+        self.window_start_s = self.robot_time_s
+        self.focus = np.zeros(self.n_states, dtype=bool)
+        self.mutable = np.zeros(self.n_states, dtype=bool)
+        self.population: list[IntArray] = []
+        self.fitness: list[float] = []
+        self.sequences: list[tuple[list[int], list[int], list[float], str, int | None]] = []
+        self.chrom_index = 0
+        self.problem_generations = 0
+        self.local_problems = 0
+        self.solved_problems = 0
+        self._first = True
+
+    # ----- stage a: greedy ------------------------------------------------------------
+    def _greedy_action(self, s: int) -> int:
+        return int(np.argmax(self.ttd.q[s]))
+
+    def _start_greedy(self, pose: Pose, from_index: int | None = None) -> Decision:
+        self.stage = "greedy"
+        self.population_n = 0
+        self.clean_run = 0
+        self.window_start_s = self.robot_time_s
+        return self.relocate(pose, from_index)
+
+    def _on_greedy_failure(self) -> Decision:
+        cyc = self.settings.cycle
+        self.end_failure(greedy=True)
+        rewards = self.ep_rewards
+        n_obs = len(rewards)
+        streak = self.monitor.streak
+        first_neg = max(0, n_obs - max(1, streak))
+        m_proper = first_neg
+        k = cyc.k_learnt
+        tail = set(self.ep_states[max(0, m_proper - k) :])
+        head = set(self.ep_states[: max(0, m_proper - k)])
+        for st in head:
+            self.learnt[st] = True
+        for st in tail:
+            self.learnt[st] = False
+        # The new starting position: k_back ticks before the first negative tick, moved
+        # back until the robot had some clean ticks there (it still had the wall).
+        i = max(0, first_neg - cyc.k_back)
+        need = cyc.clean_before_start
+        while i > 0 and any(r < 0 for r in rewards[max(0, i - need) : i + 1]):
+            i -= 1
+        start = self.ep_poses[i]
+        self.local_problems += 1
+        if not self.settings.use_ga:
+            return self._start_greedy(start, i)
+        self.start_pose = start
+        self.focus = np.zeros(self.n_states, dtype=bool)
+        self.focus[list(tail)] = True
+        greedy_fitness = float(n_obs - 1 - i)
+        self.problem_generations = 0
+        self._new_generation_masks()
+        size = ga.population_size(greedy_fitness, self.settings.ga)
+        self.population = ga.initial_population(
+            self.ttd.greedy_policy(), self.ttd.q, self.mutable, size, self.rng, self.settings.ga
+        )
+        return self._begin_exploration(from_index=i)
+
+    # ----- stage b: exploration -------------------------------------------------------
+    def _new_generation_masks(self) -> None:
+        if self.settings.use_markov:
+            self.active = self.counts.active(self.settings.markov)
+        else:
+            self.active = np.ones(self.n_states, dtype=bool)
+        self.mutable = self.focus & self.active & ~self.learnt
+
+    def _begin_exploration(self, from_index: int | None = None) -> Decision:
+        self.stage = "explore"
+        self.population_n = len(self.population)
+        self.fitness = []
+        self.sequences = []
+        self.chrom_index = 0
+        assert self.start_pose is not None
+        return self.relocate(self.start_pose, from_index)
+
+    def _chromosome_action(self, s: int) -> int:
+        if self.chrom_index == 0 or not self.mutable[s]:
+            return self._greedy_action(s)
+        return int(self.population[self.chrom_index][s])
+
+    def _end_chromosome(self, fitness: float, outcome: str, s_last: int | None) -> Decision:
+        self.fitness.append(fitness)
+        self.sequences.append(
+            (
+                list(self.ep_states),
+                list(self.ep_actions),
+                list(self.ep_rewards[1:]),
+                outcome,
+                s_last,
+            )
+        )
+        self.chrom_index += 1
+        if self.chrom_index < len(self.population):
+            assert self.start_pose is not None
+            return self.relocate(self.start_pose, 0)
+        return self._after_generation()
+
+    def _after_generation(self) -> Decision:
+        gs = self.settings.ga
+        self.generation += 1
+        self.problem_generations += 1
+        best = int(np.argmax(self.fitness))
+        states, actions, rewards, outcome, s_last = self.sequences[best]
+        for _ in range(self.settings.cycle.replays):
+            self.ttd.replay(states, actions, rewards, outcome, s_last)
+        solved = self.fitness[best] >= gs.max_fitness
+        assert self.start_pose is not None
+        if solved or self.problem_generations >= self.settings.cycle.max_generations:
+            if solved:
+                self.solved_problems += 1
+            if self.settings.cycle.imprint and (solved or best != 0):
+                self._imprint(states[: len(actions)], actions)
+            return self._start_greedy(self.start_pose, 0)
+        # Stage c: the next population.
+        self._new_generation_masks()
+        size = ga.population_size(self.fitness[best], gs)
+        self.population = ga.next_population(
+            self.population,
+            self.fitness,
+            self.ttd.greedy_policy(),
+            self.ttd.q,
+            self.mutable,
+            size,
+            self.rng,
+            gs,
+        )
+        return self._begin_exploration(0)
+
+    def _imprint(self, states: list[int], actions: list[int]) -> None:
+        q = self.ttd.q
+        for s, a in zip(states, actions, strict=True):
+            row = q[s]
+            if int(np.argmax(row)) != a:
+                # Just above the row's best, so the greedy policy takes the chromosome's
+                # action without disturbing the scale of Q.
+                row[a] = float(row.max()) + 1e-6
+
+    # ----- the tick -------------------------------------------------------------------
+    def act(self, obs: Observation) -> Decision:
+        """Learn from ``obs`` and decide this tick (a turn rate or a relocation)."""
+        if self._first:
+            self._first = False
+            self.window_start_s = self.robot_time_s
+            self.pending_pose = obs.pose
+        s, out = self.perceive(obs)
+        if self.stage == "greedy":
+            if out.failed:
+                return self._on_greedy_failure()
+            if out.succeeded:
+                self.end_success()
+                return self.relocate(self.random_start())
+            if not self.converged and self.clean_run >= self.settings.cycle.converge_ticks:
+                self.mark_converged(self.window_start_s)
+            self.clean_run += 1
+            return self.command(s, self._greedy_action(s))
+        # explore
+        if out.failed:
+            fitness = float(len(self.ep_actions))
+            self.end_failure(greedy=False)
+            return self._end_chromosome(fitness, "failure", None)
+        if out.succeeded:
+            self.end_success()
+            return self._end_chromosome(float(self.settings.ga.max_fitness), "success", None)
+        if len(self.ep_actions) >= self.settings.ga.max_fitness:
+            self.end_cut(s)
+            return self._end_chromosome(float(len(self.ep_actions)), "cut", s)
+        if not self.learnt[s] and not self.focus[s]:
+            # A state first met while exploring joins the local problem's genes.
+            self.focus[s] = True
+        return self.command(s, self._chromosome_action(s))

@@ -1,0 +1,211 @@
+"""The two tasks' reinforcement and failure rule, from what the robot senses.
+
+Wall following (paper: negative when too close to or too far from the wall on the
+right): ``r = -1`` when the right-wall distance estimated from the sonars leaves the
+band, or on bumper contact; else 0. Door traversal (paper: negative on collision with
+the frame, too far from the door, or no longer facing it): the door's posts come from
+the map (twin) or the configuration (robot), in the odometry frame.
+
+Failure (ours): ``fail_streak`` consecutive negative reinforcements, or a bumper contact.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.base import Observation, Pose
+
+WALL_FOLLOWING = "wall-following"
+DOOR_TRAVERSAL = "door-traversal"
+TASKS = (WALL_FOLLOWING, DOOR_TRAVERSAL)
+
+SONAR_RING_RADIUS_M = 0.225
+# Sonars 11, 12, 13 look at 247.5, 270 and 292.5 deg: their cones (25 deg each) cover the
+# right-hand normal while the robot is within about 35 deg of parallel to the wall, and
+# the nearest echo in a cone that holds the normal is the perpendicular distance.
+RIGHT_SONARS = (11, 12, 13)
+
+
+class TaskError(ValueError):
+    """An unknown task name or a task without what it needs (a door)."""
+
+
+@dataclass(frozen=True)
+class TaskSettings:
+    """Constants of the reinforcement and failure rule (ours).
+
+    Attributes:
+        band_m: wall-following band of the right-wall distance from the robot centre.
+        fail_streak: consecutive negative reinforcements that make a failure.
+        door_far_m: too far from the door centre (before crossing).
+        door_facing_deg: "not facing": bearing to the door centre beyond this.
+        door_beyond_m: success: this far past the door line after crossing it.
+    """
+
+    band_m: tuple[float, float] = (0.35, 0.75)
+    fail_streak: int = 5
+    door_far_m: float = 2.0
+    door_facing_deg: float = 90.0
+    door_beyond_m: float = 1.0
+
+
+def right_wall_distance_m(sonar_m: npt.NDArray[np.float64]) -> float:
+    """Distance from the robot centre to the wall on its right, from the sonars."""
+    return SONAR_RING_RADIUS_M + float(np.min(np.asarray(sonar_m)[list(RIGHT_SONARS)]))
+
+
+@dataclass(frozen=True)
+class DoorGeometry:
+    """A door in the odometry frame: two posts.
+
+    Attributes:
+        a: first post (x, y), metres.
+        b: second post (x, y), metres.
+    """
+
+    a: tuple[float, float]
+    b: tuple[float, float]
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        """Midpoint of the posts."""
+        return ((self.a[0] + self.b[0]) / 2.0, (self.a[1] + self.b[1]) / 2.0)
+
+    def signed_distance(self, x: float, y: float) -> float:
+        """Signed distance of a point from the door line (sign gives the side)."""
+        ax, ay = self.a
+        bx, by = self.b
+        length = math.hypot(bx - ax, by - ay)
+        return ((bx - ax) * (y - ay) - (by - ay) * (x - ax)) / length
+
+    def within_posts(self, x: float, y: float) -> bool:
+        """True when the point's projection on the door line falls between the posts."""
+        ax, ay = self.a
+        bx, by = self.b
+        dx, dy = bx - ax, by - ay
+        t = ((x - ax) * dx + (y - ay) * dy) / (dx * dx + dy * dy)
+        return 0.0 <= t <= 1.0
+
+
+def door_reinforcement(
+    pose: Pose, bumped: bool, door: DoorGeometry, crossed: bool, settings: TaskSettings
+) -> float:
+    """Door traversal: -1 on contact, or before crossing when too far or not facing."""
+    if bumped:
+        return -1.0
+    if crossed:
+        return 0.0
+    cx, cy = door.centre
+    if math.hypot(cx - pose.x, cy - pose.y) > settings.door_far_m:
+        return -1.0
+    bearing = math.atan2(cy - pose.y, cx - pose.x) - pose.heading
+    bearing = (bearing + math.pi) % (2.0 * math.pi) - math.pi
+    if abs(math.degrees(bearing)) > settings.door_facing_deg:
+        return -1.0
+    return 0.0
+
+
+def reinforcement(
+    task: str,
+    obs: Observation,
+    *,
+    door: DoorGeometry | None = None,
+    crossed: bool = False,
+    settings: TaskSettings = TaskSettings(),
+) -> float:
+    """The reinforcement of one observation: 0 or -1.
+
+    Args:
+        task: ``"wall-following"`` or ``"door-traversal"``.
+        obs: this tick's observation.
+        door: the door (door traversal only).
+        crossed: door traversal: the robot has already crossed the door line.
+        settings: band and door constants.
+    """
+    if task == WALL_FOLLOWING:
+        if obs.bumped:
+            return -1.0
+        d = right_wall_distance_m(obs.sonar_m)
+        lo, hi = settings.band_m
+        return 0.0 if lo <= d <= hi else -1.0
+    if task == DOOR_TRAVERSAL:
+        if door is None:
+            raise TaskError("door traversal needs the door's posts (map 'door' or config)")
+        return door_reinforcement(obs.pose, obs.bumped, door, crossed, settings)
+    raise TaskError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one tick meant for the episode.
+
+    Attributes:
+        reward: the reinforcement, 0 or -1.
+        failed: the failure rule fired (the episode ends badly).
+        succeeded: the episode ended well (door crossed and left behind).
+        streak: consecutive negative reinforcements so far.
+    """
+
+    reward: float
+    failed: bool
+    succeeded: bool
+    streak: int
+
+
+class TaskMonitor:
+    """Applies a task's reinforcement and failure rule tick by tick.
+
+    Args:
+        task: task name.
+        door: the door (door traversal).
+        settings: constants.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        door: DoorGeometry | None = None,
+        settings: TaskSettings = TaskSettings(),
+    ) -> None:
+        if task not in TASKS:
+            raise TaskError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
+        if task == DOOR_TRAVERSAL and door is None:
+            raise TaskError("door traversal needs the door's posts (map 'door' or config)")
+        self.task = task
+        self.door = door
+        self.settings = settings
+        self.streak = 0
+        self.crossed = False
+        self._side = 0.0
+
+    def reset(self, pose: Pose | None = None) -> None:
+        """Start a new episode at ``pose``."""
+        self.streak = 0
+        self.crossed = False
+        if self.door is not None and pose is not None:
+            self._side = math.copysign(1.0, self.door.signed_distance(pose.x, pose.y))
+
+    def step(self, obs: Observation) -> Outcome:
+        """Score one observation and apply the failure rule."""
+        succeeded = False
+        if self.task == DOOR_TRAVERSAL and self.door is not None:
+            sd = self.door.signed_distance(obs.pose.x, obs.pose.y)
+            if self._side == 0.0:
+                self._side = math.copysign(1.0, sd) if sd != 0 else 1.0
+            beyond = -sd * self._side
+            if not self.crossed and beyond > 0 and self.door.within_posts(obs.pose.x, obs.pose.y):
+                self.crossed = True
+            if self.crossed and beyond >= self.settings.door_beyond_m:
+                succeeded = True
+        r = reinforcement(
+            self.task, obs, door=self.door, crossed=self.crossed, settings=self.settings
+        )
+        self.streak = self.streak + 1 if r < 0 else 0
+        failed = obs.bumped or self.streak >= self.settings.fail_streak
+        return Outcome(
+            reward=r, failed=failed, succeeded=succeeded and not failed, streak=self.streak
+        )
