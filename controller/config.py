@@ -2,6 +2,7 @@
 
 ```toml
 [driver]            # kind = "sim" | "nomad200"; port, baud, mask and the serial options
+                    # (scout, watchdog_s, reply_timeout_s, bumper_angles_deg, observation)
 [sim]               # map, seed, noise (the twin)
 [robot]             # id (MQTT topics), policy (the policy file to run)
 [mqtt]              # url, username, password, trust = [public key files], keepalive_s
@@ -54,6 +55,7 @@ class DriverConfig:
     watchdog_s: int = 2
     reply_timeout_s: float = 1.0
     bumper_angles_deg: tuple[float, ...] | None = None
+    observation: str = "gs"
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,6 +219,7 @@ _SECTIONS: dict[str, tuple[type[Any], dict[str, Check]]] = {
             "watchdog_s": _int(0, 255),
             "reply_timeout_s": _float(0.01, 60.0),
             "bumper_angles_deg": _angles,
+            "observation": _choice(("gs", "vm-reply")),
         },
     ),
     "sim": (SimConfig, {"map": _str, "seed": _int(0, 2**63 - 1), "noise": _bool}),

@@ -530,6 +530,10 @@ class CheckpointWriter:
         self._pending: Any = None
         self._was_converged = False
 
+    def set_publisher(self, publish: Callable[[bytes], None] | None) -> None:
+        """Where encoded checkpoints go after each write (the MQTT link)."""
+        self._publish = publish
+
     def __call__(self, record: TickRecord) -> None:
         """Sink entry point: snapshot when due."""
         converged = bool(getattr(self.learner.status, "converged", False))
