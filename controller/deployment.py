@@ -147,6 +147,8 @@ class DeploymentManager:
         load_policy: bytes -> policy file; raises on a bad file (policy_from_bytes).
         make_brain: policy file -> brain for ``loop.brain`` (GreedyPolicy).
         clock: monotonic seconds for the latency figures.
+        refuse_reason: when set, every deployment is rejected with this reason (code
+            ``not-accepting``), for instance while the robot is learning.
     """
 
     def __init__(
@@ -162,6 +164,7 @@ class DeploymentManager:
         load_policy: Callable[[bytes], Any] = _default_load,
         make_brain: Callable[[Any], Any] = _default_brain,
         clock: Callable[[], float] = time.monotonic,
+        refuse_reason: str | None = None,
     ) -> None:
         if health_ticks < 1:
             raise ValueError("the health window must be at least one tick")
@@ -175,6 +178,7 @@ class DeploymentManager:
         self._load_policy = load_policy
         self._make_brain = make_brain
         self._clock = clock
+        self.refuse_reason = refuse_reason
         self._publish: Callable[[Mapping[str, Any]], None] = lambda _result: None
         self._loop: Any = None
         self._tick = 0
@@ -208,6 +212,9 @@ class DeploymentManager:
         arrived_s = self._clock()
         arrived_tick = self._tick
         digest = hashlib.sha256(data).hexdigest()
+        if self.refuse_reason is not None:
+            self._reject(digest, None, "not-accepting", self.refuse_reason)
+            return
         if self.busy:
             self._reject(digest, None, "busy", self._busy_reason())
             return

@@ -155,7 +155,7 @@ async def deploy(
                 deadline = time.monotonic() + timeout_s
     except aiomqtt.MqttError as exc:
         raise DeployError(f"cannot reach the broker at {settings.url}: {exc}") from exc
-    what = "the health window's outcome" if answers else "an answer"
+    what = "outcome of the health window" if answers else "answer"
     raise DeployError(
         f"no {what} from robot {robot_id} within {timeout_s:g} s "
         "(is it running with --mqtt and --trust, and online?)"

@@ -342,7 +342,36 @@ def _learner_cap_s(learner: Any) -> float:
 
 def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:
     """The deployment manager for ``nomad/<id>/deploy``, or None (no deployments)."""
-    return None
+    # ---- deployments: the robot checks every envelope against the keys of
+    # ``--trust`` / ``[mqtt] trust``; with none, each deployment is rejected and says so.
+    from controller.deployment import DeploymentManager, PolicyShape
+    from controller.policy_file import load_policy
+    from controller.signing import load_trusted_keys
+
+    trusted = load_trusted_keys(tuple(config.mqtt.trust))
+    if learner is not None:
+        return DeploymentManager(
+            config.robot.id,
+            trusted,
+            expected=PolicyShape.of(learner.checkpoint()),
+            refuse_reason=(
+                "this robot is learning (run --learn); deployments go to a robot "
+                "running a policy (run --policy)"
+            ),
+        )
+    assert config.robot.policy is not None
+    running = load_policy(config.robot.policy)
+    log.info(
+        "accepting deployments signed by %d trusted key(s)",
+        len(trusted),
+        extra={"event": "deploy_trust", "keys": ",".join(sorted(trusted))},
+    )
+    return DeploymentManager(
+        config.robot.id,
+        trusted,
+        expected=PolicyShape.of(running),
+        active_policy_id=running.policy_id,
+    )
 
 
 def learner_settings(overrides: Mapping[str, Any]) -> Any:

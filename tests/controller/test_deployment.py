@@ -1,0 +1,272 @@
+"""Signed deployments end to end: operator -> real Mosquitto -> RobotLink -> running loop.
+
+The robot is a real ControlLoop on the twin at a 50 ms period (the checks are counted in
+ticks, so a shorter period only makes them stricter), its MQTT link and deployment manager
+wired as ``nomad-learn run`` wires them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from controller.clock import RealClock
+from controller.commands.deploy import DeployError, deploy
+from controller.deployment import DeploymentManager, PolicyShape
+from controller.loop import ControlLoop, TickRecord
+from controller.mqtt_link import MqttSettings, RobotLink
+from controller.perception import Perception
+from controller.policy_file import PolicyFile, policy_to_bytes
+from controller.policy_runtime import GreedyPolicy
+from controller.signing import generate_keypair, load_private_key, load_trusted_keys, sign_policy
+from drivers.base import Pose
+from drivers.sim import SimDriver
+
+PERIOD_S = 0.05
+ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
+# Open floor of the training map, facing the west wall 1.8 m away: driving straight
+# bumps it within about 40 ticks, circling on the spot never touches anything.
+START = Pose(2.0, 3.0, math.pi)
+
+
+def perception(n_states: int, seed: int) -> Perception:
+    """A small one-layer perception model (real parameters, real hash)."""
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(0.05, 1.0, size=(n_states, 4))
+    return Perception(
+        {
+            "layers": 1,
+            "sonars": [0, 14, 12, 10],
+            "states": {"dtype": "<f8", "shape": [n_states, 4], "data": w.tobytes()},
+            "min_m": 0.15,
+            "max_m": 3.0,
+        }
+    )
+
+
+def policy(model: Perception, turn_deg_s: float, actions: tuple[float, ...] = ACTIONS) -> bytes:
+    """A policy file that turns at ``turn_deg_s`` in every state."""
+    n = model.n_states
+    a = actions.index(turn_deg_s)
+    q = np.full((n, len(actions)), -1.0)
+    q[:, a] = 0.0
+    pf = PolicyFile(
+        task="wall-following",
+        actions_deg_s=actions,
+        q=q,
+        greedy=np.full(n, a, dtype=np.int64),
+        active=np.ones(n, dtype=bool),
+        learnt=np.ones(n, dtype=bool),
+        perception=model.params,
+        perception_hash=model.content_hash,
+        provenance={"method": "test", "seed": 0},
+    )
+    return policy_to_bytes(pf)
+
+
+@dataclass
+class Robot:
+    """A running robot and the operator's view of it."""
+
+    loop: ControlLoop
+    link: RobotLink
+    manager: DeploymentManager
+    operator: MqttSettings
+    key: Any
+    robot_id: str
+    records: list[TickRecord] = field(default_factory=list)
+
+    async def send(self, envelope: bytes, *, wait_commit: bool = False) -> dict[str, Any]:
+        """Deploy through the operator's path (the deploy command's own function)."""
+        return await deploy(
+            self.operator, self.robot_id, envelope, timeout_s=5.0, wait_commit=wait_commit
+        )
+
+    def sign(self, policy_bytes: bytes, version: int, **kw: Any) -> bytes:
+        """An envelope signed by the trusted operator key."""
+        return sign_policy(
+            self.key, robot_id=self.robot_id, version=version, policy=policy_bytes, **kw
+        )
+
+    def healthy(self) -> None:
+        """The loop kept its period: no overrun, no missed tick, every tick recorded."""
+        stats = self.loop.stats
+        assert stats.overruns == 0 and stats.missed_ticks == 0, stats
+        assert [r.tick for r in self.records] == list(range(len(self.records)))
+
+
+@pytest.fixture
+def model() -> Perception:
+    return perception(12, seed=1)
+
+
+@pytest.fixture
+def keys(tmp_path: Path) -> dict[str, Path]:
+    private, public = generate_keypair(tmp_path / "operator")
+    other_private, _ = generate_keypair(tmp_path / "intruder")
+    return {"private": private, "public": public, "intruder": other_private}
+
+
+@contextlib.asynccontextmanager
+async def running_robot(
+    url: str,
+    keys: dict[str, Path],
+    model: Perception,
+    *,
+    health_ticks: int = 15,
+    current_version: int = 0,
+) -> AsyncIterator[Robot]:
+    from controller.policy_file import policy_from_bytes
+
+    initial = policy_from_bytes(policy(model, 60.0))
+    manager = DeploymentManager(
+        "r1",
+        load_trusted_keys([keys["public"]]),
+        expected=PolicyShape.of(initial),
+        current_version=current_version,
+        active_policy_id=initial.policy_id,
+        health_ticks=health_ticks,
+    )
+    settings = MqttSettings(url, max_backoff_s=0.3)
+    driver = SimDriver("training", seed=3, start=START)
+    robot: Robot | None = None
+    async with driver, RobotLink(settings, "r1", deployment=manager) as link:
+        records: list[TickRecord] = []
+        loop = ControlLoop(
+            driver,
+            RealClock(),
+            GreedyPolicy(initial),
+            sinks=[link.telemetry_sink, manager.sink, records.append],
+            on_tick_start=[manager.on_tick_start],
+            period_s=PERIOD_S,
+        )
+        manager.attach(loop)
+        task = asyncio.create_task(loop.run())
+        assert await link.wait_connected(5)
+        robot = Robot(
+            loop, link, manager, settings, load_private_key(keys["private"]), "r1", records
+        )
+        try:
+            yield robot
+        finally:
+            loop.request_stop("test over")
+            await asyncio.wait_for(task, 5)
+
+
+async def test_each_bad_deployment_is_rejected_with_its_own_reason(
+    mosquitto: Any, keys: dict[str, Path], model: Perception
+) -> None:
+    intruder = load_private_key(keys["intruder"])
+    good = policy(model, 0.0)
+    other_perception = policy(perception(12, seed=2), 0.0)
+    other_actions = policy(model, 0.0, actions=(-40.0, 0.0, 40.0))
+    async with running_robot(mosquitto.url, keys, model, current_version=10) as robot:
+        brain = robot.loop.brain
+        cases = {
+            "malformed": b"\x00garbage\xff" * 50,
+            "bad-signature": sign_policy(intruder, robot_id="r1", version=11, policy=good),
+            "wrong-robot": sign_policy(robot.key, robot_id="r2", version=11, policy=good),
+            "stale-version": robot.sign(good, 9),
+            "invalid-policy": robot.sign(b"not a policy file", 11),
+            "wrong-shape": robot.sign(other_perception, 11),
+        }
+        reasons = {}
+        for code, envelope in cases.items():
+            answer = await robot.send(envelope)
+            assert answer["status"] == "rejected", answer
+            assert answer["code"] == code, answer
+            reasons[code] = answer["reason"]
+        answer = await robot.send(robot.sign(other_actions, 11))
+        assert (answer["code"], answer["status"]) == ("wrong-shape", "rejected")
+        assert "deg/s" in answer["reason"]
+        assert len(set(reasons.values())) == len(reasons)  # each says what was wrong
+        await asyncio.sleep(5 * PERIOD_S)
+        assert robot.loop.brain is brain
+        assert robot.manager.current_version == 10
+        robot.healthy()
+
+
+async def test_deployment_runs_within_two_ticks_and_commits(
+    mosquitto: Any, keys: dict[str, Path], model: Perception, mqtt_recorder: Any
+) -> None:
+    new = policy(model, -60.0)  # circling the other way: just as safe
+    async with (
+        running_robot(mosquitto.url, keys, model, health_ticks=15) as robot,
+        mqtt_recorder(robot.operator, "nomad/r1/telemetry") as rec,
+    ):
+        old_id = robot.records[-1].policy_id if robot.records else None
+        answer = await robot.send(robot.sign(new, 1), wait_commit=True)
+        assert answer["status"] == "committed", answer
+        accepted = next(r for r in robot.manager.results if r["status"] == "accepted")
+        assert 1 <= accepted["latency_ticks"] <= 2, accepted
+        assert robot.manager.current_version == 1
+        new_id = accepted["policy_id"]
+        assert new_id != old_id
+        # The telemetry names the running policy: the new one, from the swap on.
+        await rec.wait_for(lambda r: any(m.value["policy_id"] == new_id for m in r.messages))
+        robot.healthy()
+
+
+async def test_failing_deployment_is_rolled_back(
+    mosquitto: Any, keys: dict[str, Path], model: Perception
+) -> None:
+    straight = policy(model, 0.0)  # drives into the wall ahead
+    async with running_robot(mosquitto.url, keys, model, health_ticks=200) as robot:
+        before = robot.loop.brain
+        answer = await robot.send(robot.sign(straight, 1), wait_commit=True)
+        assert answer["status"] == "rolled_back", answer
+        assert "bumper" in answer["reason"]
+        await asyncio.sleep(3 * PERIOD_S)
+        assert robot.loop.brain is before
+        assert robot.manager.current_version == 0
+        # The version that failed may be sent again once fixed; a newer one is accepted.
+        answer = await robot.send(robot.sign(policy(model, -60.0), 2))
+        assert answer["status"] == "accepted", answer
+
+
+async def test_rollback_to_an_older_version_only_when_asked(
+    mosquitto: Any, keys: dict[str, Path], model: Perception
+) -> None:
+    async with running_robot(mosquitto.url, keys, model, health_ticks=3) as robot:
+        assert (await robot.send(robot.sign(policy(model, -60.0), 5), wait_commit=True))[
+            "status"
+        ] == "committed"
+        older = policy(model, 60.0)
+        assert (await robot.send(robot.sign(older, 4)))["code"] == "stale-version"
+        answer = await robot.send(robot.sign(older, 4, rollback=True), wait_commit=True)
+        assert answer["status"] == "committed", answer
+        assert robot.manager.current_version == 4
+
+
+async def test_second_deployment_during_health_window_is_busy(
+    mosquitto: Any, keys: dict[str, Path], model: Perception
+) -> None:
+    async with running_robot(mosquitto.url, keys, model, health_ticks=1000) as robot:
+        assert (await robot.send(robot.sign(policy(model, -60.0), 1)))["status"] == "accepted"
+        answer = await robot.send(robot.sign(policy(model, 30.0), 2))
+        assert answer["code"] == "busy" and "health window" in answer["reason"]
+
+
+async def test_deploy_reports_a_robot_that_is_not_there(
+    mosquitto: Any, keys: dict[str, Path], model: Perception
+) -> None:
+    settings = MqttSettings(mosquitto.url)
+    envelope = sign_policy(
+        load_private_key(keys["private"]), robot_id="ghost", version=1, policy=policy(model, 0.0)
+    )
+    with pytest.raises(DeployError, match="no answer"):
+        await deploy(settings, "ghost", envelope, timeout_s=0.5, wait_commit=False)
+    # A robot whose last word was its Will: refused at once, not after the timeout.
+    async with settings.client() as client:
+        await client.publish("nomad/ghost/status", msgpack.packb("lost"), qos=1, retain=True)
+    with pytest.raises(DeployError, match="is lost"):
+        await deploy(settings, "ghost", envelope, timeout_s=5.0, wait_commit=False)
