@@ -1,0 +1,119 @@
+"""Map files: the built-ins load, and every malformed field gets its own clear error."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sim.errors import NomadLearnError
+from sim.maps import BUILTIN_MAPS, ROBOT_RADIUS_M, MapError, load_map, nearest_wall, parse_map
+
+GOOD: dict[str, Any] = {
+    "name": "box",
+    "walls": [[0, 0, 4, 0], [4, 0, 4, 3], [4, 3, 0, 3], [0, 3, 0, 0]],
+    "starts": [[1.0, 0.5, 0.0]],
+    "door": {"a": [1.0, 3.0], "b": [2.0, 3.0]},
+}
+
+
+@pytest.mark.parametrize("name", BUILTIN_MAPS)
+def test_builtin_maps_load_with_clear_starts(name: str) -> None:
+    spec = load_map(name)
+    assert spec.name == name
+    assert spec.walls.shape[1] == 4 and spec.walls.dtype.kind == "f"
+    assert not spec.walls.flags.writeable
+    for x, y, _ in spec.starts:
+        assert nearest_wall(spec.walls, x, y)[0] > ROBOT_RADIUS_M
+
+
+def test_door_map_has_a_door_and_others_do_not() -> None:
+    door = load_map("door").door
+    assert door is not None and door.width_m > 2 * ROBOT_RADIUS_M
+    assert load_map("training").door is None
+
+
+def test_load_by_path_matches_builtin(tmp_path: Path) -> None:
+    spec = load_map("test")
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps(spec.to_dict()))
+    again = load_map(path)
+    assert again.starts == spec.starts
+    assert (again.walls == spec.walls).all()
+    assert load_map(str(path)).name == "test"
+
+
+def test_unknown_name_lists_the_builtins() -> None:
+    with pytest.raises(MapError, match="unknown map 'nowhere'.*training"):
+        load_map("nowhere")
+
+
+def test_missing_file_and_bad_json(tmp_path: Path) -> None:
+    with pytest.raises(MapError, match="does not exist"):
+        load_map(tmp_path / "absent.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"name": "x", "walls": [')
+    with pytest.raises(MapError, match="not valid JSON.*line 1"):
+        load_map(bad)
+    assert issubclass(MapError, NomadLearnError)
+
+
+def _with(path: tuple[Any, ...], value: Any) -> dict[str, Any]:
+    data = copy.deepcopy(GOOD)
+    node: Any = data
+    for key in path[:-1]:
+        node = node[key]
+    if value is _DELETE:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    return data
+
+
+_DELETE = object()
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "message"),
+    [
+        (("name",), _DELETE, "missing key 'name'"),
+        (("walls",), _DELETE, "missing key 'walls'"),
+        (("starts",), _DELETE, "missing key 'starts'"),
+        (("doors",), {}, "unknown key 'doors'"),
+        (("name",), 3, "'name' must be a non-empty string"),
+        (("walls",), [], "'walls' must be a non-empty list"),
+        (("walls", 1), [4, 0, 4], r"walls\[1\] must be \[x1, y1, x2, y2\], got 3 items"),
+        (("walls", 2, 0), "4", r"walls\[2\]\[0\] must be a number, got a string"),
+        (("walls", 2, 1), True, r"walls\[2\]\[1\] must be a number, got a boolean"),
+        (("walls", 0, 3), math.inf, r"walls\[0\]\[3\] must be a finite number"),
+        (("walls", 3), [1, 1, 1, 1], r"walls\[3\] has zero length"),
+        (("starts",), "here", "'starts' must be a non-empty list"),
+        (("starts", 0), [1, 1], r"starts\[0\] must be \[x, y, heading_deg\]"),
+        (("starts", 0, 2), math.nan, r"starts\[0\]\[2\] must be a finite number"),
+        (("starts", 0), [9, 1, 0], r"starts\[0\] at \(9.0, 1.0\) is outside the walls' bounds"),
+        (("starts", 0), [1, 0.1, 0], r"starts\[0\] at \(1.0, 0.1\) is 0.100 m from walls\[0\]"),
+        (("door",), [1, 2], "'door' must be an object"),
+        (("door", "b"), _DELETE, "door: missing post 'b'"),
+        (("door", "c"), [0, 0], "door: unknown key 'c'"),
+        (("door", "a"), [1, "x"], r"door.a\[1\] must be a number"),
+        (("door", "b"), [1.2, 3.0], "are 0.200 m apart: the robot"),
+    ],
+)
+def test_each_bad_field_names_itself(path: tuple[Any, ...], value: Any, message: str) -> None:
+    with pytest.raises(MapError, match=message):
+        parse_map(_with(path, value), "m.json")
+
+
+def test_not_an_object() -> None:
+    with pytest.raises(MapError, match="must be a JSON object, got a list"):
+        parse_map([1, 2], "m.json")
+
+
+def test_good_map_parses() -> None:
+    spec = parse_map(copy.deepcopy(GOOD))
+    assert spec.door is not None and spec.door.centre == (1.5, 3.0)
+    assert spec.bounds == (0.0, 0.0, 4.0, 3.0)
