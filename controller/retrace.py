@@ -41,6 +41,9 @@ class RetraceSettings:
         search_m: how far ahead along the path the robot's progress may jump per tick
             (keeps the two passes over the lead-in line apart).
         arrive_m: done when the robot is this close to the end of the path.
+        front_clear_m: a front sonar (0, 1 or 15) reading less than this overrides the
+            pursuit: turn at the full rate to the clearer side until the way is open.
+            The path behind is free, but turning round sweeps ground it never covered.
         ticks_per_m: tick budget per metre of the planned path (1 m takes 22 ticks),
             plus ``extra_ticks`` for the turns.
         extra_ticks: see ``ticks_per_m``.
@@ -50,6 +53,7 @@ class RetraceSettings:
     lead_in_m: float = 1.0
     search_m: float = 0.4
     arrive_m: float = 0.05
+    front_clear_m: float = 0.45
     ticks_per_m: float = 40.0
     extra_ticks: int = 60
 
@@ -57,6 +61,8 @@ class RetraceSettings:
 # Sonars 1-7 look left of the front, 9-15 right (sonar 0 front, counter-clockwise).
 _LEFT = slice(1, 8)
 _RIGHT = slice(9, 16)
+_FRONT = [15, 0, 1]
+_TURN_ROOM_M = 0.6
 
 
 class Retracer:
@@ -96,6 +102,7 @@ class Retracer:
         self.max_ticks = int(s.ticks_per_m * self.length_m) + s.extra_ticks
         self._progress_m = 0.0
         self._turn_side = 0.0  # +1 / -1 while turning round; 0 when pursuing
+        self._avoid_side = 0.0  # +1 / -1 while turning away from something ahead
         self.ticks = 0
         self.reached = False
         self.final_error_m = math.nan
@@ -116,6 +123,12 @@ class Retracer:
             self._finish(obs.pose)
             return None
         self.ticks += 1
+        if float(np.min(obs.sonar_m[_FRONT])) < self.settings.front_clear_m:
+            if self._avoid_side == 0.0:
+                self._avoid_side = self._clearer_side(obs)
+            self._turn_side = self._avoid_side
+            return self._avoid_side * MAX_TURN_DEG_S
+        self._avoid_side = 0.0
         target = self._point_at(self._progress_m + self.settings.lookahead_m)
         dx, dy = target - pos
         alpha = _wrap(math.atan2(dy, dx) - obs.pose.heading)
@@ -159,15 +172,27 @@ class Retracer:
     @staticmethod
     def _side(alpha: float, obs: Observation) -> float:
         """Which way to turn round: towards the target, or the clearer side if it is behind."""
-        if abs(alpha) < math.radians(160):
-            return 1.0 if alpha > 0 else -1.0
-        left = float(np.sum(obs.sonar_m[_LEFT]))
-        right = float(np.sum(obs.sonar_m[_RIGHT]))
-        return 1.0 if left >= right else -1.0
+        # Turning round sweeps a circle of about 0.52 m beside the robot (twice the
+        # 0.146 m turning radius plus the body): turn towards the target only when that
+        # side has the room, else to the side with more room.
+        toward = 1.0 if alpha > 0 else -1.0
+        room = _room(obs, toward)
+        if room >= _TURN_ROOM_M or room >= _room(obs, -toward):
+            return toward
+        return -toward
+
+    @staticmethod
+    def _clearer_side(obs: Observation) -> float:
+        return 1.0 if _room(obs, 1.0) >= _room(obs, -1.0) else -1.0
 
     def _finish(self, here: Pose) -> None:
         self.final_error_m = math.hypot(here.x - self.start.x, here.y - self.start.y)
         self.final_heading_error = abs(_wrap(here.heading - self.start.heading))
+
+
+def _room(obs: Observation, side: float) -> float:
+    """The nearest sonar echo on one side (+1 left, -1 right), from the sonar ring."""
+    return float(np.min(obs.sonar_m[_LEFT if side > 0 else _RIGHT]))
 
 
 def _wrap(angle: float) -> float:
