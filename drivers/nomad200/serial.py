@@ -264,6 +264,7 @@ class Nomad200Driver(Driver):
         self._failing: str | None = None  # kind of the current run of failures
         self._failures_in_run = 0
         self._drained_total = 0
+        self._noisy = False
 
     # ------------------------------------------------------------------ Driver API
 
@@ -331,8 +332,8 @@ class Nomad200Driver(Driver):
         If the link is down the robot stops by itself within ``conf_tm`` seconds of
         the last motion command; that is logged instead.
         """
-        self._contact_pending = False
         if self._closed:
+            self._contact_pending = False
             return
         if not await self._ensure_link():
             log.warning(
@@ -341,8 +342,12 @@ class Nomad200Driver(Driver):
                 self.port,
                 self.watchdog_s,
             )
+            self._contact_pending = False
             return
         await self._stop_exchange()
+        # The controller has stopped the robot knowing what the replies said: motion
+        # commands go through again (a new contact in a later reply stops it again).
+        self._contact_pending = False
 
     async def close(self) -> None:
         """Close the port. The robot has been stopped (and conf_tm still watches it)."""
@@ -598,18 +603,24 @@ class Nomad200Driver(Driver):
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout
         first_error: p.ProtocolError | None = None
+        noise: list[p.ProtocolError] = []
         while True:
             for event in self._decoder.events():
                 if isinstance(event, p.ProtocolError):
                     first_error = first_error or event
+                    noise.append(event)
                     continue
                 try:
-                    return p.check_reply(request_type, event)
+                    reply = p.check_reply(request_type, event)
                 except p.NakError:
                     raise
                 except p.UnexpectedTypeError as exc:
                     self.stats.unexpected += 1
                     first_error = first_error or exc
+                    noise.append(exc)
+                else:
+                    self._note_noise(request_type, noise)
+                    return reply
             if self._lost is not None:
                 raise self._lost
             now = loop.time()
@@ -656,6 +667,21 @@ class Nomad200Driver(Driver):
         self._failing = kind
         then = "retrying" if attempt < attempts else "retrying on the next call"
         log.warning("nomad200 %s: %s: %s; %s", self.port, what, exc, then)
+
+    def _note_noise(self, request_type: int, noise: list[p.ProtocolError]) -> None:
+        """A good reply came with discarded bytes before it: say so once per noisy run."""
+        if not noise:
+            self._noisy = False
+            return
+        what = p.Command(request_type).name.lower()
+        detail = "; ".join(str(e) for e in noise[:3]) + (" ..." if len(noise) > 3 else "")
+        if self._noisy:
+            log.debug("nomad200 %s: %s: noise again before the reply: %s", self.port, what, detail)
+            return
+        self._noisy = True
+        log.warning(
+            "nomad200 %s: %s: reply recovered from line noise (%s)", self.port, what, detail
+        )
 
     def _note_success(self) -> None:
         if self._failing is not None:

@@ -1,0 +1,238 @@
+"""The serial driver against the virtual Nomad 200 over a real pseudo-terminal."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.base import Pose
+from drivers.nomad200 import protocol as p
+from drivers.nomad200.serial import LinkDownError, Nomad200Driver, RobotConfigError
+from drivers.nomad200.virtual_robot import PtyServer, VirtualNomad200
+from sim.maps import load_map
+from sim.twin import Twin
+
+C = p.Command
+
+
+def make_twin(seed: int = 0) -> Twin:
+    twin = Twin(load_map("training"), np.random.default_rng(seed), noise=False)
+    x, y, h = twin.map_spec.starts[0]
+    twin.place(x, y, math.radians(h))
+    return twin
+
+
+@pytest.fixture
+def server() -> Iterator[PtyServer]:
+    with PtyServer(VirtualNomad200(make_twin())) as srv:
+        yield srv
+
+
+async def test_connect_configures_the_robot(server: PtyServer) -> None:
+    robot = server.robot
+    async with Nomad200Driver(server.path) as driver:
+        assert driver.link_up
+        assert robot.received[:5] == [C.ST, C.CT, C.CONF_SN, C.CONF_TM, C.GS]
+        assert robot.mask == p.PROJECT_MASK
+        assert robot.watchdog_s == 2
+        assert sorted(robot.firing_order) == list(range(16))
+    assert robot.received[-1] == C.ST  # stopped on the way out
+
+
+async def test_observation_is_the_twins_state_in_si(server: PtyServer) -> None:
+    twin = server.robot.twin
+    async with Nomad200Driver(server.path) as driver:
+        for _ in range(5):
+            await driver.command(20.0)
+        obs = await driver.observe()
+        np.testing.assert_allclose(obs.sonar_m, twin.sonar_m(), atol=1e-9)
+        x, y, h = twin.pose
+        assert obs.pose.x == pytest.approx(x, abs=0.00127)  # half a 0.1 in unit
+        assert obs.pose.y == pytest.approx(y, abs=0.00127)
+        assert obs.pose.heading == pytest.approx(h, abs=math.radians(0.05))
+        assert obs.time_s == pytest.approx(twin.time_s)
+        assert not obs.bumped
+        # vm(60, w, w) with w in 0.1 deg/s: steering and turret together.
+        assert (server.robot.trans, server.robot.steer_vel, server.robot.turret_vel) == (
+            60,
+            200,
+            200,
+        )
+
+
+async def test_vm_reply_mode_is_one_tick_old(server: PtyServer) -> None:
+    twin = server.robot.twin
+    async with Nomad200Driver(server.path, observation="vm-reply") as driver:
+        await driver.observe()
+        before = twin.pose
+        await driver.command(0.0)
+        n = len(server.robot.received)
+        obs = await driver.observe()
+        assert len(server.robot.received) == n  # no gs: the vm reply was used
+        assert obs.pose.x == pytest.approx(before[0], abs=0.002)
+        assert twin.pose[0] != pytest.approx(before[0], abs=0.01)
+
+
+async def test_bad_checksum_reply_is_logged_and_retried(
+    server: PtyServer, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING)
+    async with Nomad200Driver(server.path) as driver:
+        good = await driver.observe()
+        server.robot.corrupt_next()
+        t0 = time.monotonic()
+        obs = await driver.observe()
+        assert time.monotonic() - t0 < 0.5  # retried at once, not after a timeout
+        assert obs.time_s == good.time_s and driver.stats.corrupted == 1
+        await driver.command(0.0)
+        assert (await driver.observe()).time_s > good.time_s  # driving resumed
+    lines = [r.getMessage() for r in caplog.records if "checksum" in r.getMessage()]
+    assert len(lines) == 1 and "gs" in lines[0] and "retrying" in lines[0]
+
+
+async def test_junk_between_packets_is_skipped(
+    server: PtyServer, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.WARNING)
+    async with Nomad200Driver(server.path) as driver:
+        # Noise on an idle line, drained before the next request...
+        os.write(server.master, b"\x5c\x00\xff\x01\x02")
+        await driver.command(5.0)
+        # ...and junk (a false start byte with a plausible LEN) right before a reply.
+        server.robot.junk_before_next(bytes.fromhex("5c 01 c8 00 07 aa"))
+        obs = await driver.observe()
+        assert obs.time_s == pytest.approx(server.robot.twin.time_s)
+        assert driver.stats.timeouts == 0
+    lines = [r.getMessage() for r in caplog.records if "skipped" in r.getMessage()]
+    assert len(lines) == 1 and "bytes" in lines[0]
+
+
+async def test_silence_is_survived_and_the_robot_stops_itself(
+    server: PtyServer, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO)
+    robot = server.robot
+    async with Nomad200Driver(server.path) as driver:
+        await driver.command(10.0)
+        robot.silence(2.5)
+        t0 = time.monotonic()
+        ticks = 0
+        while time.monotonic() - t0 < 3.0:
+            obs = await driver.observe()  # stale while silent, never raises
+            await driver.command(10.0)
+            ticks += 1
+        assert robot.watchdog_stops == 1  # conf_tm stopped it during the silence
+        moved_from = robot.twin.time_s
+        await driver.command(10.0)
+        obs = await driver.observe()
+        assert robot.trans == 60 and robot.twin.time_s > moved_from  # driving resumed
+        assert obs.time_s == pytest.approx(robot.twin.time_s)
+        assert driver.stats.timeouts >= 2
+        assert ticks >= 2
+    timeouts = [r for r in caplog.records if "no reply" in r.getMessage()]
+    assert len(timeouts) == 1 and timeouts[0].levelno == logging.WARNING
+    assert any("good again" in r.getMessage() for r in caplog.records)
+
+
+async def test_bumper_bit_stops_the_robot_on_the_next_command(server: PtyServer) -> None:
+    twin = server.robot.twin
+    async with Nomad200Driver(server.path) as driver:
+        # Drive the twin into a wall: place it facing one, just clear of it.
+        x1, y1, x2, y2 = twin.map_spec.walls[0]
+        mx, my = (x1 + x2) / 2, (y1 + y2) / 2
+        nx, ny = -(y2 - y1), x2 - x1
+        norm = math.hypot(nx, ny)
+        nx, ny = nx / norm, ny / norm
+        for side in (1, -1):
+            px, py = mx + side * nx * 0.226, my + side * ny * 0.226
+            twin.place(px, py, math.atan2(-side * ny, -side * nx))
+            if twin.bumpers().any():
+                break
+        assert twin.bumpers().any()
+        obs = await driver.observe()
+        assert obs.bumped
+        await driver.command(0.0)
+        assert server.robot.received[-1] == C.ST
+        assert driver.stats.bumper_stops == 1
+        await driver.stop()  # the controller acknowledges the contact
+        await driver.command(0.0)
+        assert server.robot.received[-1] == C.VM
+
+
+async def test_reconnect_after_the_port_closes_and_reopens(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO)
+    twin = make_twin()
+    link = tmp_path / "nomad200"
+    first = PtyServer(VirtualNomad200(twin)).start()
+    link.symlink_to(first.path)
+    async with Nomad200Driver(str(link)) as driver:
+        await driver.command(10.0)
+        last = await driver.observe()
+        first.close()  # the adapter vanishes
+        await asyncio.sleep(0.05)
+        for _ in range(3):
+            obs = await driver.observe()
+            await driver.command(10.0)
+            assert obs.time_s == last.time_s  # the last observation, stale
+        assert not driver.link_up
+        second = PtyServer(VirtualNomad200(twin)).start()
+        try:
+            link.unlink()
+            link.symlink_to(second.path)
+            t0 = time.monotonic()
+            while not driver.link_up and time.monotonic() - t0 < 5.0:
+                await asyncio.sleep(0.1)
+                await driver.command(10.0)
+            assert driver.link_up
+            assert second.robot.received[0] == C.ST  # st before anything else
+            assert second.robot.received[:5] == [C.ST, C.CT, C.CONF_SN, C.CONF_TM, C.GS]
+            await driver.command(10.0)
+            obs = await driver.observe()
+            assert obs.time_s > last.time_s
+            assert driver.stats.reconnects == 1
+        finally:
+            await driver.close()
+            second.close()
+    messages = [r.getMessage() for r in caplog.records]
+    assert sum("reconnecting with backoff" in m for m in messages) == 1
+    assert sum("reconnected after" in m for m in messages) == 1
+
+
+async def test_scout_fixed_mask() -> None:
+    with PtyServer(VirtualNomad200(make_twin(), scout=True)) as srv:
+        async with Nomad200Driver(srv.path, scout=True) as driver:
+            assert C.CT not in srv.robot.received
+            obs = await driver.observe()
+            assert obs.sonar_m.shape == (16,) and np.isfinite(obs.sonar_m).all()
+        with pytest.raises(RobotConfigError, match="scout"):
+            await Nomad200Driver(srv.path).connect()
+
+
+async def test_no_robot_on_the_line_is_one_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(LinkDownError, match="cannot open"):
+        await Nomad200Driver(str(tmp_path / "absent")).connect()
+    master, slave = os.openpty()
+    try:
+        driver = Nomad200Driver(os.ttyname(slave), reply_timeout_s=0.1)
+        with pytest.raises(p.ReplyTimeout, match="st"):
+            await driver.connect()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_place_is_refused() -> None:
+    driver = Nomad200Driver("/dev/null")
+    assert not driver.capabilities.place
+    with pytest.raises(Exception, match="retrace"):
+        await driver.place(Pose(0, 0, 0))
