@@ -51,9 +51,22 @@ class Clock(abc.ABC):
 
 
 class RealClock(Clock):
-    """Wall-clock time of the running event loop (``loop.time()``, monotonic)."""
+    """Wall-clock time of the running event loop (``loop.time()``, monotonic).
+
+    Args:
+        spin_s: wake this long before a deadline and spin for the rest. The event loop's
+            ``epoll`` timeout has a resolution of 1 ms and rounds up, so a plain timer
+            wakes up to a millisecond late; spinning the last stretch costs at most
+            ``spin_s`` of CPU per tick (0.5 % at the default) and takes that away.
+            0 disables it.
+    """
 
     realtime = True
+
+    def __init__(self, spin_s: float = 0.0015) -> None:
+        if spin_s < 0:
+            raise ValueError("spin_s must be >= 0")
+        self.spin_s = float(spin_s)
 
     def now(self) -> float:
         """Seconds of the event loop's monotonic clock."""
@@ -62,15 +75,17 @@ class RealClock(Clock):
     async def sleep_until(self, t: float) -> None:
         """Sleep on an ``asyncio`` timer set for ``t`` itself, not for a duration."""
         loop = asyncio.get_running_loop()
-        if t <= loop.time():
-            return
-        done: asyncio.Future[None] = loop.create_future()
-        # call_at on the absolute deadline: the time spent getting here is not added on.
-        handle = loop.call_at(t, _resolve, done)
-        try:
-            await done
-        finally:
-            handle.cancel()
+        wake = t - self.spin_s
+        if wake > loop.time():
+            done: asyncio.Future[None] = loop.create_future()
+            # call_at on the absolute time: the time spent getting here is not added on.
+            handle = loop.call_at(wake, _resolve, done)
+            try:
+                await done
+            finally:
+                handle.cancel()
+        while loop.time() < t:
+            pass
 
     def watchdog(self, t: float) -> contextlib.AbstractAsyncContextManager[object]:
         """Cancel the guarded block if it is still running at ``t`` (loop time)."""
