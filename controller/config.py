@@ -2,7 +2,8 @@
 
 ```toml
 [driver]            # kind = "sim" | "nomad200"; port, baud, mask and the serial options
-                    # (scout, watchdog_s, reply_timeout_s, bumper_angles_deg, observation)
+                    # (scout, watchdog_s, reply_timeout_s, bumper_angles_deg, observation,
+                    # link_timeout_s)
 [sim]               # map, seed, noise (the twin)
 [robot]             # id (MQTT topics), policy (the policy file to run)
 [mqtt]              # url, username, password, trust = [public key files], keepalive_s
@@ -56,6 +57,7 @@ class DriverConfig:
     reply_timeout_s: float = 1.0
     bumper_angles_deg: tuple[float, ...] | None = None
     observation: str = "gs"
+    link_timeout_s: float = 30.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -220,6 +222,7 @@ _SECTIONS: dict[str, tuple[type[Any], dict[str, Check]]] = {
             "reply_timeout_s": _float(0.01, 60.0),
             "bumper_angles_deg": _angles,
             "observation": _choice(("gs", "vm-reply")),
+            "link_timeout_s": _float(1.0, 86400.0),
         },
     ),
     "sim": (SimConfig, {"map": _str, "seed": _int(0, 2**63 - 1), "noise": _bool}),

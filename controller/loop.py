@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from controller.clock import Clock, Ticker, TickStart
 from controller.retrace import Retracer, RetraceSettings
-from drivers.base import TICK_S, Driver, Observation, Pose, clip_turn
+from drivers.base import TICK_S, Driver, DriverError, Observation, Pose, clip_turn
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +131,9 @@ class ControlLoop:
         stop_when: end the run after a tick for which this returns True (for example,
             the learner has converged).
         retrace: settings of the odometry retrace used on bodies that cannot place.
+        link_timeout_s: a body whose ``link_up`` stays False this long ends the run
+            with a :class:`~drivers.base.DriverError` (None: wait for ever). While the
+            link is down the brain is not called.
     """
 
     def __init__(
@@ -146,6 +149,7 @@ class ControlLoop:
         reward_fn: Callable[[Observation], float] | None = None,
         stop_when: Callable[[ControlLoop], bool] | None = None,
         retrace: RetraceSettings | None = None,
+        link_timeout_s: float | None = 30.0,
     ) -> None:
         if max_ticks is not None and max_ticks < 0:
             raise ValueError("max_ticks must be >= 0")
@@ -159,6 +163,8 @@ class ControlLoop:
         self.reward_fn = reward_fn
         self.stop_when = stop_when
         self.retrace_settings = retrace or RetraceSettings()
+        self.link_timeout_s = link_timeout_s
+        self._link_down_since: float | None = None
         self.stats = LoopStats()
         self._ticker = Ticker(clock, self.period_s)
         self._stop_requested: str | None = None
@@ -258,6 +264,31 @@ class ControlLoop:
         robot_time_s = tick * self.period_s
         obs = await self.driver.observe()
         bumped = obs.bumped
+        if not getattr(self.driver, "link_up", True):
+            # A body that lost its link hands back its last observation: acting or
+            # learning on it would be acting blind.
+            await self._link_down(tick)
+            return TickRecord(
+                tick,
+                robot_time_s,
+                None,
+                None,
+                None,
+                "link_down",
+                obs.sonar_m,
+                bumped,
+                self._policy_id(),
+                start.lateness_s,
+                ("link_down",),
+            )
+        if self._link_down_since is not None:
+            log.info(
+                "tick %d: the link to the robot is back after %.1f s; carrying on",
+                tick,
+                self.clock.now() - self._link_down_since,
+                extra={"event": "link_up", "tick": tick},
+            )
+            self._link_down_since = None
 
         if self._retracer is not None:
             turn = self._retracer.step(obs)
@@ -393,6 +424,24 @@ class ControlLoop:
     async def _stop(self) -> None:
         await self.driver.stop()
         self._moving = False
+
+    async def _link_down(self, tick: int) -> None:
+        now = self.clock.now()
+        if self._link_down_since is None:
+            self._link_down_since = now
+            await self._stop()
+            log.warning(
+                "tick %d: the link to the robot is down; not acting on stale readings "
+                "(the robot's own watchdog stops it); giving up after %s",
+                tick,
+                "never" if self.link_timeout_s is None else f"{self.link_timeout_s:.0f} s",
+                extra={"event": "link_down", "tick": tick},
+            )
+        elif self.link_timeout_s is not None and now - self._link_down_since > self.link_timeout_s:
+            raise DriverError(
+                f"the link to the robot has been down for {now - self._link_down_since:.0f} s "
+                "(more than link_timeout_s); check the cable and the robot's power"
+            )
 
     async def _stop_for_overrun(self, start: TickStart, *, late_by_s: float) -> None:
         self.stats.overruns += 1

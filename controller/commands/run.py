@@ -214,6 +214,7 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 max_ticks=args.ticks,
                 reward_fn=reward_fn,
                 stop_when=stop_when,
+                link_timeout_s=config.driver.link_timeout_s,
             )
             if deployment is not None:
                 deployment.attach(loop)

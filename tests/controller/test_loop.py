@@ -180,3 +180,30 @@ async def test_a_relocation_places_a_body_that_can_be_placed() -> None:
     assert driver.commands == [0.0, 0.0, None, 0.0, None]
     assert records[0].stage == "explore" and records[0].state == 4
     assert records[0].reward == -1.0
+
+
+async def test_a_lost_link_stops_the_robot_and_ends_the_run_after_its_timeout() -> None:
+    from drivers.base import DriverError
+
+    clock = FakeClock()
+
+    class Flaky(RecordingDriver):
+        @property
+        def link_up(self) -> bool:
+            return not 2 <= self.observed - 1 <= 3 and self.observed - 1 < 6
+
+    driver = Flaky()
+    policy = ConstantPolicy(6.0)
+    records: list[TickRecord] = []
+    loop = ControlLoop(
+        driver, clock, policy, sinks=[records.append], max_ticks=20, link_timeout_s=1.0
+    )
+    with pytest.raises(DriverError, match="down"):
+        await loop.run()
+    stages = [r.stage for r in records]
+    # Ticks 2-3: link down, the brain is not asked and the robot is stopped once; back at
+    # tick 4; down for good from tick 6, and the run ends once that lasts over 1 s.
+    assert stages[:6] == ["run", "run", "link_down", "link_down", "run", "run"]
+    assert driver.commands[:5] == [6.0, 6.0, None, 6.0, 6.0]
+    assert policy.seen == 4
+    assert driver.commands[-1] is None
