@@ -413,7 +413,7 @@ class RobotLink:
             log.info("MQTT connected to %s as %s", self.settings.url, self.robot_id)
             tasks = [
                 asyncio.create_task(self._receive(client)),
-                asyncio.create_task(self._send(client)),
+                asyncio.create_task(self._send(client, self.stats.connections)),
                 asyncio.create_task(self._stopping.wait()),
             ]
             try:
@@ -421,7 +421,10 @@ class RobotLink:
             finally:
                 for task in tasks:
                     task.cancel()
-                await asyncio.gather(*tasks, return_exceptions=True)
+                # Bounded: on Python 3.11 a cancellation that lands as an aiomqtt call
+                # completes can be swallowed by asyncio.wait_for; the send loop then ends
+                # on its own at the stop flag, and nothing here waits on it for ever.
+                await asyncio.wait(tasks, timeout=1.0)
             for task in done:
                 if not task.cancelled() and task.exception() is not None:
                     raise task.exception()  # type: ignore[misc]
@@ -446,9 +449,13 @@ class RobotLink:
             except Exception:  # a bug in handling one message must not end the session
                 log.exception("deployment message could not be handled")
 
-    async def _send(self, client: aiomqtt.Client) -> None:
+    async def _send(self, client: aiomqtt.Client, session: int) -> None:
         while True:
             await self._wake.wait()
+            # Ends a sender whose cancellation was lost (see _session); the final flush
+            # of a clean exit is _session's.
+            if self._stopping.is_set() or session != self.stats.connections:
+                return
             self._wake.clear()
             await self._flush(client)
 
