@@ -1,0 +1,181 @@
+"""The MQTT link beside a running control loop: the loop never waits on the network.
+
+A real ControlLoop on the twin with a real-time clock, a real Mosquitto, and (last test)
+the real ``nomad-learn run`` daemon in a subprocess killed with SIGKILL.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.clock import RealClock
+from controller.loop import ControlLoop, LoopStats, TickRecord
+from controller.mqtt_link import MqttSettings, RobotLink
+from controller.perception import Perception
+from controller.policy_file import PolicyFile, policy_from_bytes, policy_to_bytes
+from controller.policy_runtime import GreedyPolicy
+from drivers.base import Pose
+from drivers.sim import SimDriver
+
+PERIOD_S = 0.05
+ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
+START = Pose(2.0, 3.0, math.pi)  # open floor of the training map
+
+
+def circling_policy(seed: int = 1) -> bytes:
+    """A valid policy file that turns at 60 deg/s in every state (never meets a wall)."""
+    rng = np.random.default_rng(seed)
+    n = 12
+    w = rng.uniform(0.05, 1.0, size=(n, 4))
+    model = Perception(
+        {
+            "layers": 1,
+            "sonars": [0, 14, 12, 10],
+            "states": {"dtype": "<f8", "shape": [n, 4], "data": w.tobytes()},
+            "min_m": 0.15,
+            "max_m": 3.0,
+        }
+    )
+    q = np.full((n, len(ACTIONS)), -1.0)
+    q[:, -1] = 0.0
+    pf = PolicyFile(
+        task="wall-following",
+        actions_deg_s=ACTIONS,
+        q=q,
+        greedy=np.full(n, len(ACTIONS) - 1, dtype=np.int64),
+        active=np.ones(n, dtype=bool),
+        learnt=np.ones(n, dtype=bool),
+        perception=model.params,
+        perception_hash=model.content_hash,
+        provenance={"method": "test"},
+    )
+    return policy_to_bytes(pf)
+
+
+async def run_loop(
+    ticks: int, sinks: list[Any], during: Any = None
+) -> tuple[LoopStats, list[TickRecord]]:
+    """Run the loop on the twin for ``ticks``; ``during(records)`` runs beside it."""
+    records: list[TickRecord] = []
+    brain = GreedyPolicy(policy_from_bytes(circling_policy()))
+    async with SimDriver("training", seed=5, start=START) as driver:
+        loop = ControlLoop(
+            driver,
+            RealClock(),
+            brain,
+            sinks=[*sinks, records.append],
+            max_ticks=ticks,
+            period_s=PERIOD_S,
+        )
+        task = asyncio.create_task(loop.run())
+        if during is not None:
+            await during(records)
+        stats = await task
+    return stats, records
+
+
+def p99(values: list[float]) -> float:
+    return float(np.percentile(np.asarray(values), 99))
+
+
+async def test_telemetry_at_full_tick_rate_keeps_the_loop_on_time(
+    mosquitto: Any, mqtt_recorder: Any
+) -> None:
+    settings = MqttSettings(mosquitto.url)
+    ticks = 40
+    async with mqtt_recorder(settings, "nomad/r1/telemetry") as rec:
+        async with RobotLink(settings, "r1") as link:
+            assert await link.wait_connected(5)
+            stats, records = await run_loop(ticks, [link.telemetry_sink])
+        await rec.wait_for(lambda r: len(r.messages) == ticks)
+    assert [m.value["tick"] for m in rec.messages] == list(range(ticks))
+    assert link.stats.telemetry_dropped == 0
+    assert stats.overruns == 0 and stats.missed_ticks == 0
+    lateness = [r.lateness_s for r in records]
+    assert p99(lateness) < 0.4 * PERIOD_S, f"p99 lateness {p99(lateness) * 1000:.1f} ms"
+    # Telemetry names the running policy and carries the sonar scan.
+    last = rec.messages[-1].value
+    assert last["policy_id"] == records[-1].policy_id and len(last["sonar_m"]) == 16
+
+
+async def test_broker_killed_and_restarted_mid_run(mosquitto: Any, mqtt_recorder: Any) -> None:
+    settings = MqttSettings(mosquitto.url, max_backoff_s=0.2)
+    ticks = 70
+    async with (
+        RobotLink(settings, "r1") as link,
+        mqtt_recorder(settings, "nomad/r1/telemetry") as rec,
+    ):
+        assert await link.wait_connected(5)
+
+        async def outage(records: list[TickRecord]) -> None:
+            while len(records) < 10:
+                await asyncio.sleep(PERIOD_S / 2)
+            await asyncio.to_thread(mosquitto.kill)
+            killed_at = len(records)
+            while len(records) < killed_at + 20:  # a second of ticks with no broker
+                await asyncio.sleep(PERIOD_S / 2)
+            assert not link.connected
+            await asyncio.to_thread(mosquitto.start)
+
+        stats, records = await run_loop(ticks, [link.telemetry_sink], during=outage)
+        await rec.wait_for(lambda r: any(m.value["tick"] == ticks - 1 for m in r.messages))
+    assert stats.overruns == 0 and stats.missed_ticks == 0 and stats.sink_errors == 0
+    assert [r.tick for r in records] == list(range(ticks))
+    assert link.stats.connections == 2
+    received = [m.value["tick"] for m in rec.messages]
+    assert received[:10] == list(range(10))
+    assert received[-1] == ticks - 1  # telemetry resumed to the last tick
+
+
+async def test_kill_9_of_the_daemon_makes_the_broker_publish_lost(
+    mosquitto: Any, mqtt_recorder: Any, tmp_path: Path
+) -> None:
+    policy_path = tmp_path / "circle.policy"
+    policy_path.write_bytes(circling_policy())
+    settings = MqttSettings(mosquitto.url)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MQTT_")}
+    async with mqtt_recorder(settings, "nomad/r9/#") as rec:
+        daemon = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "controller.cli",
+                "run",
+                "--driver",
+                "sim",
+                "--map",
+                "training",
+                "--policy",
+                str(policy_path),
+                "--mqtt",
+                mosquitto.url,
+                "--robot-id",
+                "r9",
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        try:
+            await rec.wait_for(lambda r: len(r.on("nomad/r9/telemetry")) >= 2, timeout_s=15.0)
+            assert rec.values("nomad/r9/status") == ["online"]
+            daemon.send_signal(signal.SIGKILL)
+            daemon.wait(timeout=5)
+            await rec.wait_for(lambda r: r.values("nomad/r9/status")[-1:] == ["lost"])
+        finally:
+            if daemon.poll() is None:
+                daemon.kill()
+                daemon.wait()
+            if daemon.stderr:
+                daemon.stderr.close()
+    assert daemon.returncode == -signal.SIGKILL
