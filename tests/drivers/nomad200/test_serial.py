@@ -236,3 +236,77 @@ async def test_place_is_refused() -> None:
     assert not driver.capabilities.place
     with pytest.raises(Exception, match="retrace"):
         await driver.place(Pose(0, 0, 0))
+
+
+async def test_cli_serve_serial_prints_the_pty_and_serves() -> None:
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "controller.cli", "sim", "serve-serial", "--map", "corridor"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/")
+        async with Nomad200Driver(path) as driver:
+            await driver.command(0.0)
+            obs = await driver.observe()
+            assert obs.time_s == pytest.approx(0.3)
+            assert (obs.sonar_m > 0.1).all()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0
+    assert "served 8 requests" in err
+
+
+def _follow_right_wall(sonar_m: np.ndarray) -> float:
+    """A crude wall follower: hold the right sonar (index 12) near 0.5 m.
+
+    Its turn rates are whole tenths of a deg/s, the wire's resolution, as a policy's
+    action set is; finer rates would be rounded on the way to the robot.
+    """
+    error = float(sonar_m[12]) - 0.5
+    if sonar_m[0] < 0.6 or sonar_m[1] < 0.5:
+        return 60.0
+    return round(max(-60.0, min(60.0, -120.0 * error)), 1)
+
+
+async def test_same_run_through_the_serial_path_as_on_the_twin() -> None:
+    from drivers.sim import SimDriver
+
+    m = load_map("training")
+    ticks = 80
+    sim_driver = SimDriver(m, seed=7)
+    sim_trace = []
+    async with sim_driver:
+        for _ in range(ticks):
+            obs = await sim_driver.observe()
+            turn = _follow_right_wall(obs.sonar_m)
+            sim_trace.append((obs, turn))
+            # As the control loop does: a bumper contact stops the robot instead.
+            await (sim_driver.stop() if obs.bumped else sim_driver.command(turn))
+
+    twin = Twin(m, np.random.default_rng(7))  # noise on, as the sim driver's
+    x, y, h = m.starts[0]
+    twin.place(x, y, math.radians(h))
+    with PtyServer(VirtualNomad200(twin)) as srv:
+        async with Nomad200Driver(srv.path) as driver:
+            for sim_obs, sim_turn in sim_trace:
+                obs = await driver.observe()
+                turn = _follow_right_wall(obs.sonar_m)
+                np.testing.assert_allclose(obs.sonar_m, sim_obs.sonar_m, atol=1e-9)
+                assert (obs.bumpers == sim_obs.bumpers).all()
+                assert obs.pose.x == pytest.approx(sim_obs.pose.x, abs=0.0013)
+                assert obs.pose.y == pytest.approx(sim_obs.pose.y, abs=0.0013)
+                assert obs.time_s == pytest.approx(sim_obs.time_s)
+                assert turn == sim_turn
+                await (driver.stop() if obs.bumped else driver.command(turn))
+    # The run went somewhere: the robot drove and turned.
+    assert sim_trace[-1][0].time_s > 0.3 * 20
+    assert len({round(t) for _, t in sim_trace}) > 3
