@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 
 from controller.clock import RealClock
 from controller.loop import ControlLoop, LoopStats, TickRecord
