@@ -306,6 +306,13 @@ class Nomad200Driver(Driver):
         travel. After a reply that showed a bumper contact the robot is stopped instead,
         until :meth:`stop` acknowledges the contact.
         """
+        if not math.isfinite(turn_deg_s):
+            # A broken policy must not move the robot: stop, as the twin's driver does.
+            log.error(
+                "nomad200 %s: turn rate %r deg/s is not a number: stopping", self.port, turn_deg_s
+            )
+            await self.stop()
+            return
         if not await self._ensure_link():
             return
         if self._contact_pending:
@@ -318,10 +325,7 @@ class Nomad200Driver(Driver):
             )
             await self._stop_exchange()
             return
-        turn = clip_turn(turn_deg_s)
-        if not math.isfinite(turn):
-            raise DriverError(f"turn rate {turn_deg_s!r} deg/s is not a number")
-        w = round(turn * 10)
+        w = round(clip_turn(turn_deg_s) * 10)
         with contextlib.suppress(p.ProtocolError, LinkDownError):
             await self._state_exchange(p.vm(p.LINEAR_SPEED_WIRE, w, w), p.Command.VM)
             self._vm_reply_is_latest = True

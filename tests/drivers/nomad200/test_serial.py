@@ -310,3 +310,11 @@ async def test_same_run_through_the_serial_path_as_on_the_twin() -> None:
     # The run went somewhere: the robot drove and turned.
     assert sim_trace[-1][0].time_s > 0.3 * 20
     assert len({round(t) for _, t in sim_trace}) > 3
+
+
+async def test_a_nan_turn_stops_the_robot(server: PtyServer) -> None:
+    async with Nomad200Driver(server.path) as driver:
+        await driver.command(30.0)
+        assert server.robot.trans == 60
+        await driver.command(float("nan"))
+        assert server.robot.received[-1] == C.ST and server.robot.trans == 0
