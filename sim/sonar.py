@@ -10,6 +10,9 @@ wall follower loses the wall at every convex corner. The reading is the nearest 
 
 Noise, drop-outs, clamping and quantisation to whole inches are applied by
 :func:`quantise_readings`, from a ``numpy.random.Generator``.
+
+The per-tick path runs compiled kernels (:mod:`sim._kernels`); the vectorised numpy
+functions here are their readable reference, and the tests hold the two to each other.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ import math
 
 import numpy as np
 import numpy.typing as npt
+
+from sim import _kernels
 
 N_SONARS = 16
 SONAR_SPACING_DEG = 22.5
@@ -43,8 +48,20 @@ _ALL_ANGLES = np.concatenate(
 )
 _MIN_IN = round(SONAR_MIN_M / INCH_M)
 _MAX_IN = math.floor(SONAR_MAX_M / INCH_M)
+_CEILING_M = SONAR_MAX_M + 1.0  # any range beyond the module's; keeps inf out of rint
 
 Array = npt.NDArray[np.float64]
+
+
+def wall_table(walls: Array) -> Array:
+    """Per-wall constants for the kernels: ``ax, ay, ex, ey, 1/|e|, 1/|e|^2``."""
+    walls = np.asarray(walls, dtype=np.float64)
+    ex = walls[:, 2] - walls[:, 0]
+    ey = walls[:, 3] - walls[:, 1]
+    len2 = ex * ex + ey * ey
+    return np.ascontiguousarray(
+        np.stack([walls[:, 0], walls[:, 1], ex, ey, 1.0 / np.sqrt(len2), 1.0 / len2], axis=1)
+    )
 
 
 def echo_points(walls: Array) -> Array:
@@ -89,17 +106,48 @@ class SonarCaster:
         self._ex = walls[:, 2] - walls[:, 0]
         self._ey = walls[:, 3] - walls[:, 1]
         self._inv_len = 1.0 / np.hypot(self._ex, self._ey)
-        self._corners = echo_points(walls)
+        self._corners = np.ascontiguousarray(echo_points(walls))
         self._cx = self._corners[:, 0].copy()
         self._cy = self._corners[:, 1].copy()
+        self.table = wall_table(walls)
 
     @property
     def corners(self) -> Array:
         """(C, 2) points that echo from anywhere inside a cone."""
         return self._corners
 
-    def ranges(self, x: float, y: float, heading: float) -> Array:
+    def ranges(self, x: float, y: float, heading: float, out: Array | None = None) -> Array:
         """Ranges of the 16 sonars from their mounting points, ``inf`` where no echo.
+
+        Args:
+            x: robot centre x, metres.
+            y: robot centre y, metres.
+            heading: robot heading, radians CCW from +x (sonar 0 points along it).
+            out: (16,) array to fill instead of a new one.
+
+        Returns:
+            (16,) float64 ranges in metres, noise-free, not clamped.
+        """
+        if out is None:
+            out = np.empty(N_SONARS)
+        _kernels.cast_sonar(
+            float(x),
+            float(y),
+            float(heading),
+            self.table,
+            self._corners,
+            SONAR_ANGLES_RAD,
+            RAY_OFFSETS_RAD,
+            SONAR_MOUNT_M,
+            _COS_SPECULAR,
+            _COS_HALF_CONE,
+            SONAR_MAX_M,
+            out,
+        )
+        return out
+
+    def ranges_reference(self, x: float, y: float, heading: float) -> Array:
+        """:meth:`ranges` as one vectorised numpy intersection of all rays with all walls.
 
         Args:
             x: robot centre x, metres.
@@ -207,6 +255,29 @@ def quantise_readings(
             raise ValueError("noise=True needs a numpy.random.Generator")
         r = r * (1.0 + NOISE_FRACTION * rng.standard_normal(r.shape[0]))
         r = np.where(rng.random(r.shape[0]) < DROPOUT_P, np.inf, r)
-    inches = np.rint(np.minimum(r, SONAR_MAX_M + 1.0) * (1.0 / INCH_M))
+    inches = np.rint(np.minimum(r, _CEILING_M) * (1.0 / INCH_M))
     out: Array = np.clip(inches, _MIN_IN, _MAX_IN) * INCH_M
     return out
+
+
+def quantise_into(ranges_m: Array, normal: Array, uniform: Array, out: Array) -> None:
+    """:func:`quantise_readings` with the random draws given (compiled, into ``out``).
+
+    Args:
+        ranges_m: (16,) noise-free ranges, ``inf`` where no echo.
+        normal: (16,) standard normal draws (zeros for no noise).
+        uniform: (16,) uniform [0, 1) draws (ones for no drop-outs).
+        out: (16,) array for the readings.
+    """
+    _kernels.quantise(
+        ranges_m,
+        normal,
+        uniform,
+        NOISE_FRACTION,
+        DROPOUT_P,
+        INCH_M,
+        float(_MIN_IN),
+        float(_MAX_IN),
+        _CEILING_M,
+        out,
+    )

@@ -14,19 +14,23 @@ sub-steps exist for contacts.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pymunk
 
+from sim import _kernels
 from sim.maps import ROBOT_RADIUS_M, MapSpec
 from sim.sonar import (
     N_SONARS,
     SONAR_ANGLES_RAD,
+    SONAR_CONE_DEG,
     SONAR_MAX_M,
     SONAR_MOUNT_M,
+    SONAR_SPACING_DEG,
     SonarCaster,
-    quantise_readings,
+    quantise_into,
 )
 
 TICK_S = 0.3
@@ -45,9 +49,12 @@ SUBSTEPS = 3
 # disk resting within a millimetre or so of the surface it presses against.
 BUMPER_TOLERANCE_M = 0.003
 # The right-hand sector in which the true right-wall distance is measured: the span of
-# the three right sonars' cones (sonars 11, 12, 13).
-RIGHT_SECTOR_HALF_DEG = 22.5 + 12.5
-_RIGHT_FAN = np.radians(-90.0 + np.linspace(-RIGHT_SECTOR_HALF_DEG, RIGHT_SECTOR_HALF_DEG, 141))
+# the cones of the sonars that the estimate of sim.sensing reads (10 to 14).
+RIGHT_SECTOR_HALF_DEG = 2 * SONAR_SPACING_DEG + SONAR_CONE_DEG / 2
+# Sensor noise is drawn this many ticks at a time: one generator call instead of two per
+# tick, and the same stream for the same seed.
+NOISE_BLOCK_TICKS = 256
+_RIGHT_FAN = np.radians(-90.0 + np.linspace(-RIGHT_SECTOR_HALF_DEG, RIGHT_SECTOR_HALF_DEG, 231))
 
 Array = npt.NDArray[np.float64]
 
@@ -60,6 +67,10 @@ class Twin:
         rng: generator for sonar noise and drop-outs.
         noise: False gives noise-free (still quantised) sonar readings.
         substeps: physics sub-steps per 300 ms tick.
+        fast_path: drive Chipmunk through pymunk's cffi handles inside a tick, skipping
+            the bookkeeping of ``Space.step`` (deferred adds and removals, post-step
+            callbacks) that this world never uses; it is two thirds of the physics cost.
+            The results are identical (tested); False uses the public API only.
     """
 
     def __init__(
@@ -69,6 +80,7 @@ class Twin:
         *,
         noise: bool = True,
         substeps: int = SUBSTEPS,
+        fast_path: bool = True,
     ) -> None:
         self.map_spec = map_spec
         self.rng = rng if rng is not None else np.random.default_rng()
@@ -78,11 +90,11 @@ class Twin:
         self.collisions = 0
         self._walls = np.asarray(map_spec.walls, dtype=np.float64)
         self._caster = SonarCaster(self._walls)
-        self._wax = self._walls[:, 0].copy()
-        self._way = self._walls[:, 1].copy()
-        self._wex = self._walls[:, 2] - self._wax
-        self._wey = self._walls[:, 3] - self._way
-        self._winv_len2 = 1.0 / (self._wex**2 + self._wey**2)
+        self._table = self._caster.table
+        self._ranges = np.empty(N_SONARS)
+        self._normal = np.zeros((NOISE_BLOCK_TICKS, N_SONARS))
+        self._uniform = np.ones((NOISE_BLOCK_TICKS, N_SONARS))
+        self._noise_row = NOISE_BLOCK_TICKS
 
         space = pymunk.Space()
         space.gravity = (0.0, 0.0)
@@ -106,11 +118,13 @@ class Twin:
         gear.max_bias = 0.0  # match the turn rate; the heading itself is free
         gear.max_force = GEAR_MAX_TORQUE_NM
         space.add(self._body, self._shape, self._control, pivot, gear)
+        self._c = _chipmunk_handles(space, self._body, self._control) if fast_path else None
 
         x, y, h = map_spec.starts[0]
         self._x, self._y, self._h = x, y, math.radians(h)
         self._sonar = np.full(N_SONARS, SONAR_MAX_M)
         self._bumpers = np.zeros(N_BUMPERS, dtype=bool)
+        self._bumped = False
         self.place(x, y, math.radians(h))
 
     # -- state -----------------------------------------------------------------------
@@ -129,7 +143,7 @@ class Twin:
             body.angular_velocity = 0.0
         self._space.reindex_shapes_for_body(self._body)
         self._x, self._y, self._h = float(x), float(y), float(heading_rad)
-        self._sense()
+        self.sense()
 
     def halt(self) -> None:
         """Stop all motion now, without advancing time."""
@@ -139,45 +153,73 @@ class Twin:
         self._control.angular_velocity = 0.0
 
     def step(self, turn_deg_s: float, *, moving: bool = True) -> None:
-        """Advance one 300 ms tick, holding the command.
+        """Advance one 300 ms tick holding the command, then take the tick's readings.
 
         Args:
             turn_deg_s: turn rate, CCW positive; clipped to +-60 deg/s.
             moving: False holds the robot stopped for the tick.
         """
+        self.advance(turn_deg_s, moving=moving)
+        was_bumped = self._bumped
+        self.sense()
+        if self._bumped and not was_bumped:
+            self.collisions += 1
+
+    def advance(self, turn_deg_s: float, *, moving: bool = True) -> None:
+        """The physics of :meth:`step` alone (readings are not refreshed)."""
         w = math.radians(max(-MAX_TURN_DEG_S, min(MAX_TURN_DEG_S, float(turn_deg_s))))
         v = LINEAR_SPEED_M_S
         if not moving:
             w = v = 0.0
         dt = TICK_S / self.substeps
-        body, control, space = self._body, self._control, self._space
-        control.position = body.position
-        control.angular_velocity = w
         half = 0.5 * w * dt
-        for _ in range(self.substeps):
-            # pymunk moves bodies with the velocities solved in the previous step, then
-            # solves new ones: the velocity set now drives the next sub-step, so aim it
-            # along the heading in the middle of that sub-step.
-            mid = body.angle + body.angular_velocity * dt + half
-            control.velocity = (v * math.cos(mid), v * math.sin(mid))
-            space.step(dt)
+        body, control = self._body, self._control
+        if self._bumped:
+            # Pressed against a wall, the control body runs ahead of the robot; its
+            # position does not enter the joints (max_bias 0) but is kept near.
+            control.position = body.position
+        control.angular_velocity = w
+        # pymunk moves bodies with the velocities solved in the previous step, then solves
+        # new ones: the velocity set before a step drives the next sub-step, so it is aimed
+        # along the heading in the middle of that sub-step.
+        if self._c is not None:
+            lib, cspace, cbody, ccontrol = self._c
+            for _ in range(self.substeps):
+                mid = lib.cpBodyGetAngle(cbody) + lib.cpBodyGetAngularVelocity(cbody) * dt + half
+                lib.cpBodySetVelocity(ccontrol, (v * math.cos(mid), v * math.sin(mid)))
+                lib.cpSpaceStep(cspace, dt)
+            p = lib.cpBodyGetPosition(cbody)
+            self._x, self._y = p.x, p.y
+            self._h = lib.cpBodyGetAngle(cbody)
+        else:
+            for _ in range(self.substeps):
+                mid = body.angle + body.angular_velocity * dt + half
+                control.velocity = (v * math.cos(mid), v * math.sin(mid))
+                self._space.step(dt)
+            self._x, self._y = body.position
+            self._h = body.angle
         self.time_s += TICK_S
-        self._x, self._y = body.position
-        self._h = body.angle
-        was_bumped = bool(self._bumpers.any())
-        self._sense()
-        if self._bumpers.any() and not was_bumped:
-            self.collisions += 1
 
     # -- sensors ---------------------------------------------------------------------
 
     def sonar_m(self) -> Array:
-        """The 16 sonar readings of the current tick, metres (a copy)."""
-        return self._sonar.copy()
+        """The 16 sonar readings of the current tick, metres.
+
+        A new array every tick; do not write to it.
+        """
+        return self._sonar
 
     def bumpers(self) -> npt.NDArray[np.bool_]:
-        """The 20 bumper switches (switch k at k * 18 deg CCW from the front), a copy."""
-        return self._bumpers.copy()
+        """The 20 bumper switches (switch k at k * 18 deg CCW from the front).
+
+        A new array every tick; do not write to it.
+        """
+        return self._bumpers
+
+    @property
+    def bumped(self) -> bool:
+        """True while any bumper switch is closed."""
+        return self._bumped
 
     def last_sonar_hits(self) -> Array:
         """(16, 2) points where this tick's readings put an obstacle; NaN at max range.
@@ -192,31 +234,69 @@ class Twin:
     def right_wall_distance_m(self) -> float:
         """Ground truth: distance from the robot's centre to the nearest wall on its right.
 
-        Measured over the span of the right sonars' cones (90 +- 35 deg clockwise from the
-        heading), line of sight only; ``inf`` if no wall is there.
+        Measured over the span of the right sonars' cones (90 +- 57.5 deg clockwise from
+        the heading, 0.5 deg apart), line of sight only; ``inf`` if no wall is there.
         """
         ang = _RIGHT_FAN + self._h
         ox = np.full(ang.shape, self._x)
         oy = np.full(ang.shape, self._y)
         return float(self._caster.first_hits(ox, oy, np.cos(ang), np.sin(ang)).min())
 
-    def _sense(self) -> None:
-        ranges = self._caster.ranges(self._x, self._y, self._h)
-        self._sonar = quantise_readings(ranges, self.rng, noise=self.noise)
-        self._bumpers = self._contacts()
+    def sense(self) -> None:
+        """Take this tick's sonar and bumper readings at the current pose."""
+        x, y, h = self._x, self._y, self._h
+        self._caster.ranges(x, y, h, self._ranges)
+        if self.noise:
+            if self._noise_row == NOISE_BLOCK_TICKS:
+                self._normal = self.rng.standard_normal((NOISE_BLOCK_TICKS, N_SONARS))
+                self._uniform = self.rng.random((NOISE_BLOCK_TICKS, N_SONARS))
+                self._noise_row = 0
+            row = self._noise_row
+            self._noise_row = row + 1
+        else:
+            row = 0
+        # Fresh arrays each tick: observations handed out earlier keep their values.
+        self._sonar = np.empty(N_SONARS)
+        quantise_into(self._ranges, self._normal[row], self._uniform[row], self._sonar)
+        self._bumpers = np.empty(N_BUMPERS, dtype=np.bool_)
+        self._bumped = bool(
+            _kernels.contacts(
+                x, y, h, self._table, ROBOT_RADIUS_M + BUMPER_TOLERANCE_M, N_BUMPERS, self._bumpers
+            )
+        )
 
-    def _contacts(self) -> npt.NDArray[np.bool_]:
-        px = self._x - self._wax
-        py = self._y - self._way
-        s = np.clip((px * self._wex + py * self._wey) * self._winv_len2, 0.0, 1.0)
-        qx = s * self._wex - px  # from the centre to the nearest point of each wall
-        qy = s * self._wey - py
+    def cast_ranges(self, out: Array | None = None) -> Array:
+        """Noise-free, unquantised sonar ranges at the current pose (``inf``: no echo)."""
+        return self._caster.ranges(self._x, self._y, self._h, out)
+
+    def contacts_reference(self) -> npt.NDArray[np.bool_]:
+        """The bumper switches computed with numpy (the reference for the kernel)."""
+        walls = self._walls
+        ax, ay = walls[:, 0], walls[:, 1]
+        ex, ey = walls[:, 2] - ax, walls[:, 3] - ay
+        px = self._x - ax
+        py = self._y - ay
+        s = np.clip((px * ex + py * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+        qx = s * ex - px  # from the centre to the nearest point of each wall
+        qy = s * ey - py
         near = qx * qx + qy * qy < (ROBOT_RADIUS_M + BUMPER_TOLERANCE_M) ** 2
         out = np.zeros(N_BUMPERS, dtype=bool)
         if near.any():
             rel = np.degrees(np.arctan2(qy[near], qx[near]) - self._h)
             out[np.rint(rel / BUMPER_SPACING_DEG).astype(np.int64) % N_BUMPERS] = True
         return out
+
+
+def _chipmunk_handles(space: pymunk.Space, body: pymunk.Body, control: pymunk.Body) -> Any:
+    """``(lib, space, body, control)`` Chipmunk handles, or None if pymunk hides them."""
+    try:
+        from pymunk._chipmunk_cffi import lib
+
+        handles = (lib, space._space, body._body, control._body)
+        lib.cpBodyGetAngle(handles[2])
+    except (ImportError, AttributeError):  # another pymunk layout: use the public API
+        return None
+    return handles
 
 
 def _wrap(a: float) -> float:

@@ -48,7 +48,7 @@ def test_load_by_path_matches_builtin(tmp_path: Path) -> None:
 
 
 def test_unknown_name_lists_the_builtins() -> None:
-    with pytest.raises(MapError, match="unknown map 'nowhere'.*training"):
+    with pytest.raises(MapError, match=r"unknown map 'nowhere'.*training"):
         load_map("nowhere")
 
 
@@ -57,7 +57,7 @@ def test_missing_file_and_bad_json(tmp_path: Path) -> None:
         load_map(tmp_path / "absent.json")
     bad = tmp_path / "bad.json"
     bad.write_text('{"name": "x", "walls": [')
-    with pytest.raises(MapError, match="not valid JSON.*line 1"):
+    with pytest.raises(MapError, match=r"not valid JSON.*line 1"):
         load_map(bad)
     assert issubclass(MapError, NomadLearnError)
 

@@ -154,3 +154,18 @@ def test_same_seed_same_episode_and_other_seed_other_noise() -> None:
     s3, _ = _episode(6)
     assert (s1 == s2).all() and (p1 == p2).all()
     assert not (s1 == s3).all()
+
+
+def test_fast_physics_path_matches_the_public_api() -> None:
+    spec = load_map("test")
+    runs = []
+    for fast in (True, False):
+        t = Twin(spec, np.random.default_rng(4), fast_path=fast)
+        assert (t._c is not None) == fast
+        poses = []
+        for k in range(400):  # long enough to meet walls
+            t.step(50.0 * math.sin(k / 11.0))
+            poses.append(t.pose)
+        runs.append((poses, t.collisions))
+    assert runs[0] == runs[1]
+    assert runs[0][1] > 0

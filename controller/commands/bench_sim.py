@@ -1,0 +1,170 @@
+"""``nomad-learn bench sim``: ticks per second of the whole twin tick on one core.
+
+One tick is what a fast training run does each 300 ms of robot time: observe (16 sonar
+cones with noise, 20 bumpers, the pose), look the state up in the perception model and
+the action in a policy table, then command the twin, which runs the physics of the tick.
+A bumper contact relocates the robot to a map start, as a learner does after a failure.
+
+The timed pass runs the ticks bare; a second, instrumented pass times each part
+(microseconds per tick). Progress goes to stderr, ``--json`` prints one object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.base import Pose
+from drivers.sim import SimDriver
+from sim.errors import NomadLearnError
+from sim.maps import load_map
+from sim.sonar import RAYS_PER_CONE
+from sim.twin import SUBSTEPS
+
+log = logging.getLogger("controller.bench_sim")
+
+N_ACTIONS = 9
+STAND_IN_STATES = 220
+
+
+def register(subparsers: Any) -> None:
+    """Add ``bench sim`` to the CLI."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "sim", help="ticks per second of the twin: physics, sonar cones, observation, policy"
+    )
+    parser.add_argument("--ticks", type=int, default=20000, metavar="N", help="ticks to time")
+    parser.add_argument("--map", default="training", metavar="M", help="map name or file")
+    parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(func=handler)
+
+
+class _StandInLookup:
+    """Nearest of 220 prototypes over 0.15 / range, vectorised: the cost of a state lookup
+    when the shipped perception model is not available."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self._w = rng.uniform(0.02, 1.0, size=(STAND_IN_STATES, 16))
+        self._w_sq = (self._w**2).sum(axis=1)
+
+    def state(self, sonar_m: npt.NDArray[np.float64]) -> int:
+        x = 0.15 / np.clip(sonar_m, 0.15, 3.0)
+        return int(np.argmin(self._w_sq - 2.0 * (self._w @ x)))
+
+
+def _lookup(rng: np.random.Generator) -> tuple[Callable[[npt.NDArray[np.float64]], int], str]:
+    try:
+        from controller.perception import default_perception
+
+        perception = default_perception()
+    except (ImportError, NomadLearnError) as exc:
+        log.warning("perception model unavailable (%s): timing a stand-in lookup", exc)
+        return _StandInLookup(rng).state, "stand-in nearest of 220 prototypes"
+    return perception.state, "controller.perception.default_perception"
+
+
+def handler(args: argparse.Namespace) -> int:
+    """Run the benchmark and print its figures."""
+    if args.ticks < 100:
+        raise NomadLearnError(f"--ticks {args.ticks}: give at least 100 ticks")
+    spec = load_map(args.map)
+    rng = np.random.default_rng(args.seed)
+    state_of, perception_name = _lookup(rng)
+    # A random greedy policy: one action per state (states beyond 220 never occur).
+    table = np.linspace(-40.0, 40.0, N_ACTIONS)[rng.integers(0, N_ACTIONS, size=1024)]
+    starts = [Pose.from_deg(*s) for s in spec.starts]
+
+    def fresh() -> SimDriver:
+        return SimDriver(spec, seed=args.seed)
+
+    # Warm up: compiled kernels load, caches fill.
+    drv = fresh()
+    for _ in range(200):
+        obs = drv.observe_sync()
+        drv.command_sync(float(table[state_of(obs.sonar_m)]))
+
+    log.info("timing %d ticks in map %r", args.ticks, spec.name)
+    drv = fresh()
+    relocations = 0
+    t0 = time.perf_counter()
+    for _ in range(args.ticks):
+        obs = drv.observe_sync()
+        action = float(table[state_of(obs.sonar_m)])
+        if obs.bumped:
+            drv.place_sync(starts[relocations % len(starts)])
+            relocations += 1
+        else:
+            drv.command_sync(action)
+    wall_s = time.perf_counter() - t0
+
+    parts = _parts(fresh(), state_of, table, starts, args.ticks)
+    out = {
+        "ticks_per_s": round(args.ticks / wall_s, 1),
+        "us_per_tick": round(wall_s / args.ticks * 1e6, 2),
+        "ticks": args.ticks,
+        "wall_s": round(wall_s, 4),
+        "map": spec.name,
+        "walls": int(spec.walls.shape[0]),
+        "substeps": SUBSTEPS,
+        "rays_per_cone": RAYS_PER_CONE,
+        "policy_lookup": perception_name,
+        "relocations": relocations,
+        "detail_us": parts,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(
+            f"{out['ticks_per_s']:.0f} ticks/s ({out['us_per_tick']:.1f} us a tick) in map "
+            f"{spec.name!r}; per part (us): " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
+        )
+    return 0
+
+
+def _parts(
+    drv: SimDriver,
+    state_of: Callable[[npt.NDArray[np.float64]], int],
+    table: npt.NDArray[np.float64],
+    starts: list[Pose],
+    ticks: int,
+) -> dict[str, float]:
+    """Microseconds per tick of each part, from an instrumented run of the same loop."""
+    twin = drv.twin
+    clock = time.perf_counter_ns
+    acc = dict.fromkeys(
+        ("observation", "policy_lookup", "physics", "sonar_cones", "sensors", "relocate"), 0
+    )
+    n_reloc = 0
+    scratch = np.empty(16)
+    for _ in range(ticks):
+        a = clock()
+        obs = drv.observe_sync()
+        b = clock()
+        action = float(table[state_of(obs.sonar_m)])
+        c = clock()
+        acc["observation"] += b - a
+        acc["policy_lookup"] += c - b
+        if obs.bumped:
+            drv.place_sync(starts[n_reloc % len(starts)])
+            n_reloc += 1
+            acc["relocate"] += clock() - c
+            continue
+        twin.advance(action)
+        d = clock()
+        twin.cast_ranges(scratch)
+        e = clock()
+        twin.sense()
+        f = clock()
+        acc["physics"] += d - c
+        acc["sonar_cones"] += e - d
+        acc["sensors"] += f - e
+    # "sensors" is the whole reading (cones, noise, quantisation, bumpers); the cones
+    # alone are cast once more at the same pose to show their share.
+    return {k: round(v / ticks / 1e3, 2) for k, v in acc.items()}

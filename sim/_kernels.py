@@ -1,0 +1,157 @@
+"""Compiled per-tick kernels: the sonar cones and the bumper ring.
+
+They compute exactly what the vectorised numpy reference in :mod:`sim.sonar` computes
+(the tests hold them to it), but as plain loops compiled by numba: at this problem size
+(80 rays by a few dozen walls) numpy's per-call overhead, not arithmetic, sets the cost,
+and one compiled call per tick is an order of magnitude cheaper than the ~30 array
+operations of the vectorised form.
+
+Wall table columns: ``ax, ay, ex, ey, 1/|e|, 1/|e|^2`` (start point, edge vector).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+from numba import njit
+
+Array = npt.NDArray[np.float64]
+
+_T_MIN = 1e-9
+_T_CORNER_MAX = 1.0 - 1e-7
+
+
+@njit(cache=True, nogil=True)
+def cast_sonar(
+    x: float,
+    y: float,
+    heading: float,
+    walls: Array,
+    corners: Array,
+    axis_angles: Array,
+    ray_offsets: Array,
+    mount: float,
+    cos_specular: float,
+    cos_half_cone: float,
+    max_range: float,
+    out: Array,
+) -> None:  # pragma: no cover - compiled; checked against the numpy reference
+    """Noise-free range of each sonar into ``out`` (``inf`` where no echo)."""
+    n_walls = walls.shape[0]
+    for k in range(axis_angles.shape[0]):
+        a = heading + axis_angles[k]
+        ca = math.cos(a)
+        sa = math.sin(a)
+        ox = x + mount * ca
+        oy = y + mount * sa
+        best = math.inf
+        for j in range(ray_offsets.shape[0]):
+            r = a + ray_offsets[j]
+            dx = math.cos(r)
+            dy = math.sin(r)
+            t_first = math.inf
+            echo = False
+            for w in range(n_walls):
+                ex = walls[w, 2]
+                ey = walls[w, 3]
+                den = dx * ey - dy * ex
+                if den == 0.0:
+                    continue
+                qx = walls[w, 0] - ox
+                qy = walls[w, 1] - oy
+                t = (qx * ey - qy * ex) / den
+                if not t > _T_MIN or t > t_first:
+                    continue
+                u = (qx * dy - qy * dx) / den
+                if u < 0.0 or u > 1.0:
+                    continue
+                spec = abs(den) * walls[w, 4] >= cos_specular
+                # Two walls met at the same point (a shared corner): echo if either does.
+                echo = (echo or spec) if t == t_first else spec
+                t_first = t
+            if echo and t_first < best:
+                best = t_first
+        for c in range(corners.shape[0]):
+            vx = corners[c, 0] - ox
+            vy = corners[c, 1] - oy
+            d = math.sqrt(vx * vx + vy * vy)
+            if d > max_range or not d < best:
+                continue
+            if vx * ca + vy * sa < cos_half_cone * d:
+                continue
+            seen = True
+            for w in range(n_walls):
+                ex = walls[w, 2]
+                ey = walls[w, 3]
+                den = vx * ey - vy * ex
+                if den == 0.0:
+                    continue
+                qx = walls[w, 0] - ox
+                qy = walls[w, 1] - oy
+                t = (qx * ey - qy * ex) / den
+                if not (t > _T_MIN and t < _T_CORNER_MAX):
+                    continue
+                u = (qx * vy - qy * vx) / den
+                if u >= 0.0 and u <= 1.0:
+                    seen = False
+                    break
+            if seen:
+                best = d
+        out[k] = best
+
+
+@njit(cache=True, nogil=True)
+def quantise(
+    ranges: Array,
+    normal: Array,
+    uniform: Array,
+    noise_fraction: float,
+    dropout_p: float,
+    inch: float,
+    min_in: float,
+    max_in: float,
+    ceiling: float,
+    out: Array,
+) -> None:  # pragma: no cover - compiled; checked against the numpy reference
+    """Noise, drop-outs, clamping and rounding to inches, as ``sonar.quantise_readings``."""
+    for k in range(ranges.shape[0]):
+        r = ranges[k] * (1.0 + noise_fraction * normal[k])
+        if uniform[k] < dropout_p:
+            r = math.inf
+        r = min(r, ceiling)
+        inches = np.rint(r * (1.0 / inch))
+        out[k] = min(max(inches, min_in), max_in) * inch
+
+
+@njit(cache=True, nogil=True)
+def contacts(
+    x: float,
+    y: float,
+    heading: float,
+    walls: Array,
+    reach: float,
+    n_switches: int,
+    out: npt.NDArray[np.bool_],
+) -> bool:  # pragma: no cover - compiled; checked against the numpy reference
+    """Close the bumper switch facing each wall within ``reach``; True if any closed."""
+    out[:] = False
+    any_closed = False
+    spacing = 2.0 * math.pi / n_switches
+    reach2 = reach * reach
+    for w in range(walls.shape[0]):
+        ex = walls[w, 2]
+        ey = walls[w, 3]
+        px = x - walls[w, 0]
+        py = y - walls[w, 1]
+        s = (px * ex + py * ey) * walls[w, 5]
+        s = min(max(s, 0.0), 1.0)
+        qx = s * ex - px
+        qy = s * ey - py
+        if qx * qx + qy * qy < reach2:
+            rel = math.atan2(qy, qx) - heading
+            k = int(np.rint(rel / spacing)) % n_switches
+            out[k] = True
+            any_closed = True
+    return any_closed
