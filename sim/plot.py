@@ -1,0 +1,104 @@
+"""A run drawn as the paper's figure 3: the map, the trajectory, the sonar echoes."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; no display is needed or assumed
+
+import matplotlib.pyplot as plt
+import numpy as np
+import numpy.typing as npt
+from matplotlib.patches import Circle
+
+from sim.maps import ROBOT_RADIUS_M, MapSpec
+
+# Farther than a tick can drive (4.6 cm) by a wide margin: consecutive poses this far
+# apart were a teleport.
+JUMP_M = 0.3
+
+
+def _xyh(p: Any) -> tuple[float, float, float]:
+    if hasattr(p, "x"):
+        return float(p.x), float(p.y), float(getattr(p, "heading", 0.0))
+    x, y, *rest = p
+    return float(x), float(y), float(rest[0]) if rest else 0.0
+
+
+def plot_run(
+    map_spec: MapSpec,
+    poses: Sequence[Any],
+    sonar_hits: Iterable[npt.ArrayLike] = (),
+    path: str | Path = "run.png",
+    title: str | None = None,
+    *,
+    dpi: int = 120,
+) -> Path:
+    """Write a PNG of a run.
+
+    Args:
+        map_spec: the map the run was in.
+        poses: the robot's poses, oldest first: ``(x, y, heading_rad)`` tuples or objects
+            with ``x``, ``y`` (and ``heading``) attributes.
+        sonar_hits: per tick, an ``(n, 2)`` array of echo points (as from
+            :meth:`sim.twin.Twin.last_sonar_hits`); NaN rows are skipped.
+        path: the PNG to write (parent folders are created).
+        title: the figure's title; default the map's name and the run's length.
+        dpi: resolution.
+
+    Returns:
+        The path written.
+    """
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    xmin, ymin, xmax, ymax = map_spec.bounds
+    width, height = xmax - xmin, ymax - ymin
+    scale = 9.0 / max(width, height, 1e-9)
+    fig, ax = plt.subplots(figsize=(max(3.0, width * scale + 1), max(2.5, height * scale + 1)))
+    try:
+        hits = [np.asarray(h, dtype=float).reshape(-1, 2) for h in sonar_hits]
+        if hits:
+            pts = np.concatenate(hits)
+            pts = pts[np.isfinite(pts).all(axis=1)]
+            ax.plot(pts[:, 0], pts[:, 1], ".", ms=1.0, color="tab:gray", label="sonar echoes")
+        for x1, y1, x2, y2 in map_spec.walls:
+            ax.plot([x1, x2], [y1, y2], "-", color="black", lw=2.0, solid_capstyle="round")
+        if map_spec.door is not None:
+            (ax_, ay_), (bx, by) = map_spec.door.a, map_spec.door.b
+            ax.plot([ax_, bx], [ay_, by], ":", color="tab:green", lw=1.5, label="door")
+        if len(poses):
+            xyh = np.array([_xyh(p) for p in poses])
+            # A relocation (a new episode's start) is a jump, not a path: break the line.
+            jumps = np.hypot(*np.diff(xyh[:, :2], axis=0).T) > JUMP_M
+            pieces = np.split(xyh[:, :2], np.flatnonzero(jumps) + 1)
+            for i, piece in enumerate(pieces):
+                label = "trajectory" if i == 0 else None
+                ax.plot(piece[:, 0], piece[:, 1], "-", color="tab:blue", lw=1.0, label=label)
+            ax.plot(xyh[0, 0], xyh[0, 1], "o", color="tab:green", ms=5, label="start")
+            x, y, h = xyh[-1]
+            ax.add_patch(Circle((x, y), ROBOT_RADIUS_M, fill=False, color="tab:red", lw=1.2))
+            ax.plot(
+                [x, x + ROBOT_RADIUS_M * math.cos(h)],
+                [y, y + ROBOT_RADIUS_M * math.sin(h)],
+                "-",
+                color="tab:red",
+                lw=1.2,
+            )
+        ax.set_aspect("equal")
+        margin = 0.3
+        ax.set_xlim(xmin - margin, xmax + margin)
+        ax.set_ylim(ymin - margin, ymax + margin)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(title or f"{map_spec.name}: {len(poses)} ticks")
+        ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+        fig.tight_layout()
+        fig.savefig(out, dpi=dpi)
+    finally:
+        plt.close(fig)
+    return out
