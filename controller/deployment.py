@@ -215,9 +215,6 @@ class DeploymentManager:
         if self.refuse_reason is not None:
             self._reject(digest, None, "not-accepting", self.refuse_reason)
             return
-        if self.busy:
-            self._reject(digest, None, "busy", self._busy_reason())
-            return
         self._verifying = True
         try:
             # The checks run in a worker thread so that a large or hostile payload costs
@@ -232,6 +229,10 @@ class DeploymentManager:
             return
         finally:
             self._verifying = False
+        # Checked after the signature, so that only the operator learns that it is busy.
+        if self._pending is not None or self._active is not None:
+            self._reject(digest, signed.version, "busy", self._busy_reason())
+            return
         self._pending = _Candidate(
             signed=signed,
             policy_id=str(pf.policy_id),
@@ -248,7 +249,7 @@ class DeploymentManager:
                 f"version {self._active.candidate.signed.version} is in its health window "
                 f"({done}/{self.health_ticks} ticks); try again when it is committed"
             )
-        return "another deployment is being checked; try again in a moment"
+        return "another deployment is about to start; try again in a moment"
 
     def _check(self, data: bytes) -> tuple[SignedPolicy, Any, Any]:
         try:

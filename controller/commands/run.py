@@ -218,8 +218,9 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
             )
             if deployment is not None:
                 deployment.attach(loop)
-                hooks.append(deployment.on_tick_start)
-                sinks.append(deployment.sink)
+                # The loop keeps its own copies of the lists it was given.
+                loop.on_tick_start.append(deployment.on_tick_start)
+                loop.sinks.append(deployment.sink)
             try:
                 stats = await loop.run()
             except asyncio.CancelledError:

@@ -1,0 +1,131 @@
+"""The operator's commands against the real daemon: keygen, deploy, exit codes and reasons.
+
+Everything runs as a user would run it: ``nomad-learn run`` as a subprocess on the twin,
+``nomad-learn keygen`` and ``nomad-learn deploy`` as subprocesses, a real Mosquitto.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.mqtt_link import MqttSettings
+from controller.perception import Perception
+from controller.policy_file import PolicyFile, policy_to_bytes
+
+ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
+
+
+def policy_file(path: Path, turn_deg_s: float) -> Path:
+    """Write a valid policy that turns at ``turn_deg_s`` everywhere (seeded perception)."""
+    rng = np.random.default_rng(1)
+    n = 12
+    w = rng.uniform(0.05, 1.0, size=(n, 4))
+    model = Perception(
+        {
+            "layers": 1,
+            "sonars": [0, 14, 12, 10],
+            "states": {"dtype": "<f8", "shape": [n, 4], "data": w.tobytes()},
+            "min_m": 0.15,
+            "max_m": 3.0,
+        }
+    )
+    a = ACTIONS.index(turn_deg_s)
+    q = np.full((n, len(ACTIONS)), -1.0)
+    q[:, a] = 0.0
+    pf = PolicyFile(
+        task="wall-following",
+        actions_deg_s=ACTIONS,
+        q=q,
+        greedy=np.full(n, a, dtype=np.int64),
+        active=np.ones(n, dtype=bool),
+        learnt=np.ones(n, dtype=bool),
+        perception=model.params,
+        perception_hash=model.content_hash,
+        provenance={"method": "test"},
+    )
+    path.write_bytes(policy_to_bytes(pf))
+    return path
+
+
+def cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MQTT_")}
+    return subprocess.run(
+        [sys.executable, "-m", "controller.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env=env,
+    )
+
+
+async def test_deploy_command_exit_codes_against_the_daemon(
+    mosquitto: Any, mqtt_recorder: Any, tmp_path: Path
+) -> None:
+    keygen = await asyncio.to_thread(cli, "keygen", "--out", str(tmp_path / "op"))
+    assert keygen.returncode == 0, keygen.stderr
+    await asyncio.to_thread(cli, "keygen", "--out", str(tmp_path / "intruder"))
+    running = policy_file(tmp_path / "circle.policy", 60.0)
+    other = policy_file(tmp_path / "other.policy", -60.0)
+    settings = MqttSettings(mosquitto.url)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MQTT_")}
+    async with mqtt_recorder(settings, "nomad/r5/status") as rec:
+        daemon = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "controller.cli",
+                "run",
+                "--driver",
+                "sim",
+                "--map",
+                "training",
+                "--policy",
+                str(running),
+                "--mqtt",
+                mosquitto.url,
+                "--robot-id",
+                "r5",
+                "--trust",
+                str(tmp_path / "op" / "deploy.pub"),
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            await rec.wait_for(lambda r: r.values("nomad/r5/status") == ["online"], 15.0)
+            base = ["deploy", "--policy", str(other), "--robot-id", "r5", "--mqtt", mosquitto.url]
+            ok = await asyncio.to_thread(
+                cli, *base, "--key", str(tmp_path / "op" / "deploy.key"), "--version", "3"
+            )
+            assert ok.returncode == 0, ok.stderr
+            assert "accepted" in ok.stderr
+            stale = await asyncio.to_thread(
+                cli, *base, "--key", str(tmp_path / "op" / "deploy.key"), "--version", "2"
+            )
+            # Version 3 is still in its health window: refused either way, with a reason.
+            assert stale.returncode == 1, stale.stderr
+            assert "rejected" in stale.stderr
+            forged = await asyncio.to_thread(
+                cli, *base, "--key", str(tmp_path / "intruder" / "deploy.key"), "--version", "9"
+            )
+            assert forged.returncode == 1, forged.stderr
+            assert "does not verify" in forged.stderr
+            daemon.terminate()
+            assert await asyncio.to_thread(daemon.wait, 15) == 0
+            await rec.wait_for(lambda r: r.values("nomad/r5/status")[-1:] == ["offline"])
+        finally:
+            if daemon.poll() is None:
+                daemon.kill()
+                daemon.wait()
+    gone = await asyncio.to_thread(
+        cli, *base, "--key", str(tmp_path / "op" / "deploy.key"), "--version", "4"
+    )
+    assert gone.returncode == 2 and "offline" in gone.stderr, gone.stderr
