@@ -67,6 +67,7 @@ class Broker:
     config_lines: list[str] = field(default_factory=list)
     process: subprocess.Popen[bytes] | None = None
     starts: int = 0
+    tls_files: dict[str, Path] = field(default_factory=dict)
 
     @property
     def url(self) -> str:
@@ -179,6 +180,85 @@ def secure_mosquitto(tmp_path: Path) -> Iterator[Broker]:
         f"password_file {passwd}",
         f"acl_file {acl}",
     ]
+    broker.start()
+    try:
+        yield broker
+    finally:
+        broker.kill()
+
+
+def _write_tls_files(directory: Path) -> dict[str, Path]:
+    """A throwaway CA and a broker certificate for 127.0.0.1 (and localhost)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.UTC)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "nomad-learn test CA")])
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(ca_name)
+        .issuer_name(ca_name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "127.0.0.1")]))
+        .issuer_name(ca_name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(
+            x509.SubjectAlternativeName(
+                [x509.IPAddress(ipaddress.ip_address("127.0.0.1")), x509.DNSName("localhost")]
+            ),
+            critical=False,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    files = {
+        "ca": directory / "ca.crt",
+        "cert": directory / "broker.crt",
+        "key": directory / "broker.key",
+    }
+    files["ca"].write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    files["cert"].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    files["key"].write_bytes(
+        key.private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.TraditionalOpenSSL,
+            serialization.NoEncryption(),
+        )
+    )
+    files["key"].chmod(0o600)
+    return files
+
+
+@pytest.fixture
+def tls_mosquitto(tmp_path: Path) -> Iterator[Broker]:
+    """Mosquitto with a TLS listener (``broker.tls_files["ca"]`` signed its certificate)."""
+    broker = _make_broker(tmp_path, [])
+    files = _write_tls_files(broker.workdir)
+    broker.config_lines = [
+        "allow_anonymous true",
+        f"cafile {files['ca']}",
+        f"certfile {files['cert']}",
+        f"keyfile {files['key']}",
+        "tls_version tlsv1.2",
+    ]
+    broker.tls_files = files
     broker.start()
     try:
         yield broker

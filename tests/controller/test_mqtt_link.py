@@ -193,3 +193,15 @@ async def test_robot_link_logs_in_with_environment_credentials(
         assert await link.wait_connected(5)
     viewer = fast(secure_mosquitto.url, username="viewer", password="v-secret")
     assert await mqtt_retained(viewer, "nomad/r2/status") == "offline"
+
+
+async def test_mqtts_with_the_broker_ca(tls_mosquitto: Any, mqtt_retained: Any) -> None:
+    url = f"mqtts://127.0.0.1:{tls_mosquitto.port}"
+    settings = fast(url, ca_file=str(tls_mosquitto.tls_files["ca"]))
+    async with RobotLink(settings, "r1") as link:
+        assert await link.wait_connected(5)
+        assert await mqtt_retained(settings, "nomad/r1/status") == "online"
+    # Without the CA the broker's certificate is not trusted: no connection at all.
+    with pytest.raises(aiomqtt.MqttError):
+        async with fast(url).client():
+            pass
