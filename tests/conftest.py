@@ -68,6 +68,8 @@ class Broker:
     process: subprocess.Popen[bytes] | None = None
     starts: int = 0
     tls_files: dict[str, Path] = field(default_factory=dict)
+    raw_config: str | None = None  # a whole config file instead of the generated one
+    tls_port: int | None = None
 
     @property
     def url(self) -> str:
@@ -83,24 +85,31 @@ class Broker:
         """Start the broker and wait until it accepts connections."""
         assert self.process is None, "broker already running"
         conf = self.workdir / "mosquitto.conf"
-        conf.write_text(
-            "\n".join(
-                [
-                    f"listener {self.port} 127.0.0.1",
-                    "persistence false",
-                    # Started as root, mosquitto would switch to its own user, which cannot
-                    # read this test's private temporary directory.
-                    *([f"user {pwd.getpwuid(os.getuid()).pw_name}"] if os.geteuid() == 0 else []),
-                    f"log_dest file {self.log_path}",
-                    "log_type error",
-                    "log_type warning",
-                    "log_type notice",
-                    "log_type information",
-                    *self.config_lines,
-                ]
+        # Started as root, mosquitto would switch to its own user, which cannot read this
+        # test's private temporary directory.
+        as_me = [f"user {pwd.getpwuid(os.getuid()).pw_name}"] if os.geteuid() == 0 else []
+        logging_lines = [
+            f"log_dest file {self.log_path}",
+            "log_type error",
+            "log_type warning",
+            "log_type notice",
+            "log_type information",
+        ]
+        if self.raw_config is not None:
+            conf.write_text("\n".join([*as_me, *logging_lines, self.raw_config]) + "\n")
+        else:
+            conf.write_text(
+                "\n".join(
+                    [
+                        f"listener {self.port} 127.0.0.1",
+                        "persistence false",
+                        *as_me,
+                        *logging_lines,
+                        *self.config_lines,
+                    ]
+                )
+                + "\n"
             )
-            + "\n"
-        )
         self.process = subprocess.Popen(
             [self.binary, "-c", str(conf)],
             stdout=subprocess.DEVNULL,
@@ -158,11 +167,7 @@ def mosquitto(tmp_path: Path) -> Iterator[Broker]:
         broker.kill()
 
 
-@pytest.fixture
-def secure_mosquitto(tmp_path: Path) -> Iterator[Broker]:
-    """Mosquitto with a password file (``SECURE_USERS``) and the shipped ACL."""
-    broker = _make_broker(tmp_path, [])
-    passwd = broker.workdir / "passwd"
+def _write_passwd(passwd: Path) -> None:
     passwd_tool = shutil.which("mosquitto_passwd") or "/usr/bin/mosquitto_passwd"
     if not os.access(passwd_tool, os.X_OK):
         pytest.fail("mosquitto_passwd is missing: " + INSTALL_HINT)
@@ -173,6 +178,14 @@ def secure_mosquitto(tmp_path: Path) -> Iterator[Broker]:
             args.insert(1, "-c")
         subprocess.run(args, check=True, capture_output=True)
     passwd.chmod(0o600)
+
+
+@pytest.fixture
+def secure_mosquitto(tmp_path: Path) -> Iterator[Broker]:
+    """Mosquitto with a password file (``SECURE_USERS``) and the shipped ACL."""
+    broker = _make_broker(tmp_path, [])
+    passwd = broker.workdir / "passwd"
+    _write_passwd(passwd)
     acl = broker.workdir / "acl"
     shutil.copyfile(SHIPPED_ACL, acl)
     broker.config_lines = [
@@ -259,6 +272,41 @@ def tls_mosquitto(tmp_path: Path) -> Iterator[Broker]:
         "tls_version tlsv1.2",
     ]
     broker.tls_files = files
+    broker.start()
+    try:
+        yield broker
+    finally:
+        broker.kill()
+
+
+@pytest.fixture
+def shipped_mosquitto(tmp_path: Path) -> Iterator[Broker]:
+    """Mosquitto running deploy/mosquitto/mosquitto.conf itself, paths and ports moved.
+
+    ``port`` is the plain loopback listener, ``tls_port`` the TLS one; users and
+    passwords are ``SECURE_USERS``.
+    """
+    broker = _make_broker(tmp_path, [])
+    work = broker.workdir
+    _write_passwd(work / "passwd")
+    files = _write_tls_files(work)
+    broker.tls_files = files
+    broker.tls_port = free_port()
+    (work / "persist").mkdir()
+    text = (REPO / "deploy" / "mosquitto" / "mosquitto.conf").read_text()
+    for old, new in {
+        "/etc/mosquitto/nomad-learn.passwd": str(work / "passwd"),
+        "/etc/mosquitto/nomad-learn.acl": str(SHIPPED_ACL),
+        "/var/lib/mosquitto/": f"{work / 'persist'}/",
+        "/etc/mosquitto/certs/broker.crt": str(files["cert"]),
+        "/etc/mosquitto/certs/broker.key": str(files["key"]),
+        "/etc/mosquitto/certs/ca.crt": str(files["ca"]),
+        "listener 1883 127.0.0.1": f"listener {broker.port} 127.0.0.1",
+        "listener 8883": f"listener {broker.tls_port} 127.0.0.1",
+    }.items():
+        assert old in text, f"deploy/mosquitto/mosquitto.conf no longer has {old!r}"
+        text = text.replace(old, new)
+    broker.raw_config = text
     broker.start()
     try:
         yield broker

@@ -205,3 +205,24 @@ async def test_mqtts_with_the_broker_ca(tls_mosquitto: Any, mqtt_retained: Any) 
     with pytest.raises(aiomqtt.MqttError):
         async with fast(url).client():
             pass
+
+
+async def test_the_shipped_broker_config_serves_robots_on_both_listeners(
+    shipped_mosquitto: Any, mqtt_recorder: Any
+) -> None:
+    broker = shipped_mosquitto
+    plain = fast(broker.url, username="operator", password="op-secret")
+    tls = fast(
+        f"mqtts://127.0.0.1:{broker.tls_port}",
+        username="r1",
+        password="r1-secret",
+        ca_file=str(broker.tls_files["ca"]),
+    )
+    async with mqtt_recorder(plain, "nomad/#") as rec:
+        async with RobotLink(tls, "r1") as link:
+            assert await link.wait_connected(5)
+            link.telemetry_sink(record(3))
+            await rec.wait_for(lambda r: len(r.on("nomad/r1/telemetry")) == 1)
+        with pytest.raises(aiomqtt.MqttError):  # anonymous is refused there too
+            async with fast(broker.url).client():
+                pass
