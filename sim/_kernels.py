@@ -30,30 +30,58 @@ def cast_sonar(
     heading: float,
     walls: Array,
     corners: Array,
-    axis_angles: Array,
-    ray_offsets: Array,
+    axes: Array,
+    rays: Array,
     mount: float,
     cos_specular: float,
     cos_half_cone: float,
     max_range: float,
     out: Array,
 ) -> None:  # pragma: no cover - compiled; checked against the numpy reference
-    """Noise-free range of each sonar into ``out`` (``inf`` where no echo)."""
+    """Noise-free range of each sonar into ``out`` (``inf`` where no echo).
+
+    ``axes`` (16, 2) and ``rays`` (16 * n, 2) are the unit directions of the sonar axes
+    and of every ray at heading 0, sonar by sonar; they are rotated by ``heading`` here.
+    """
     n_walls = walls.shape[0]
-    for k in range(axis_angles.shape[0]):
-        a = heading + axis_angles[k]
-        ca = math.cos(a)
-        sa = math.sin(a)
+    n_sonars = axes.shape[0]
+    per_cone = rays.shape[0] // n_sonars
+    ch = math.cos(heading)
+    sh = math.sin(heading)
+    near = np.empty(n_walls, dtype=np.int64)
+    for k in range(n_sonars):
+        ca = axes[k, 0] * ch - axes[k, 1] * sh
+        sa = axes[k, 0] * sh + axes[k, 1] * ch
         ox = x + mount * ca
         oy = y + mount * sa
+        # Walls wholly to the right of the cone's rightmost ray, or wholly to the left of
+        # its leftmost, cannot meet any of its rays (the cone spans less than 180 deg).
+        j0 = k * per_cone
+        j1 = j0 + per_cone - 1
+        rx = rays[j0, 0] * ch - rays[j0, 1] * sh
+        ry = rays[j0, 0] * sh + rays[j0, 1] * ch
+        lx = rays[j1, 0] * ch - rays[j1, 1] * sh
+        ly = rays[j1, 0] * sh + rays[j1, 1] * ch
+        n_near = 0
+        for w in range(n_walls):
+            p1x = walls[w, 0] - ox
+            p1y = walls[w, 1] - oy
+            p2x = p1x + walls[w, 2]
+            p2y = p1y + walls[w, 3]
+            if rx * p1y - ry * p1x < 0.0 and rx * p2y - ry * p2x < 0.0:
+                continue
+            if lx * p1y - ly * p1x > 0.0 and lx * p2y - ly * p2x > 0.0:
+                continue
+            near[n_near] = w
+            n_near += 1
         best = math.inf
-        for j in range(ray_offsets.shape[0]):
-            r = a + ray_offsets[j]
-            dx = math.cos(r)
-            dy = math.sin(r)
+        for j in range(j0, j1 + 1):
+            dx = rays[j, 0] * ch - rays[j, 1] * sh
+            dy = rays[j, 0] * sh + rays[j, 1] * ch
             t_first = math.inf
             echo = False
-            for w in range(n_walls):
+            for i in range(n_near):
+                w = near[i]
                 ex = walls[w, 2]
                 ey = walls[w, 3]
                 den = dx * ey - dy * ex
@@ -61,13 +89,22 @@ def cast_sonar(
                     continue
                 qx = walls[w, 0] - ox
                 qy = walls[w, 1] - oy
-                t = (qx * ey - qy * ex) / den
+                # Same tests as t = tn / den and u = un / den, with the divisions left
+                # for the hits: compare numerators against den's sign and size.
+                tn = qx * ey - qy * ex
+                un = qx * dy - qy * dx
+                if den < 0.0:
+                    tn = -tn
+                    un = -un
+                    aden = -den
+                else:
+                    aden = den
+                if un < 0.0 or un > aden or not tn > 0.0:
+                    continue
+                t = tn / aden
                 if not t > _T_MIN or t > t_first:
                     continue
-                u = (qx * dy - qy * dx) / den
-                if u < 0.0 or u > 1.0:
-                    continue
-                spec = abs(den) * walls[w, 4] >= cos_specular
+                spec = aden * walls[w, 4] >= cos_specular
                 # Two walls met at the same point (a shared corner): echo if either does.
                 echo = (echo or spec) if t == t_first else spec
                 t_first = t

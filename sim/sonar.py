@@ -46,6 +46,11 @@ _T_MIN = 1e-9
 _ALL_ANGLES = np.concatenate(
     [SONAR_ANGLES_RAD, (SONAR_ANGLES_RAD[:, None] + RAY_OFFSETS_RAD[None, :]).ravel()]
 )
+# Unit directions at heading 0 for the kernel: sonar axes, then each cone's rays.
+_AXES = np.ascontiguousarray(np.stack([np.cos(SONAR_ANGLES_RAD), np.sin(SONAR_ANGLES_RAD)], 1))
+_RAYS = np.ascontiguousarray(
+    np.stack([np.cos(_ALL_ANGLES[N_SONARS:]), np.sin(_ALL_ANGLES[N_SONARS:])], axis=1)
+)
 _MIN_IN = round(SONAR_MIN_M / INCH_M)
 _MAX_IN = math.floor(SONAR_MAX_M / INCH_M)
 _CEILING_M = SONAR_MAX_M + 1.0  # any range beyond the module's; keeps inf out of rint
@@ -136,8 +141,8 @@ class SonarCaster:
             float(heading),
             self.table,
             self._corners,
-            SONAR_ANGLES_RAD,
-            RAY_OFFSETS_RAD,
+            _AXES,
+            _RAYS,
             SONAR_MOUNT_M,
             _COS_SPECULAR,
             _COS_HALF_CONE,
