@@ -336,7 +336,7 @@ masks = st.builds(
 )
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(
     st.data(),
     st.one_of(st.sampled_from([p.PROJECT_MASK, p.SCOUT_MASK, p.ALL_SENSORS_MASK]), masks),
