@@ -192,3 +192,31 @@ def contacts(
             out[k] = True
             any_closed = True
     return any_closed
+
+
+@njit(cache=True, nogil=True)
+def sense(
+    x: float,
+    y: float,
+    heading: float,
+    walls: Array,
+    corners: Array,
+    axes: Array,
+    rays: Array,
+    sonar_consts: Array,
+    normal: Array,
+    uniform: Array,
+    reach: float,
+    ranges: Array,
+    sonar: Array,
+    bumpers: npt.NDArray[np.bool_],
+) -> bool:  # pragma: no cover - compiled; checked against the numpy reference
+    """One tick's readings in one call: :func:`cast_sonar`, :func:`quantise`, :func:`contacts`.
+
+    ``sonar_consts``: mount, cos_specular, cos_half_cone, max_range, noise_fraction,
+    dropout_p, inch, min_in, max_in, ceiling.
+    """
+    c = sonar_consts
+    cast_sonar(x, y, heading, walls, corners, axes, rays, c[0], c[1], c[2], c[3], ranges)
+    quantise(ranges, normal, uniform, c[4], c[5], c[6], c[7], c[8], c[9], sonar)
+    return contacts(x, y, heading, walls, reach, bumpers.shape[0], bumpers)

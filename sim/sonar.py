@@ -118,7 +118,7 @@ class SonarCaster:
 
     @property
     def corners(self) -> Array:
-        """(C, 2) points that echo from anywhere inside a cone."""
+        """(C, 2) points that echo from anywhere inside a cone (contiguous, for kernels)."""
         return self._corners
 
     def ranges(self, x: float, y: float, heading: float, out: Array | None = None) -> Array:
@@ -263,6 +263,24 @@ def quantise_readings(
     inches = np.rint(np.minimum(r, _CEILING_M) * (1.0 / INCH_M))
     out: Array = np.clip(inches, _MIN_IN, _MAX_IN) * INCH_M
     return out
+
+
+# The scalar constants of the sonar model, in the order ``_kernels.sense`` reads them.
+SENSE_CONSTANTS = np.array(
+    [
+        SONAR_MOUNT_M,
+        _COS_SPECULAR,
+        _COS_HALF_CONE,
+        SONAR_MAX_M,
+        NOISE_FRACTION,
+        DROPOUT_P,
+        INCH_M,
+        float(_MIN_IN),
+        float(_MAX_IN),
+        _CEILING_M,
+    ]
+)
+RAY_TABLES = (_AXES, _RAYS)
 
 
 def quantise_into(ranges_m: Array, normal: Array, uniform: Array, out: Array) -> None:

@@ -24,13 +24,14 @@ from sim import _kernels
 from sim.maps import ROBOT_RADIUS_M, MapSpec
 from sim.sonar import (
     N_SONARS,
+    RAY_TABLES,
+    SENSE_CONSTANTS,
     SONAR_ANGLES_RAD,
     SONAR_CONE_DEG,
     SONAR_MAX_M,
     SONAR_MOUNT_M,
     SONAR_SPACING_DEG,
     SonarCaster,
-    quantise_into,
 )
 
 TICK_S = 0.3
@@ -54,6 +55,7 @@ RIGHT_SECTOR_HALF_DEG = 2 * SONAR_SPACING_DEG + SONAR_CONE_DEG / 2
 # Sensor noise is drawn this many ticks at a time: one generator call instead of two per
 # tick, and the same stream for the same seed.
 NOISE_BLOCK_TICKS = 256
+_AXES, _RAYS = RAY_TABLES
 _RIGHT_FAN = np.radians(-90.0 + np.linspace(-RIGHT_SECTOR_HALF_DEG, RIGHT_SECTOR_HALF_DEG, 231))
 
 Array = npt.NDArray[np.float64]
@@ -91,6 +93,7 @@ class Twin:
         self._walls = np.asarray(map_spec.walls, dtype=np.float64)
         self._caster = SonarCaster(self._walls)
         self._table = self._caster.table
+        self._corners = self._caster.corners
         self._ranges = np.empty(N_SONARS)
         self._normal = np.zeros((NOISE_BLOCK_TICKS, N_SONARS))
         self._uniform = np.ones((NOISE_BLOCK_TICKS, N_SONARS))
@@ -245,7 +248,6 @@ class Twin:
     def sense(self) -> None:
         """Take this tick's sonar and bumper readings at the current pose."""
         x, y, h = self._x, self._y, self._h
-        self._caster.ranges(x, y, h, self._ranges)
         if self.noise:
             if self._noise_row == NOISE_BLOCK_TICKS:
                 self._normal = self.rng.standard_normal((NOISE_BLOCK_TICKS, N_SONARS))
@@ -257,11 +259,23 @@ class Twin:
             row = 0
         # Fresh arrays each tick: observations handed out earlier keep their values.
         self._sonar = np.empty(N_SONARS)
-        quantise_into(self._ranges, self._normal[row], self._uniform[row], self._sonar)
         self._bumpers = np.empty(N_BUMPERS, dtype=np.bool_)
         self._bumped = bool(
-            _kernels.contacts(
-                x, y, h, self._table, ROBOT_RADIUS_M + BUMPER_TOLERANCE_M, N_BUMPERS, self._bumpers
+            _kernels.sense(
+                x,
+                y,
+                h,
+                self._table,
+                self._corners,
+                _AXES,
+                _RAYS,
+                SENSE_CONSTANTS,
+                self._normal[row],
+                self._uniform[row],
+                ROBOT_RADIUS_M + BUMPER_TOLERANCE_M,
+                self._ranges,
+                self._sonar,
+                self._bumpers,
             )
         )
 

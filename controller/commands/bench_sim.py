@@ -5,8 +5,10 @@ cones with noise, 20 bumpers, the pose), look the state up in the perception mod
 the action in a policy table, then command the twin, which runs the physics of the tick.
 A bumper contact relocates the robot to a map start, as a learner does after a failure.
 
-The timed pass runs the ticks bare; a second, instrumented pass times each part
-(microseconds per tick). Progress goes to stderr, ``--json`` prints one object.
+The timed passes run the ticks bare, in several rounds: the machine is shared, so the
+figure is the best round (as ``timeit`` does), with the mean over all rounds and the load
+average beside it. A last, instrumented pass times each part (microseconds per tick).
+Progress goes to stderr, ``--json`` prints one object.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -39,7 +42,10 @@ def register(subparsers: Any) -> None:
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "sim", help="ticks per second of the twin: physics, sonar cones, observation, policy"
     )
-    parser.add_argument("--ticks", type=int, default=20000, metavar="N", help="ticks to time")
+    parser.add_argument(
+        "--ticks", type=int, default=10000, metavar="N", help="ticks per round (default 10000)"
+    )
+    parser.add_argument("--rounds", type=int, default=5, metavar="R", help="timed rounds")
     parser.add_argument("--map", default="training", metavar="M", help="map name or file")
     parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -90,26 +96,36 @@ def handler(args: argparse.Namespace) -> int:
         obs = drv.observe_sync()
         drv.command_sync(float(table[state_of(obs.sonar_m)]))
 
-    log.info("timing %d ticks in map %r", args.ticks, spec.name)
-    drv = fresh()
+    if args.rounds < 1:
+        raise NomadLearnError(f"--rounds {args.rounds}: give at least 1")
+    log.info("timing %d rounds of %d ticks in map %r", args.rounds, args.ticks, spec.name)
+    round_s = []
     relocations = 0
-    t0 = time.perf_counter()
-    for _ in range(args.ticks):
-        obs = drv.observe_sync()
-        action = float(table[state_of(obs.sonar_m)])
-        if obs.bumped:
-            drv.place_sync(starts[relocations % len(starts)])
-            relocations += 1
-        else:
-            drv.command_sync(action)
-    wall_s = time.perf_counter() - t0
+    for _ in range(args.rounds):
+        drv = fresh()
+        relocations = 0
+        t0 = time.perf_counter()
+        for _ in range(args.ticks):
+            obs = drv.observe_sync()
+            action = float(table[state_of(obs.sonar_m)])
+            if obs.bumped:
+                drv.place_sync(starts[relocations % len(starts)])
+                relocations += 1
+            else:
+                drv.command_sync(action)
+        round_s.append(time.perf_counter() - t0)
+    wall_s = min(round_s)
 
     parts = _parts(fresh(), state_of, table, starts, args.ticks)
     out = {
         "ticks_per_s": round(args.ticks / wall_s, 1),
         "us_per_tick": round(wall_s / args.ticks * 1e6, 2),
+        "ticks_per_s_mean": round(args.ticks * len(round_s) / sum(round_s), 1),
         "ticks": args.ticks,
-        "wall_s": round(wall_s, 4),
+        "rounds": args.rounds,
+        "wall_s": round(sum(round_s), 4),
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "cpu_count": os.cpu_count(),
         "map": spec.name,
         "walls": int(spec.walls.shape[0]),
         "substeps": SUBSTEPS,
