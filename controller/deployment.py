@@ -17,16 +17,23 @@ The life of a deployment:
 Versions only go forward: a version not newer than the committed one is rejected unless
 the signed envelope sets ``rollback`` (``nomad-learn deploy --rollback``). One deployment
 is in flight at a time; another one arriving meanwhile is rejected as ``busy``.
+
+With ``persist_path`` (``nomad-learn run`` gives it the ``--policy`` file) a committed
+policy replaces that file atomically and its version goes to ``<file>.deploy.json``, so
+a restarted robot runs what was committed and still refuses older envelopes.
 """
 
 from __future__ import annotations
 
 import asyncio
 import hashlib
+import json
 import logging
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
@@ -111,6 +118,38 @@ class ActivationLatency:
     ms: float
 
 
+def state_path(policy_path: Path) -> Path:
+    """Where the deployed version of ``policy_path`` is recorded."""
+    return policy_path.with_name(policy_path.name + ".deploy.json")
+
+
+def load_deployed_version(policy_path: Path) -> int:
+    """The version last committed over ``policy_path`` (0 when none or unreadable)."""
+    try:
+        state = json.loads(state_path(policy_path).read_text())
+    except (OSError, ValueError):
+        return 0
+    version = state.get("version") if isinstance(state, dict) else None
+    return version if isinstance(version, int) and not isinstance(version, bool) else 0
+
+
+def _write_deployed(policy_path: Path, signed: SignedPolicy, policy_id: str) -> None:
+    from controller.policy_file import save_bytes_atomic
+
+    # The version first: should the policy write fail, the robot still refuses replays.
+    state = {
+        "version": signed.version,
+        "policy_id": policy_id,
+        "policy_sha256": signed.policy_sha256,
+        "key_id": signed.key_id,
+        "deployment_id": signed.deployment_id,
+        "committed_unix_s": round(time.time(), 3),
+    }
+    save_bytes_atomic(state_path(policy_path), (json.dumps(state) + "\n").encode())
+    save_bytes_atomic(policy_path, signed.policy)
+    os.chmod(policy_path, 0o644)
+
+
 def _default_load(data: bytes) -> Any:
     from controller.policy_file import policy_from_bytes
 
@@ -149,6 +188,8 @@ class DeploymentManager:
         clock: monotonic seconds for the latency figures.
         refuse_reason: when set, every deployment is rejected with this reason (code
             ``not-accepting``), for instance while the robot is learning.
+        persist_path: the policy file to replace with each committed policy (its
+            version is kept beside it); None keeps commits in memory only.
     """
 
     def __init__(
@@ -165,6 +206,7 @@ class DeploymentManager:
         make_brain: Callable[[Any], Any] = _default_brain,
         clock: Callable[[], float] = time.monotonic,
         refuse_reason: str | None = None,
+        persist_path: Path | None = None,
     ) -> None:
         if health_ticks < 1:
             raise ValueError("the health window must be at least one tick")
@@ -179,6 +221,8 @@ class DeploymentManager:
         self._make_brain = make_brain
         self._clock = clock
         self.refuse_reason = refuse_reason
+        self.persist_path = None if persist_path is None else Path(persist_path)
+        self._persisting: set[asyncio.Task[None]] = set()
         self._publish: Callable[[Mapping[str, Any]], None] = lambda _result: None
         self._loop: Any = None
         self._tick = 0
@@ -366,12 +410,31 @@ class DeploymentManager:
         self.current_version = candidate.signed.version
         self.active_policy_id = candidate.policy_id
         self.counters.committed += 1
-        self._emit(
-            COMMITTED,
-            f"policy {candidate.policy_id} ran {self.health_ticks} ticks without a failure",
-            candidate,
-            code="ok",
-        )
+        reason = f"policy {candidate.policy_id} ran {self.health_ticks} ticks without a failure"
+        if self.persist_path is None:
+            self._emit(COMMITTED, reason, candidate, code="ok")
+            return
+        # The file write and fsync run in a thread: this is the loop's tick.
+        task = asyncio.get_running_loop().create_task(self._persist(candidate, reason))
+        self._persisting.add(task)
+        task.add_done_callback(self._persisting.discard)
+
+    async def _persist(self, candidate: _Candidate, reason: str) -> None:
+        path = self.persist_path
+        assert path is not None
+        try:
+            await asyncio.to_thread(_write_deployed, path, candidate.signed, candidate.policy_id)
+        except OSError as exc:
+            log.error("committed policy could not be saved to %s: %s", path, exc)
+            reason += f"; NOT saved to {path} ({exc.strerror}): a restart runs the old file"
+        else:
+            reason += f"; saved to {path}"
+        self._emit(COMMITTED, reason, candidate, code="ok")
+
+    async def wait_persisted(self) -> None:
+        """Wait for committed policies still being written (before the process exits)."""
+        while self._persisting:
+            await asyncio.wait(set(self._persisting))
 
     def _roll_back(self) -> None:
         active = self._active

@@ -346,7 +346,7 @@ def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:
     """The deployment manager for ``nomad/<id>/deploy``, or None (no deployments)."""
     # ---- deployments: the robot checks every envelope against the keys of
     # ``--trust`` / ``[mqtt] trust``; with none, each deployment is rejected and says so.
-    from controller.deployment import DeploymentManager, PolicyShape
+    from controller.deployment import DeploymentManager, PolicyShape, load_deployed_version
     from controller.policy_file import load_policy
     from controller.signing import load_trusted_keys
 
@@ -363,16 +363,22 @@ def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:
         )
     assert config.robot.policy is not None
     running = load_policy(config.robot.policy)
+    # A committed deployment replaces the policy file, so a restart runs it; the version
+    # recorded beside it keeps older envelopes refused across restarts.
+    version = load_deployed_version(Path(config.robot.policy))
     log.info(
-        "accepting deployments signed by %d trusted key(s)",
+        "accepting deployments newer than version %d signed by %d trusted key(s)",
+        version,
         len(trusted),
-        extra={"event": "deploy_trust", "keys": ",".join(sorted(trusted))},
+        extra={"event": "deploy_trust", "keys": ",".join(sorted(trusted)), "version": version},
     )
     return DeploymentManager(
         config.robot.id,
         trusted,
         expected=PolicyShape.of(running),
+        current_version=version,
         active_policy_id=running.policy_id,
+        persist_path=Path(config.robot.policy),
     )
 
 

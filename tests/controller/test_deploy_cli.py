@@ -1,4 +1,4 @@
-"""The operator's commands against the real daemon: keygen, deploy, exit codes and reasons.
+"""The operator's commands against the real daemon: keygen, deploy, exit codes, kill -9.
 
 Everything runs as a user would run it: ``nomad-learn run`` as a subprocess on the twin,
 ``nomad-learn keygen`` and ``nomad-learn deploy`` as subprocesses, a real Mosquitto.
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,7 @@ import numpy as np
 from controller.mqtt_link import MqttSettings
 from controller.perception import Perception
 from controller.policy_file import PolicyFile, policy_to_bytes
+from controller.signing import generate_keypair
 
 ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
 
@@ -70,7 +72,7 @@ async def test_deploy_command_exit_codes_against_the_daemon(
 ) -> None:
     keygen = await asyncio.to_thread(cli, "keygen", "--out", str(tmp_path / "op"))
     assert keygen.returncode == 0, keygen.stderr
-    await asyncio.to_thread(cli, "keygen", "--out", str(tmp_path / "intruder"))
+    generate_keypair(tmp_path / "intruder")
     running = policy_file(tmp_path / "circle.policy", 60.0)
     other = policy_file(tmp_path / "other.policy", -60.0)
     settings = MqttSettings(mosquitto.url)
@@ -102,30 +104,36 @@ async def test_deploy_command_exit_codes_against_the_daemon(
         try:
             await rec.wait_for(lambda r: r.values("nomad/r5/status") == ["online"], 15.0)
             base = ["deploy", "--policy", str(other), "--robot-id", "r5", "--mqtt", mosquitto.url]
-            ok = await asyncio.to_thread(
-                cli, *base, "--key", str(tmp_path / "op" / "deploy.key"), "--version", "3"
+            # Circling in the open is no wall following: the task's failure rule (five
+            # negative reinforcements in a row) trips in the health window, the robot
+            # puts its policy back and says why; deploy exits 1.
+            failed = await asyncio.to_thread(
+                cli,
+                *base,
+                "--key",
+                str(tmp_path / "op" / "deploy.key"),
+                "--version",
+                "3",
+                "--wait-commit",
             )
-            assert ok.returncode == 0, ok.stderr
-            assert "accepted" in ok.stderr
-            stale = await asyncio.to_thread(
-                cli, *base, "--key", str(tmp_path / "op" / "deploy.key"), "--version", "2"
-            )
-            # Version 3 is still in its health window: refused either way, with a reason.
-            assert stale.returncode == 1, stale.stderr
-            assert "rejected" in stale.stderr
+            assert failed.returncode == 1, failed.stderr
+            assert "accepted" in failed.stderr and "rolled_back" in failed.stderr
+            assert "negative reinforcements" in failed.stderr
             forged = await asyncio.to_thread(
                 cli, *base, "--key", str(tmp_path / "intruder" / "deploy.key"), "--version", "9"
             )
             assert forged.returncode == 1, forged.stderr
             assert "does not verify" in forged.stderr
-            daemon.terminate()
-            assert await asyncio.to_thread(daemon.wait, 15) == 0
-            await rec.wait_for(lambda r: r.values("nomad/r5/status")[-1:] == ["offline"])
+            # kill -9: no goodbye from the daemon, the broker publishes its Will.
+            daemon.send_signal(signal.SIGKILL)
+            assert await asyncio.to_thread(daemon.wait, 15) == -signal.SIGKILL
+            await rec.wait_for(lambda r: r.values("nomad/r5/status")[-1:] == ["lost"])
         finally:
             if daemon.poll() is None:
                 daemon.kill()
                 daemon.wait()
+    # The operator is told at once that the robot is gone, not after the timeout.
     gone = await asyncio.to_thread(
         cli, *base, "--key", str(tmp_path / "op" / "deploy.key"), "--version", "4"
     )
-    assert gone.returncode == 2 and "offline" in gone.stderr, gone.stderr
+    assert gone.returncode == 2 and "r5 is lost" in gone.stderr, gone.stderr

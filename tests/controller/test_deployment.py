@@ -21,7 +21,7 @@ import pytest
 
 from controller.clock import RealClock
 from controller.commands.deploy import DeployError, deploy
-from controller.deployment import DeploymentManager, PolicyShape
+from controller.deployment import DeploymentManager, PolicyShape, load_deployed_version
 from controller.loop import ControlLoop, TickRecord
 from controller.mqtt_link import MqttSettings, RobotLink
 from controller.perception import Perception
@@ -124,6 +124,7 @@ async def running_robot(
     *,
     health_ticks: int = 15,
     current_version: int = 0,
+    persist_path: Path | None = None,
 ) -> AsyncIterator[Robot]:
     from controller.policy_file import policy_from_bytes
 
@@ -135,6 +136,7 @@ async def running_robot(
         current_version=current_version,
         active_policy_id=initial.policy_id,
         health_ticks=health_ticks,
+        persist_path=persist_path,
     )
     settings = MqttSettings(url, max_backoff_s=0.3)
     driver = SimDriver("training", seed=3, start=START)
@@ -270,3 +272,25 @@ async def test_deploy_reports_a_robot_that_is_not_there(
         await client.publish("nomad/ghost/status", msgpack.packb("lost"), qos=1, retain=True)
     with pytest.raises(DeployError, match="is lost"):
         await deploy(settings, "ghost", envelope, timeout_s=5.0, wait_commit=False)
+
+
+async def test_committed_policy_survives_a_restart(
+    mosquitto: Any, keys: dict[str, Path], model: Perception, tmp_path: Path
+) -> None:
+    path = tmp_path / "robot.policy"
+    path.write_bytes(policy(model, 60.0))
+    new = policy(model, -60.0)
+    async with running_robot(
+        mosquitto.url, keys, model, health_ticks=3, persist_path=path
+    ) as robot:
+        answer = await robot.send(robot.sign(new, 7), wait_commit=True)
+        assert answer["status"] == "committed" and "saved to" in answer["reason"], answer
+    # The file the robot starts from is now the committed policy, and version 7 is on
+    # record: after a restart an envelope of version 7 or older is still refused.
+    assert path.read_bytes() == new
+    assert load_deployed_version(path) == 7
+    async with running_robot(
+        mosquitto.url, keys, model, current_version=load_deployed_version(path)
+    ) as robot:
+        answer = await robot.send(robot.sign(policy(model, 30.0), 7))
+        assert answer["code"] == "stale-version", answer

@@ -1,18 +1,13 @@
 """The MQTT link beside a running control loop: the loop never waits on the network.
 
-A real ControlLoop on the twin with a real-time clock, a real Mosquitto, and (last test)
-the real ``nomad-learn run`` daemon in a subprocess killed with SIGKILL.
+A real ControlLoop on the twin with a real-time clock and a real Mosquitto. (kill -9 of
+the real daemon is in test_deploy_cli.py.)
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
-import os
-import signal
-import subprocess
-import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -134,47 +129,3 @@ async def test_broker_killed_and_restarted_mid_run(mosquitto: Any, mqtt_recorder
     received = [m.value["tick"] for m in rec.messages]
     assert received[:10] == list(range(10))
     assert received[-1] == ticks - 1  # telemetry resumed to the last tick
-
-
-async def test_kill_9_of_the_daemon_makes_the_broker_publish_lost(
-    mosquitto: Any, mqtt_recorder: Any, tmp_path: Path
-) -> None:
-    policy_path = tmp_path / "circle.policy"
-    policy_path.write_bytes(circling_policy())
-    settings = MqttSettings(mosquitto.url)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MQTT_")}
-    async with mqtt_recorder(settings, "nomad/r9/#") as rec:
-        daemon = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "controller.cli",
-                "run",
-                "--driver",
-                "sim",
-                "--map",
-                "training",
-                "--policy",
-                str(policy_path),
-                "--mqtt",
-                mosquitto.url,
-                "--robot-id",
-                "r9",
-            ],
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-        )
-        try:
-            await rec.wait_for(lambda r: len(r.on("nomad/r9/telemetry")) >= 2, timeout_s=15.0)
-            assert rec.values("nomad/r9/status") == ["online"]
-            daemon.send_signal(signal.SIGKILL)
-            daemon.wait(timeout=5)
-            await rec.wait_for(lambda r: r.values("nomad/r9/status")[-1:] == ["lost"])
-        finally:
-            if daemon.poll() is None:
-                daemon.kill()
-                daemon.wait()
-            if daemon.stderr:
-                daemon.stderr.close()
-    assert daemon.returncode == -signal.SIGKILL
