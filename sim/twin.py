@@ -6,9 +6,13 @@ pymunk's tank example. A wall therefore stops the robot (the contact wins over t
 bounded joint force) where a kinematic body would pass through it.
 
 Each :meth:`Twin.step` holds one command for one 300 ms tick, sub-stepping the physics.
-The forward velocity of each sub-step points along the heading at the middle of that
-sub-step, so free motion follows the commanded arc exactly at any sub-step count; the
-sub-steps exist for contacts.
+Chipmunk moves bodies with the velocities solved in the previous step before solving
+new ones, so a command takes effect one sub-step (100 ms) into its tick, as a real motor
+controller answers a little after its command; each sub-step's velocity is aimed along
+the heading in the middle of the sub-step it drives, so free motion follows the
+commanded arc. Sub-steps exist for contacts: with 3 the body sinks at most about 1 cm
+into a wall on impact (less than half the sonar's inch), with 2 up to 2 cm, with 1 a
+whole tick's travel (4.6 cm); none tunnels (tests check both bounds).
 """
 
 from __future__ import annotations
@@ -39,13 +43,15 @@ LINEAR_SPEED_M_S = 0.1524
 MAX_TURN_DEG_S = 60.0
 N_BUMPERS = 20
 BUMPER_SPACING_DEG = 360.0 / N_BUMPERS
+# Of the order of a Nomad 200's mass; what matters is its ratio to the joint forces.
 ROBOT_MASS_KG = 60.0
 # Bounded joint forces: enough to reach the commanded velocities within one sub-step,
-# far below what a wall contact can resist.
+# far below what a wall contact can resist. A stronger pivot pushes the body deeper into
+# a wall before the contact holds it (2000 N: 2.3 cm at 3 sub-steps; 300 N: 0.8 cm).
 PIVOT_MAX_FORCE_N = 300.0
 GEAR_MAX_TORQUE_NM = 5000.0
 FRICTION = 0.3
-SUBSTEPS = 3
+SUBSTEPS = 3  # the fewest that keep impacts under 1 cm deep (see the module docstring)
 # A bumper switch closes when the body is this close to a wall: the solver leaves the
 # disk resting within a millimetre or so of the surface it presses against.
 BUMPER_TOLERANCE_M = 0.003

@@ -169,3 +169,23 @@ def test_fast_physics_path_matches_the_public_api() -> None:
         runs.append((poses, t.collisions))
     assert runs[0] == runs[1]
     assert runs[0][1] > 0
+
+
+@pytest.mark.parametrize("name", ["training", "test", "corridor"])
+def test_wall_following_starts_have_the_wall_half_a_metre_to_the_right(name: str) -> None:
+    spec = load_map(name)
+    t = Twin(spec, noise=False)
+    for x, y, h in spec.starts:
+        t.place(x, y, math.radians(h))
+        assert t.right_wall_distance_m() == pytest.approx(0.5, abs=0.02)
+        assert not t.bumped
+
+
+def test_door_starts_face_the_door_within_reach() -> None:
+    spec = load_map("door")
+    assert spec.door is not None
+    cx, cy = spec.door.centre
+    for x, y, h in spec.starts:
+        bearing = math.degrees(math.atan2(cy - y, cx - x)) - h
+        assert abs((bearing + 180) % 360 - 180) < 30
+        assert math.hypot(cx - x, cy - y) < 2.0
