@@ -20,6 +20,11 @@ from numba import njit
 Array = npt.NDArray[np.float64]
 
 _T_MIN = 1e-9
+# A transducer pressed into a wall (the body may sink ~1 cm on impact) has its mount
+# point just behind the surface: a wall crossing the ray up to this far behind the mount
+# point touches the transducer and reads as range 0 (then the minimum), whatever the
+# incidence, rather than letting the ray see through the wall.
+_T_BACK = 0.02
 _T_CORNER_MAX = 1.0 - 1e-7
 
 
@@ -99,12 +104,12 @@ def cast_sonar(
                     aden = -den
                 else:
                     aden = den
-                if un < 0.0 or un > aden or not tn > 0.0:
+                if un < 0.0 or un > aden or not tn > -_T_BACK * aden:
                     continue
-                t = tn / aden
-                if not t > _T_MIN or t > t_first:
+                t = max(tn / aden, 0.0)
+                if t > t_first:
                     continue
-                spec = aden * walls[w, 4] >= cos_specular
+                spec = t == 0.0 or aden * walls[w, 4] >= cos_specular
                 # Two walls met at the same point (a shared corner): echo if either does.
                 echo = (echo or spec) if t == t_first else spec
                 t_first = t

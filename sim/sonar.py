@@ -42,6 +42,7 @@ RAY_OFFSETS_RAD = np.radians(np.linspace(-SONAR_CONE_DEG / 2, SONAR_CONE_DEG / 2
 _COS_SPECULAR = math.cos(math.radians(SPECULAR_LIMIT_DEG))
 _COS_HALF_CONE = math.cos(math.radians(SONAR_CONE_DEG / 2))
 _T_MIN = 1e-9
+_T_BACK = 0.02  # see sim._kernels: a wall touching a transducer reads range 0
 # Sonar axes first, then every ray, so one cos and one sin call serve both.
 _ALL_ANGLES = np.concatenate(
     [SONAR_ANGLES_RAD, (SONAR_ANGLES_RAD[:, None] + RAY_OFFSETS_RAD[None, :]).ravel()]
@@ -180,10 +181,11 @@ class SonarCaster:
         with np.errstate(divide="ignore", invalid="ignore"):
             t = qe / den
             u = qd / den
-        hit = (t > _T_MIN) & (u >= 0.0) & (u <= 1.0)
-        t_any = np.where(hit, t, np.inf)
+        hit = (t > -_T_BACK) & (u >= 0.0) & (u <= 1.0)
+        t_any = np.where(hit, np.maximum(t, 0.0), np.inf)
         # |d x e| / |e| is the cosine of the incidence angle (d is a unit vector).
-        t_echo = np.where(np.abs(den) * self._inv_len >= _COS_SPECULAR, t_any, np.inf)
+        echoes = (np.abs(den) * self._inv_len >= _COS_SPECULAR) | (t_any == 0.0)
+        t_echo = np.where(echoes, t_any, np.inf)
         first = t_any.min(axis=2)
         first_echo = t_echo.min(axis=2)
         # A ray whose first wall is too steep is lost, whatever lies behind that wall.

@@ -189,3 +189,9 @@ def test_door_starts_face_the_door_within_reach() -> None:
         bearing = math.degrees(math.atan2(cy - y, cx - x)) - h
         assert abs((bearing + 180) % 360 - 180) < 30
         assert math.hypot(cx - x, cy - y) < 2.0
+
+
+def test_a_transducer_pressed_into_a_wall_reads_the_minimum_not_through_it() -> None:
+    # 5 mm into the wall: sonar 0's mount point is just behind the surface.
+    t = twin(room([1.0, -2.0, 1.0, 2.0]), 1.0 - ROBOT_RADIUS_M + 0.005, 0.0, 0.0)
+    assert t.sonar_m()[0] == pytest.approx(6 * INCH_M)
