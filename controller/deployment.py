@@ -90,6 +90,7 @@ class _Candidate:
     envelope_sha256: str
     arrived_s: float
     arrived_tick: int
+    verified_s: float
 
 
 @dataclass
@@ -111,11 +112,13 @@ class ActivationLatency:
         ticks: tick boundaries between arrival and the first tick run with the new policy
             (1: it ran from the very next tick).
         ms: wall time from arrival to the swap.
+        verify_ms: of that, the time spent checking it (signature, policy, shape).
     """
 
     version: int
     ticks: int
     ms: float
+    verify_ms: float
 
 
 def state_path(policy_path: Path) -> Path:
@@ -284,6 +287,7 @@ class DeploymentManager:
             envelope_sha256=digest,
             arrived_s=arrived_s,
             arrived_tick=arrived_tick,
+            verified_s=self._clock(),
         )
 
     def _busy_reason(self) -> str:
@@ -363,6 +367,7 @@ class DeploymentManager:
             version=candidate.signed.version,
             ticks=self._tick - candidate.arrived_tick,
             ms=(self._clock() - candidate.arrived_s) * 1000.0,
+            verify_ms=(candidate.verified_s - candidate.arrived_s) * 1000.0,
         )
         self.latencies.append(latency)
         self.counters.accepted += 1

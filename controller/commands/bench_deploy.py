@@ -6,7 +6,8 @@ deployments from an operator client through a real Mosquitto. Each arrives at a 
 phase of the tick (seeded), so the figures cover the whole period:
 
 - activation latency: from the envelope's arrival on the robot to the tick boundary at
-  which the new policy runs, in ticks (1 = the very next tick) and in milliseconds;
+  which the new policy runs, in ticks (1 = the very next tick) and in milliseconds, and
+  the part of it spent verifying (signature, policy file, shape) in a worker thread;
 - round trip: from the operator's publish to its ``accepted`` answer;
 - the loop meanwhile: tick lateness p50 / p99 / max, overruns, missed ticks;
 - telemetry: ticks published against ticks received by a subscriber.
@@ -268,6 +269,7 @@ async def bench_deploy(
             "within_2": sum(1 for t in ticks if t <= 2),
         },
         "activation_ms": _stats_ms([x.ms for x in lat]),
+        "verify_ms": _stats_ms([x.verify_ms for x in lat]),
         "round_trip_ms": _stats_ms(round_trips_ms),
         "loop": {
             "ticks": stats.ticks,
