@@ -8,7 +8,7 @@ phase of the tick (seeded), so the figures cover the whole period:
 - activation latency: from the envelope's arrival on the robot to the tick boundary at
   which the new policy runs, in ticks (1 = the very next tick) and in milliseconds, and
   the part of it spent verifying (signature, policy file, shape) in a worker thread;
-- round trip: from the operator's publish to its ``accepted`` answer;
+- round trip: the operator's whole ``deploy`` (connect, subscribe, publish, ``accepted``);
 - the loop meanwhile: tick lateness p50 / p99 / max, overruns, missed ticks;
 - telemetry: ticks published against ticks received by a subscriber.
 
@@ -263,8 +263,9 @@ async def bench_deploy(
         "policy_states": pf.n_states,
         "outcomes": outcomes,
         "activation_ticks": {
-            "p50": float(np.percentile(ticks, 50)) if ticks else None,
-            "p99": float(np.percentile(ticks, 99)) if ticks else None,
+            # Whole ticks: the percentile is a tick count some deployment actually took.
+            "p50": int(np.percentile(ticks, 50, method="higher")) if ticks else None,
+            "p99": int(np.percentile(ticks, 99, method="higher")) if ticks else None,
             "max": max(ticks) if ticks else None,
             "within_2": sum(1 for t in ticks if t <= 2),
         },
