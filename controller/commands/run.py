@@ -69,7 +69,11 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--mqtt", metavar="URL", help="broker, e.g. mqtts://host:8883")
     parser.add_argument("--robot-id", metavar="ID", help="robot id used in MQTT topics")
     parser.add_argument(
-        "--trust", metavar="FILE", nargs="+", help="public keys trusted to sign deployments"
+        "--trust",
+        metavar="FILE",
+        nargs="+",
+        action="extend",
+        help="public keys trusted to sign deployments (repeatable)",
     )
     parser.add_argument("--seed", type=int, metavar="N", help="seed of every random choice")
     parser.add_argument(
