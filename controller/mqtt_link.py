@@ -195,9 +195,19 @@ class MqttSettings:
         return urlsplit(self.url).port or (8883 if self.tls else 1883)
 
     def client(
-        self, *, identifier: str | None = None, will: aiomqtt.Will | None = None
+        self,
+        *,
+        identifier: str | None = None,
+        will: aiomqtt.Will | None = None,
+        max_incoming: int | None = None,
     ) -> aiomqtt.Client:
-        """A new, unconnected aiomqtt client for these settings (call in a running loop)."""
+        """A new, unconnected aiomqtt client for these settings (call in a running loop).
+
+        Args:
+            identifier: MQTT client id (random if None).
+            will: the Will the broker publishes if the connection dies.
+            max_incoming: bound of the queue of received messages (None: unbounded).
+        """
         tls_params = None
         if self.tls:
             tls_params = aiomqtt.TLSParameters(
@@ -216,6 +226,7 @@ class MqttSettings:
             keepalive=self.keepalive_s,
             tls_params=tls_params,
             timeout=5.0,
+            max_queued_incoming_messages=max_incoming,
         )
 
 
@@ -403,7 +414,10 @@ class RobotLink:
 
     async def _session(self) -> None:
         will = aiomqtt.Will(self.topics.status, pack(STATUS_LOST), qos=1, retain=True)
-        async with self.settings.client(identifier=self._identifier, will=will) as client:
+        # A robot only receives deployments, one at a time: a bounded queue keeps a flood
+        # of them from growing the robot's memory.
+        client = self.settings.client(identifier=self._identifier, will=will, max_incoming=16)
+        async with client:
             await client.publish(self.topics.status, pack(STATUS_ONLINE), qos=1, retain=True)
             if self.deployment is not None:
                 await client.subscribe(self.topics.deploy, qos=1)
