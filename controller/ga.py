@@ -36,8 +36,8 @@ class GASettings:
     """
 
     p_max: float = 0.5
-    p_floor: float = 0.1
-    mutation_temperature: float = 0.05
+    p_floor: float = 0.5
+    mutation_temperature: float = 1.0
     tournament: int = 2
     max_fitness: int = 200
     pop_min: int = 3
@@ -135,37 +135,47 @@ def next_population(
     size: int,
     rng: np.random.Generator,
     settings: GASettings = GASettings(),
+    *,
+    locked: BoolArray | None = None,
+    focus: list[BoolArray] | None = None,
 ) -> list[IntArray]:
     """Breed the next population.
 
     The first chromosome is always the current greedy policy and the second the best
     of the last evaluation (elitism); the rest come from tournament selection, uniform
-    crossover and Q-biased mutation. Genes outside ``mutable`` always hold the greedy
-    action.
+    crossover and Q-biased mutation of the ``mutable`` genes. Genes in ``locked`` (the
+    learnt states) always hold the greedy action; other genes a chromosome keeps.
 
     Args:
         population: evaluated chromosomes.
         fitness: their fitness (ticks before failure).
         greedy: ``argmax_a Q(s, a)`` for every state.
         q: the Q table.
-        mutable: genes the search may change.
+        mutable: genes crossover and mutation may change.
         size: chromosomes to return (>= 1).
         rng: generator.
         settings: GA constants.
+        locked: genes tied to the greedy action (default: all genes not mutable).
+        focus: per evaluated chromosome, the genes worth changing in its children
+            (where it failed); a child mutates ``mutable & focus[first parent]``.
     """
+    lock = ~mutable if locked is None else locked & ~mutable
 
     def fixed(c: IntArray) -> IntArray:
-        return np.where(mutable, c, greedy).astype(np.int64)
+        return np.where(lock, greedy, c).astype(np.int64)
 
     out: list[IntArray] = [greedy.astype(np.int64).copy()]
     best = population[int(np.argmax(fitness))]
     if size > 1 and not np.array_equal(fixed(best), out[0]):
         out.append(fixed(best))
     while len(out) < size:
-        pa = population[tournament_select(fitness, rng, settings.tournament)]
-        pb = population[tournament_select(fitness, rng, settings.tournament)]
-        child = uniform_crossover(fixed(pa), fixed(pb), mutable, rng)
-        child = mutate(child, q, mutable, rng, settings, at_least_one=True)
+        ia = tournament_select(fitness, rng, settings.tournament)
+        ib = tournament_select(fitness, rng, settings.tournament)
+        child = uniform_crossover(fixed(population[ia]), fixed(population[ib]), mutable, rng)
+        where = mutable if focus is None else mutable & focus[ia]
+        if not where.any():
+            where = mutable
+        child = mutate(child, q, where, rng, settings, at_least_one=True)
         out.append(child)
     return out
 

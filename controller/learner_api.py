@@ -112,11 +112,13 @@ class CycleSettings:
             ticks with no negative reinforcement (the robot still has the wall).
         replays: off-line replays of the best chromosome through TTD.
         max_generations: generations per local problem before giving up on it.
+        given_up_radius_m: a failure this close to one given up on before starts
+            ``k_back`` ticks further back per earlier give-up.
         trial_every: TTD baseline: a greedy trial every this many learning ticks.
         max_robot_s: cap of a run; a capped run has not converged.
-        imprint: after a solved local problem, make the greedy policy take the best
-            chromosome's actions in the states it met (its Q raised just above the
-            row's maximum).
+        imprint: after a solved local problem, the greedy policy takes the solving
+            chromosome's action in every state it met (until that state is part of a
+            new local problem); without it the greedy policy is argmax Q alone.
     """
 
     converge_ticks: int = 2000
@@ -124,7 +126,8 @@ class CycleSettings:
     k_learnt: int = 20
     clean_before_start: int = 3
     replays: int = 10
-    max_generations: int = 8
+    max_generations: int = 5
+    given_up_radius_m: float = 0.5
     trial_every: int = 200
     max_robot_s: float = 300.0 * 60.0
     imprint: bool = True

@@ -142,10 +142,13 @@ class _Layer1:
     rows: int
     cols: int
     gain: float
+    output: str = "grid"
 
     def outputs(self, scaled: FloatArray) -> FloatArray:
         x = scaled[:, list(self.sonars)]
         bmu = winners(self.weights, x)
+        if self.output == "codebook":
+            return self.gain * self.weights[bmu]
         coords = grid(self.rows, self.cols)[bmu]
         span = np.array([max(1, self.rows - 1), max(1, self.cols - 1)], dtype=np.float64)
         return self.gain * coords / span
@@ -185,8 +188,11 @@ class Perception:
                     raise PerceptionError(f"groups[{i}]: weights width differs from sonars")
                 if not isinstance(gain, (int, float)) or not gain > 0:
                     raise PerceptionError(f"groups[{i}]: bad gain")
-                self._l1.append(_Layer1(sonars, w, rows, cols, float(gain)))
-            dim = 2 * len(self._l1)
+                output = g.get("output", "grid")
+                if output not in ("grid", "codebook"):
+                    raise PerceptionError(f"groups[{i}]: output must be 'grid' or 'codebook'")
+                self._l1.append(_Layer1(sonars, w, rows, cols, float(gain), output))
+            dim = sum(2 if g.output == "grid" else len(g.sonars) for g in self._l1)
             self._sonars: tuple[int, ...] = ()
         else:
             self._sonars = _indices(params.get("sonars"), "sonars")
@@ -275,6 +281,7 @@ def fit_perception(
     front: tuple[int, ...] = FRONT_SONARS,
     right: tuple[int, ...] = RIGHT_SONARS,
     epochs: int = 30,
+    l1_output: str = "codebook",
 ) -> Perception:
     """Fit a perception model on scans ``(n, 16)`` in metres.
 
@@ -288,6 +295,8 @@ def fit_perception(
         front: sonars of the front group.
         right: sonars of the right group.
         epochs: batch SOM epochs per map.
+        l1_output: what layer 1 passes on: ``"codebook"`` (the winning unit's weights,
+            a quantised, denoised scan) or ``"grid"`` (its two grid coordinates).
     """
     if l2_shape[0] * l2_shape[1] != n_states:
         raise PerceptionError(f"state grid {l2_shape} does not hold {n_states} states")
@@ -308,7 +317,7 @@ def fit_perception(
     outs = []
     for sonars in (front, right):
         w1 = fit_som(scaled[:, list(sonars)], *l1_shape, rng, epochs=epochs)
-        layer = _Layer1(tuple(sonars), w1, l1_shape[0], l1_shape[1], 1.0)
+        layer = _Layer1(tuple(sonars), w1, l1_shape[0], l1_shape[1], 1.0, l1_output)
         outs.append(layer.outputs(scaled))
         groups.append(
             {
@@ -317,6 +326,7 @@ def fit_perception(
                 "rows": l1_shape[0],
                 "cols": l1_shape[1],
                 "gain": 1.0,
+                "output": l1_output,
             }
         )
     feats = np.concatenate(outs, axis=1)

@@ -55,6 +55,10 @@ class RLGALearner(LearnerBase):
             task, method, seed, map_spec, settings, perception=perception, resume=resume
         )
         self.start_pose: Pose | None = None
+        if resume is not None and resume.learner_state and "pinned" in resume.learner_state:
+            self.pinned = np.asarray(resume.learner_state["pinned"], dtype=np.int64)
+        else:
+            self.pinned = np.full(self.n_states, -1, dtype=np.int64)
         self.window_start_s = self.robot_time_s
         self.focus = np.zeros(self.n_states, dtype=bool)
         self.mutable = np.zeros(self.n_states, dtype=bool)
@@ -62,6 +66,9 @@ class RLGALearner(LearnerBase):
         self.fitness: list[float] = []
         self.sequences: list[tuple[list[int], list[int], list[float], str, int | None]] = []
         self.chrom_index = 0
+        self.given_up: list[Pose] = []
+        self.fail_pose: Pose | None = None
+        self.met_before = np.zeros(self.n_states, dtype=bool)
         self.problem_generations = 0
         self.local_problems = 0
         self.solved_problems = 0
@@ -69,7 +76,12 @@ class RLGALearner(LearnerBase):
 
     # ----- stage a: greedy ------------------------------------------------------------
     def _greedy_action(self, s: int) -> int:
-        return int(np.argmax(self.ttd.q[s]))
+        a = int(self.pinned[s])
+        return a if a >= 0 else int(np.argmax(self.ttd.q[s]))
+
+    def greedy_table(self) -> IntArray:
+        """The greedy policy: pinned actions where a solved problem left one, else argmax Q."""
+        return np.where(self.pinned >= 0, self.pinned, self.ttd.greedy_policy()).astype(np.int64)
 
     def _start_greedy(self, pose: Pose, from_index: int | None = None) -> Decision:
         self.stage = "greedy"
@@ -93,9 +105,18 @@ class RLGALearner(LearnerBase):
             self.learnt[st] = True
         for st in tail:
             self.learnt[st] = False
+            # The local problem's states are open to the search again.
+            self.pinned[st] = -1
         # The new starting position: k_back ticks before the first negative tick, moved
         # back until the robot had some clean ticks there (it still had the wall).
-        i = max(0, first_neg - cyc.k_back)
+        # A problem given up on before, near here, gets a start further back each time.
+        fail_pose = self.ep_poses[-1]
+        near = sum(
+            1
+            for p in self.given_up
+            if (p.x - fail_pose.x) ** 2 + (p.y - fail_pose.y) ** 2 < cyc.given_up_radius_m**2
+        )
+        i = max(0, first_neg - cyc.k_back * (1 + near))
         need = cyc.clean_before_start
         while i > 0 and any(r < 0 for r in rewards[max(0, i - need) : i + 1]):
             i -= 1
@@ -104,6 +125,8 @@ class RLGALearner(LearnerBase):
         if not self.settings.use_ga:
             return self._start_greedy(start, i)
         self.start_pose = start
+        self.fail_pose = fail_pose
+        self.met_before = self.counts.counts.sum(axis=1) > 0
         self.focus = np.zeros(self.n_states, dtype=bool)
         self.focus[list(tail)] = True
         greedy_fitness = float(n_obs - 1 - i)
@@ -111,7 +134,7 @@ class RLGALearner(LearnerBase):
         self._new_generation_masks()
         size = ga.population_size(greedy_fitness, self.settings.ga)
         self.population = ga.initial_population(
-            self.ttd.greedy_policy(), self.ttd.q, self.mutable, size, self.rng, self.settings.ga
+            self.greedy_table(), self.ttd.q, self.mutable, size, self.rng, self.settings.ga
         )
         return self._begin_exploration(from_index=i)
 
@@ -127,18 +150,37 @@ class RLGALearner(LearnerBase):
         self.stage = "explore"
         self.population_n = len(self.population)
         self.fitness = []
+        self.frontiers: list[npt.NDArray[np.bool_]] = []
         self.sequences = []
         self.chrom_index = 0
         assert self.start_pose is not None
         return self.relocate(self.start_pose, from_index)
 
     def _chromosome_action(self, s: int) -> int:
-        if self.chrom_index == 0 or not self.mutable[s]:
-            return self._greedy_action(s)
-        return int(self.population[self.chrom_index][s])
+        chrom = self.population[self.chrom_index]
+        if self.chrom_index == 0 or self.learnt[s]:
+            # The greedy chromosome, and every chromosome in a learnt state, does what
+            # the greedy policy does now; the gene records it.
+            chrom[s] = self._greedy_action(s)
+        return int(chrom[s])
+
+    def _focus_on_failure(self) -> None:
+        # Where a chromosome fails is part of the local problem too: the states of its
+        # last K ticks become genes, learnt or not (one state stands for many places),
+        # and they are the genes its children mutate.
+        streak = max(1, self.monitor.streak)
+        first_neg = max(0, len(self.ep_states) - streak)
+        tail = self.ep_states[max(0, first_neg - self.settings.cycle.k_learnt) :]
+        self.focus[tail] = True
+        self.learnt[tail] = False
+        frontier = np.zeros(self.n_states, dtype=bool)
+        frontier[tail] = True
+        self.frontiers[-1] = frontier
 
     def _end_chromosome(self, fitness: float, outcome: str, s_last: int | None) -> Decision:
         self.fitness.append(fitness)
+        if len(self.frontiers) < len(self.fitness):
+            self.frontiers.append(np.zeros(self.n_states, dtype=bool))
         self.sequences.append(
             (
                 list(self.ep_states),
@@ -149,7 +191,10 @@ class RLGALearner(LearnerBase):
             )
         )
         self.chrom_index += 1
-        if self.chrom_index < len(self.population):
+        # A chromosome that solves the local problem ends the generation: evaluating
+        # the rest would spend robot time on a problem that is already solved.
+        solved = fitness >= self.settings.ga.max_fitness
+        if not solved and self.chrom_index < len(self.population):
             assert self.start_pose is not None
             return self.relocate(self.start_pose, 0)
         return self._after_generation()
@@ -159,6 +204,7 @@ class RLGALearner(LearnerBase):
         self.generation += 1
         self.problem_generations += 1
         best = int(np.argmax(self.fitness))
+        self._lastfit = [int(f) for f in self.fitness]
         states, actions, rewards, outcome, s_last = self.sequences[best]
         for _ in range(self.settings.cycle.replays):
             self.ttd.replay(states, actions, rewards, outcome, s_last)
@@ -167,32 +213,45 @@ class RLGALearner(LearnerBase):
         if solved or self.problem_generations >= self.settings.cycle.max_generations:
             if solved:
                 self.solved_problems += 1
-            if self.settings.cycle.imprint and (solved or best != 0):
+            if self.settings.cycle.imprint and solved:
                 self._imprint(states[: len(actions)], actions)
-            return self._start_greedy(self.start_pose, 0)
+            if solved:
+                return self._start_greedy(self.start_pose, 0)
+            # Given up: remember where, and come at it from elsewhere.
+            if self.fail_pose is not None:
+                self.given_up.append(self.fail_pose)
+            return self._start_greedy(self.random_start())
         # Stage c: the next population.
         self._new_generation_masks()
         size = ga.population_size(self.fitness[best], gs)
         self.population = ga.next_population(
             self.population,
             self.fitness,
-            self.ttd.greedy_policy(),
+            self.greedy_table(),
             self.ttd.q,
             self.mutable,
             size,
             self.rng,
             gs,
+            locked=self.learnt,
+            focus=self.frontiers,
         )
         return self._begin_exploration(0)
 
     def _imprint(self, states: list[int], actions: list[int]) -> None:
-        q = self.ttd.q
+        # The greedy policy takes the solving chromosome's action in every state it
+        # met. Q alone would not keep it: an action never tried still holds its random
+        # initial value in [-1, 0), above the value of any real policy under these
+        # reinforcements, so argmax Q would leave a solution as soon as it is found.
         for s, a in zip(states, actions, strict=True):
-            row = q[s]
-            if int(np.argmax(row)) != a:
-                # Just above the row's best, so the greedy policy takes the chromosome's
-                # action without disturbing the scale of Q.
-                row[a] = float(row.max()) + 1e-6
+            self.pinned[s] = a
+
+    def checkpoint(self) -> PolicyFile:
+        """A snapshot of what has been learnt (no I/O)."""
+        pf = super().checkpoint()
+        assert pf.learner_state is not None
+        pf.learner_state["pinned"] = [int(a) for a in self.pinned]
+        return pf
 
     # ----- the tick -------------------------------------------------------------------
     def act(self, obs: Observation) -> Decision:
@@ -215,6 +274,8 @@ class RLGALearner(LearnerBase):
         # explore
         if out.failed:
             fitness = float(len(self.ep_actions))
+            self.frontiers.append(np.zeros(self.n_states, dtype=bool))
+            self._focus_on_failure()
             self.end_failure(greedy=False)
             return self._end_chromosome(fitness, "failure", None)
         if out.succeeded:
@@ -223,7 +284,7 @@ class RLGALearner(LearnerBase):
         if len(self.ep_actions) >= self.settings.ga.max_fitness:
             self.end_cut(s)
             return self._end_chromosome(float(len(self.ep_actions)), "cut", s)
-        if not self.learnt[s] and not self.focus[s]:
+        if not self.focus[s] and not self.met_before[s]:
             # A state first met while exploring joins the local problem's genes.
             self.focus[s] = True
         return self.command(s, self._chromosome_action(s))

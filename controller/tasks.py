@@ -27,7 +27,7 @@ SONAR_RING_RADIUS_M = 0.225
 # Sonars 11, 12, 13 look at 247.5, 270 and 292.5 deg: their cones (25 deg each) cover the
 # right-hand normal while the robot is within about 35 deg of parallel to the wall, and
 # the nearest echo in a cone that holds the normal is the perpendicular distance.
-RIGHT_SONARS = (11, 12, 13)
+RIGHT_SONARS = (10, 11, 12, 13, 14)
 
 
 class TaskError(ValueError):

@@ -1,0 +1,227 @@
+"""``nomad-learn bench learning``: learning time over seeds per method, as the paper's table.
+
+Every run goes through :func:`controller.training.run_learning` (the code path of
+``nomad-learn train``) and every converged policy through
+:func:`controller.training.evaluate_policy` in the task's test map for 10 minutes.
+Runs that hit the robot-time cap count as not converged and stay in the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import statistics
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from controller.learner_api import METHODS
+from controller.policy_file import save_bytes_atomic
+from controller.training import default_test_map, evaluate_policy, run_learning
+from sim.errors import NomadLearnError
+from sim.maps import load_map
+
+PAPER = {
+    "wall-following": {"rlga": (19, 25 * 60 + 9), "ttd": (6, 97 * 60 + 30)},
+    "door-traversal": {"rlga": (21, 86 * 60 + 42)},
+}
+
+
+class BenchError(NomadLearnError):
+    """Bad benchmark arguments."""
+
+
+def _job(job: tuple[str, str, int, float]) -> dict[str, Any]:
+    task, method, seed, max_minutes = job
+    # One core per worker: numpy's own threads would fight the other worker.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from controller.learner_api import make_learner  # noqa: F401  (warm the import)
+
+    res = run_learning(task, method, seed, max_minutes=max_minutes, keep_policy=True)
+    pf = res.policy_file
+    res.policy_file = None
+    out = asdict(res)
+    out["test"] = None
+    if res.converged and pf is not None:
+        ev = evaluate_policy(pf, load_map(default_test_map(task)), minutes=10.0, seed=seed)
+        out["test"] = asdict(ev)
+    return out
+
+
+def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    conv = [r for r in runs if r["converged"]]
+    lts = [r["learning_time_s"] for r in conv]
+    tests = [r["test"] for r in conv if r["test"] is not None]
+    return {
+        "runs": len(runs),
+        "converged": len(conv),
+        "mean_learning_time_s": statistics.mean(lts) if lts else None,
+        "median_learning_time_s": statistics.median(lts) if lts else None,
+        "min_learning_time_s": min(lts) if lts else None,
+        "max_learning_time_s": max(lts) if lts else None,
+        "mean_wall_s": statistics.mean(r["wall_s"] for r in runs) if runs else None,
+        "mean_generations": statistics.mean(r["generations"] for r in runs) if runs else None,
+        "test_fraction_ok_mean": statistics.mean(t["fraction_ok"] for t in tests)
+        if tests
+        else None,
+        "test_fraction_ok_min": min(t["fraction_ok"] for t in tests) if tests else None,
+        "test_collisions_total": sum(t["collisions"] for t in tests) if tests else None,
+        "test_runs_with_collision": sum(1 for t in tests if t["collisions"] > 0),
+    }
+
+
+def _fmt_t(s: float | None) -> str:
+    if s is None:
+        return "-"
+    m, sec = divmod(round(s), 60)
+    return f"{m} min {sec:02d} s"
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The paper's table with our rows beside it."""
+    task = result["task"]
+    lines = [
+        f"Learning {task} on the twin ({result['seeds']} seeds per method, cap "
+        f"{result['max_minutes']:.0f} robot-minutes; learning time is robot time before the "
+        "10-minute convergence window).",
+        "",
+        "| method | runs | converged | mean learning time | median | min | max "
+        "| test map: clean ticks (mean / min) | test collisions | paper |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    paper = PAPER.get(task, {})
+    for name, st in result["methods"].items():
+        p = paper.get(name)
+        ptxt = f"{p[0]} runs, {_fmt_t(p[1])}" if p else "-"
+        fo = st["test_fraction_ok_mean"]
+        fm = st["test_fraction_ok_min"]
+        clean = f"{100 * fo:.1f} % / {100 * fm:.1f} %" if fo is not None else "-"
+        lines.append(
+            f"| {name} | {st['runs']} | {st['converged']} | {_fmt_t(st['mean_learning_time_s'])}"
+            f" | {_fmt_t(st['median_learning_time_s'])} | {_fmt_t(st['min_learning_time_s'])}"
+            f" | {_fmt_t(st['max_learning_time_s'])} | {clean}"
+            f" | {st['test_collisions_total'] if st['test_collisions_total'] is not None else '-'}"
+            f" | {ptxt} |"
+        )
+    if result.get("speedup_mean") is not None:
+        lines += [
+            "",
+            f"TTD / RL+GA mean learning time: {result['speedup_mean']:.2f}x (paper 3.9x).",
+        ]
+    lines += ["", f"Wall clock {result['wall_s']:.0f} s with {result['workers']} workers."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(result: dict[str, Any], path: str | Path) -> None:
+    """Time between greedy-policy failures against robot time, per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (name, runs) in enumerate(result["runs"].items()):
+        c = colours[i % len(colours)]
+        for j, r in enumerate(runs):
+            pts = r["failures"]
+            xs = [t / 60.0 for t, _ in pts]
+            ys = [n * 0.3 for _, n in pts]
+            if r["converged"] and r["learning_time_s"] is not None:
+                xs.append((r["learning_time_s"] + 600.0) / 60.0)
+                ys.append(600.0)
+            ax.plot(xs, ys, ".-", color=c, alpha=0.35, lw=0.8, ms=2, label=name if j == 0 else None)
+    ax.axhline(600.0, color="k", lw=0.6, ls="--")
+    ax.set_yscale("log")
+    ax.set_xlabel("robot time (min)")
+    ax.set_ylabel("greedy policy: time to failure (s)")
+    ax.set_title(f"{result['task']}: learning curves ({result['seeds']} seeds)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def bench_learning_command(args: argparse.Namespace) -> int:
+    """Run every method on every seed and print the table."""
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:
+        if m not in METHODS:
+            raise BenchError(f"unknown method {m!r}; expected some of {', '.join(METHODS)}")
+    if args.seeds < 1 or args.workers < 1:
+        raise BenchError("--seeds and --workers must be at least 1")
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    jobs = [(args.task, m, s, float(args.max_minutes)) for m in methods for s in seeds]
+    # The slow method first, so the workers finish together.
+    jobs.sort(key=lambda j: j[1] != "ttd")
+    t0 = time.perf_counter()
+    done: list[dict[str, Any]] = []
+    ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
+    with ctx.Pool(args.workers) as pool:
+        for out in pool.imap_unordered(_job, jobs):
+            done.append(out)
+            if not args.quiet:
+                lt = _fmt_t(out["learning_time_s"]) if out["converged"] else "not converged"
+                ok = out["test"]["fraction_ok"] if out["test"] else None
+                ttxt = (
+                    f", test {100 * ok:.1f} % clean, {out['test']['collisions']} coll."
+                    if ok is not None
+                    else ""
+                )
+                print(
+                    f"[{len(done)}/{len(jobs)}] {out['method']} seed {out['seed']}: {lt}{ttxt}"
+                    f" ({out['wall_s']:.1f} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    wall = time.perf_counter() - t0
+    by_method = {
+        m: sorted((r for r in done if r["method"] == m), key=lambda r: r["seed"]) for m in methods
+    }
+    result: dict[str, Any] = {
+        "task": args.task,
+        "seeds": args.seeds,
+        "first_seed": args.first_seed,
+        "max_minutes": float(args.max_minutes),
+        "workers": args.workers,
+        "wall_s": wall,
+        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
+        f"Python {platform.python_version()}",
+        "methods": {m: _stats(rs) for m, rs in by_method.items()},
+    }
+    r_mean = result["methods"].get("rlga", {}).get("mean_learning_time_s")
+    t_mean = result["methods"].get("ttd", {}).get("mean_learning_time_s")
+    result["speedup_mean"] = t_mean / r_mean if r_mean and t_mean else None
+    result["runs"] = {
+        m: [
+            {
+                k: r[k]
+                for k in (
+                    "seed",
+                    "converged",
+                    "learning_time_s",
+                    "ticks",
+                    "generations",
+                    "wall_s",
+                    "failures",
+                    "test",
+                )
+            }
+            for r in rs
+        ]
+        for m, rs in by_method.items()
+    }
+    text = markdown(result)
+    print(text)
+    if args.json:
+        save_bytes_atomic(args.json, json.dumps(result, indent=1).encode())
+    if args.markdown:
+        save_bytes_atomic(args.markdown, text.encode())
+    if args.plot:
+        plot_curves(result, args.plot)
+    return 0

@@ -1,0 +1,369 @@
+"""The synchronous training runner: a learner driving the twin as fast as it computes.
+
+``train``, ``evaluate`` and ``bench learning`` all go through :func:`run_learning` and
+:func:`evaluate_policy`, so every figure comes from the code path a user runs. The
+learner is the same push-style object the asyncio control loop drives; here the twin's
+synchronous driver methods replace the awaits, and a ``Relocate`` is a placement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.learner_api import LearnerSettings, Relocate, make_learner
+from controller.learner_base import LearnerBase
+from controller.perception import Perception
+from controller.policy_file import PolicyFile, PolicyFileError, load_policy, save_policy
+from controller.policy_runtime import GreedyPolicy
+from controller.tasks import DOOR_TRAVERSAL, WALL_FOLLOWING, DoorGeometry, TaskMonitor
+from drivers.base import TICK_S, Pose
+from drivers.sim import SimDriver
+from sim.maps import MapSpec, load_map
+
+CHECKPOINT = "checkpoint.msgpack"
+POLICY = "policy.msgpack"
+
+
+def default_map(task: str) -> str:
+    """The training map of a task."""
+    return "door" if task == DOOR_TRAVERSAL else "training"
+
+
+def default_test_map(task: str) -> str:
+    """The map a task's policies are tested in."""
+    return "door" if task == DOOR_TRAVERSAL else "test"
+
+
+@dataclass
+class RunResult:
+    """One learning run.
+
+    Attributes:
+        task: task name.
+        method: method name.
+        seed: seed.
+        converged: the convergence criterion was met before the cap.
+        learning_time_s: robot time before the convergence window began (None if not).
+        detected_time_s: ``learning_time_s`` plus the window (600 s).
+        ticks: control ticks run.
+        robot_time_s: robot time used.
+        generations: GA generations.
+        wall_s: wall-clock seconds.
+        policy: path of the written policy file, if any.
+        failures: (robot time, ticks of the episode) of each greedy-policy failure.
+    """
+
+    task: str
+    method: str
+    seed: int
+    converged: bool
+    learning_time_s: float | None
+    detected_time_s: float | None
+    ticks: int
+    robot_time_s: float
+    generations: int
+    wall_s: float
+    policy: str | None = None
+    local_problems: int = 0
+    solved_problems: int = 0
+    failures: list[tuple[float, int]] = field(default_factory=list)
+    policy_file: PolicyFile | None = None
+
+
+def _twin_seed(seed: int) -> np.random.Generator:
+    # The twin's noise has its own stream so that learner and world do not interact
+    # through one generator.
+    return np.random.default_rng([seed, 0x7E1])
+
+
+def run_learning(
+    task: str,
+    method: str,
+    seed: int,
+    *,
+    map_name: str | None = None,
+    max_minutes: float = 300.0,
+    settings: LearnerSettings | None = None,
+    perception: Perception | None = None,
+    out_dir: str | Path | None = None,
+    resume: PolicyFile | None = None,
+    progress: Callable[[LearnerBase], None] | None = None,
+    progress_every_s: float = 60.0,
+    checkpoint_every_s: float = 60.0,
+    stop_after_ticks: int | None = None,
+    keep_policy: bool = False,
+) -> RunResult:
+    """Learn ``task`` with ``method`` on the twin until convergence or the cap.
+
+    Args:
+        task: task name.
+        method: method name.
+        seed: seed of the run (learner and twin).
+        map_name: training map (default: the task's).
+        max_minutes: robot-time cap.
+        settings: named settings (defaults: METHOD.md).
+        perception: state model (default: the shipped one).
+        out_dir: where checkpoints and the final policy go (None: nowhere).
+        resume: a checkpoint to continue from.
+        progress: called with the learner every ``progress_every_s`` of robot time.
+        progress_every_s: progress period in robot time.
+        checkpoint_every_s: checkpoint period in robot time (and at stage boundaries).
+        stop_after_ticks: stop early (tests of resume).
+        keep_policy: put the final policy in ``RunResult.policy_file``.
+    """
+    import dataclasses
+
+    spec = load_map(map_name or default_map(task))
+    base = settings or LearnerSettings()
+    base = dataclasses.replace(
+        base, cycle=dataclasses.replace(base.cycle, max_robot_s=max_minutes * 60.0)
+    )
+    learner = make_learner(task, method, seed, spec, base, perception=perception, resume=resume)
+    assert isinstance(learner, LearnerBase)
+    drv = SimDriver(spec, rng=_twin_seed(seed + (learner.ticks if resume else 0)))
+    drv.place_sync(learner.random_start())
+    out = Path(out_dir) if out_dir is not None else None
+    t0 = time.perf_counter()
+    last_ckpt = learner.robot_time_s
+    last_progress = learner.robot_time_s
+    stage_key = (learner.stage, learner.generation)
+    ticks_here = 0
+    while not learner.converged and not learner.capped:
+        obs = drv.observe_sync()
+        decision = learner.act(obs)
+        if isinstance(decision, Relocate):
+            drv.place_sync(decision.pose)
+        else:
+            drv.command_sync(decision)
+            ticks_here += 1
+            # The twin keeps every command for tests; a long run needs none of them.
+            if len(drv.commands) > 10_000:
+                drv.commands.clear()
+        key = (learner.stage, learner.generation)
+        if out is not None and (
+            key != stage_key or learner.robot_time_s - last_ckpt >= checkpoint_every_s
+        ):
+            save_policy(out / CHECKPOINT, learner.checkpoint())
+            last_ckpt = learner.robot_time_s
+        stage_key = key
+        if progress is not None and learner.robot_time_s - last_progress >= progress_every_s:
+            progress(learner)
+            last_progress = learner.robot_time_s
+        if stop_after_ticks is not None and ticks_here >= stop_after_ticks:
+            break
+    wall = time.perf_counter() - t0
+    policy_path = None
+    if out is not None:
+        pf = learner.checkpoint()
+        save_policy(out / CHECKPOINT, pf)
+        if learner.converged or stop_after_ticks is None:
+            save_policy(out / POLICY, pf)
+            policy_path = str(out / POLICY)
+    lt = learner.learning_time_s if learner.converged else None
+    return RunResult(
+        task=task,
+        method=method,
+        seed=seed,
+        converged=learner.converged,
+        learning_time_s=lt,
+        detected_time_s=None if lt is None else lt + base.cycle.converge_ticks * TICK_S,
+        ticks=learner.ticks,
+        robot_time_s=learner.robot_time_s,
+        generations=learner.generation,
+        wall_s=wall,
+        policy=policy_path,
+        local_problems=int(getattr(learner, "local_problems", 0)),
+        solved_problems=int(getattr(learner, "solved_problems", 0)),
+        failures=[(f.robot_time_s, f.run_ticks) for f in learner.failures if f.greedy],
+        policy_file=learner.checkpoint() if keep_policy else None,
+    )
+
+
+@dataclass
+class EvalResult:
+    """A greedy policy driven in a map.
+
+    Attributes:
+        map: map name.
+        ticks: ticks run.
+        negative_reinforcements: ticks with a negative reinforcement.
+        failures: times the failure rule fired (the robot then carries on).
+        collisions: contact onsets counted by the twin.
+        fraction_ok: share of ticks without negative reinforcement.
+        longest_run: longest stretch without a failure, ticks.
+    """
+
+    map: str
+    ticks: int
+    negative_reinforcements: int
+    failures: int
+    collisions: int
+    fraction_ok: float
+    longest_run: int
+    policy_id: str
+
+
+def evaluate_policy(
+    pf: PolicyFile,
+    map_spec: MapSpec,
+    *,
+    minutes: float = 10.0,
+    seed: int = 0,
+    record: list[tuple[float, float, float]] | None = None,
+    hits: list[Any] | None = None,
+) -> EvalResult:
+    """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
+
+    The robot starts at the map's start ``seed % len(starts)`` and is never placed
+    again: a failure is counted and the policy carries on, as on a real floor.
+    """
+    policy = GreedyPolicy(pf)
+    x, y, h = map_spec.starts[seed % len(map_spec.starts)]
+    drv = SimDriver(map_spec, start=Pose.from_deg(x, y, h), rng=_twin_seed(10_000 + seed))
+    door = None
+    if pf.task == DOOR_TRAVERSAL:
+        if map_spec.door is None:
+            raise PolicyFileError(f"map {map_spec.name!r} has no door for a door policy")
+        door = DoorGeometry(map_spec.door.a, map_spec.door.b)
+    mon = TaskMonitor(pf.task, door)
+    mon.reset(Pose.from_deg(x, y, h))
+    n = round(minutes * 60.0 / TICK_S)
+    neg = failures = run = longest = 0
+    for _ in range(n):
+        obs = drv.observe_sync()
+        out = mon.step(obs)
+        neg += out.reward < 0
+        if record is not None:
+            record.append((obs.pose.x, obs.pose.y, obs.pose.heading))
+        if hits is not None:
+            hits.append(drv.twin.last_sonar_hits().copy())
+        if out.failed:
+            failures += 1
+            longest = max(longest, run)
+            run = 0
+            mon.streak = 0
+        else:
+            run += 1
+        if out.succeeded and pf.task == DOOR_TRAVERSAL:
+            # A crossed door: the next traversal starts from another start pose.
+            sx, sy, sh = map_spec.starts[(failures + run) % len(map_spec.starts)]
+            drv.place_sync(Pose.from_deg(sx, sy, sh))
+            mon.reset(Pose.from_deg(sx, sy, sh))
+            continue
+        drv.command_sync(policy.decide(obs))
+    longest = max(longest, run)
+    return EvalResult(
+        map=map_spec.name,
+        ticks=n,
+        negative_reinforcements=int(neg),
+        failures=failures,
+        collisions=int(drv.twin.collisions),
+        fraction_ok=1.0 - neg / n,
+        longest_run=longest,
+        policy_id=pf.policy_id,
+    )
+
+
+def _progress_line(learner: LearnerBase) -> None:
+    st = learner.status
+    m, s = divmod(int(st.robot_time_s), 60)
+    print(
+        f"[{learner.method} seed {learner.seed}] robot {m:3d} min {s:02d} s  "
+        f"stage {st.stage:8s} population {st.population:2d}  clean run {st.clean_run:5d}  "
+        f"generation {st.generation}",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def train_command(args: argparse.Namespace) -> int:
+    """``nomad-learn train``."""
+    resume = None
+    out_dir = args.out
+    if args.resume:
+        ckpt = Path(args.resume) / CHECKPOINT
+        resume = load_policy(ckpt, expect_task=args.task)
+        prov = resume.provenance
+        if prov.get("method") != args.method:
+            raise PolicyFileError(
+                f"{ckpt}: checkpoint of method {prov.get('method')!r}, not {args.method!r}"
+            )
+        out_dir = out_dir or args.resume
+    if out_dir is None:
+        out_dir = f"runs/{args.task}-{args.method}-{args.seed}"
+    seed = int(resume.provenance.get("seed", args.seed)) if resume else int(args.seed)
+    result = run_learning(
+        args.task,
+        args.method,
+        seed,
+        map_name=args.map,
+        max_minutes=float(args.max_minutes),
+        out_dir=out_dir,
+        resume=resume,
+        progress=None if args.quiet else _progress_line,
+    )
+    summary = asdict(result)
+    summary.pop("failures")
+    summary.pop("policy_file")
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        state = "converged" if result.converged else "did not converge"
+        lt = result.learning_time_s
+        extra = f" after {lt / 60:.1f} robot-minutes" if lt is not None else ""
+        print(f"{args.task} {args.method} seed {seed}: {state}{extra}; policy {result.policy}")
+    return 0
+
+
+def evaluate_command(args: argparse.Namespace) -> int:
+    """``nomad-learn evaluate``."""
+    pf = load_policy(args.policy)
+    spec = load_map(args.map or default_test_map(pf.task))
+    poses: list[tuple[float, float, float]] = []
+    hits: list[Any] = []
+    res = evaluate_policy(
+        pf,
+        spec,
+        minutes=float(args.minutes),
+        seed=int(args.seed),
+        record=poses if args.plot else None,
+        hits=hits if args.plot else None,
+    )
+    if args.plot:
+        from sim.plot import plot_run
+
+        plot_run(
+            spec,
+            poses,
+            hits[::3],
+            args.plot,
+            title=f"{pf.task} policy {pf.policy_id} in {spec.name}: "
+            f"{100 * res.fraction_ok:.1f} % clean, {res.collisions} collisions",
+        )
+    if args.json:
+        print(json.dumps(asdict(res)))
+    else:
+        print(
+            f"{spec.name}: {res.ticks} ticks, {100 * res.fraction_ok:.1f} % clean, "
+            f"{res.failures} failures, {res.collisions} collisions, "
+            f"longest run {res.longest_run}"
+        )
+    return 0
+
+
+__all__ = [
+    "WALL_FOLLOWING",
+    "EvalResult",
+    "RunResult",
+    "evaluate_policy",
+    "run_learning",
+]

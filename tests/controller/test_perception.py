@@ -1,0 +1,47 @@
+"""The perception model: deterministic fit, stable hash, strict loading."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.perception import (
+    Perception,
+    PerceptionError,
+    default_perception,
+    fit_perception,
+    scale_ranges,
+)
+
+
+def test_scaling_gives_near_readings_the_resolution() -> None:
+    s = scale_ranges([0.1, 0.15, 0.3, 1.0, 3.0, 6.0])
+    assert s.tolist() == pytest.approx([1.0, 1.0, 0.5, 0.15, 0.05, 0.05])
+
+
+def test_same_seed_same_model_and_round_trip(tmp_path: Path, small_perception: Perception) -> None:
+    rng = np.random.default_rng(0)
+    scans = rng.uniform(0.2, 4.0, size=(600, 16))
+    a = fit_perception(scans, np.random.default_rng(1), epochs=4)
+    b = fit_perception(scans, np.random.default_rng(1), epochs=4)
+    assert a.content_hash == b.content_hash
+    assert a.n_states == 220
+    small_perception.save(tmp_path / "m.msgpack")
+    back = Perception.load(tmp_path / "m.msgpack")
+    assert back.content_hash == small_perception.content_hash
+    assert np.array_equal(back.states(scans), small_perception.states(scans))
+    assert 0 <= back.state(scans[0]) < 220
+
+
+def test_bad_models_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(PerceptionError):
+        Perception.from_params({"layers": 2, "groups": "x"})
+    (tmp_path / "bad").write_bytes(b"\x00\x01")
+    with pytest.raises(PerceptionError):
+        Perception.load(tmp_path / "bad")
+
+
+def test_shipped_model_loads() -> None:
+    p = default_perception()
+    assert p.n_states == 220
+    assert len(p.content_hash) == 16

@@ -1,0 +1,77 @@
+"""Reinforcement and failure rule from what the robot senses."""
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.tasks import (
+    DOOR_TRAVERSAL,
+    WALL_FOLLOWING,
+    DoorGeometry,
+    TaskError,
+    TaskMonitor,
+    reinforcement,
+    right_wall_distance_m,
+)
+from drivers.base import Observation, Pose
+from drivers.sim import SimDriver
+
+ORIGIN = Pose(0.0, 0.0, 0.0)
+
+
+def obs(
+    sonar: float = 3.0, right: float = 0.3, pose: Pose = ORIGIN, bump: bool = False
+) -> Observation:
+    s = np.full(16, sonar)
+    s[12] = right
+    b = np.zeros(20, dtype=bool)
+    b[0] = bump
+    return Observation(sonar_m=s, bumpers=b, pose=pose, time_s=0.0)
+
+
+def test_sonar_estimate_matches_the_twins_truth_along_a_wall() -> None:
+    drv = SimDriver("training", start=Pose(2.0, 0.55, 0.0), seed=1, noise=False)
+    errs = []
+    for _ in range(30):
+        o = drv.observe_sync()
+        errs.append(abs(right_wall_distance_m(o.sonar_m) - drv.twin.right_wall_distance_m()))
+        drv.command_sync(0.0)
+    # Whole-inch quantisation of the ranges bounds the error.
+    assert max(errs) < 0.04
+
+
+def test_wall_band_and_bumper() -> None:
+    assert reinforcement(WALL_FOLLOWING, obs(right=0.3)) == 0.0  # 0.525 m from centre
+    assert reinforcement(WALL_FOLLOWING, obs(right=0.05)) == -1.0
+    assert reinforcement(WALL_FOLLOWING, obs(right=1.0)) == -1.0
+    assert reinforcement(WALL_FOLLOWING, obs(right=0.3, bump=True)) == -1.0
+
+
+def test_failure_after_five_negatives_or_a_bump() -> None:
+    mon = TaskMonitor(WALL_FOLLOWING)
+    outs = [mon.step(obs(right=1.5)) for _ in range(5)]
+    assert [o.failed for o in outs] == [False] * 4 + [True]
+    mon.reset()
+    assert not mon.step(obs(right=1.5)).failed
+    assert not mon.step(obs()).failed and mon.streak == 0
+    assert mon.step(obs(bump=True)).failed
+
+
+def test_door_traversal() -> None:
+    door = DoorGeometry((2.55, 3.5), (3.45, 3.5))
+    r = lambda p: reinforcement(DOOR_TRAVERSAL, obs(pose=p), door=door)  # noqa: E731
+    assert r(Pose(3.0, 2.0, math.pi / 2)) == 0.0  # facing the door, 1.5 m away
+    assert r(Pose(3.0, 2.0, -math.pi / 2)) == -1.0  # back to the door
+    assert r(Pose(3.0, 1.0, math.pi / 2)) == -1.0  # 2.5 m away
+    mon = TaskMonitor(DOOR_TRAVERSAL, door)
+    mon.reset(Pose(3.0, 2.0, math.pi / 2))
+    ys = np.arange(2.0, 4.7, 0.1)
+    outs = [mon.step(obs(pose=Pose(3.0, float(y), math.pi / 2))) for y in ys]
+    assert not any(o.failed for o in outs)
+    first = next(i for i, o in enumerate(outs) if o.succeeded)
+    assert ys[first] == pytest.approx(4.5, abs=0.051)  # 1 m past the door line
+    with pytest.raises(TaskError):
+        TaskMonitor(DOOR_TRAVERSAL)
+    with pytest.raises(TaskError):
+        reinforcement("juggling", obs())

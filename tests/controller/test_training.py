@@ -1,0 +1,127 @@
+"""The learners through the synchronous runner: relocation, checkpoints, resume."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.learner_api import LearnerSettings, OnlineLearner, Relocate, make_learner
+from controller.perception import Perception
+from controller.policy_file import load_policy
+from controller.training import CHECKPOINT, evaluate_policy, run_learning
+from drivers.base import Pose
+from drivers.sim import SimDriver
+from sim.maps import load_map
+
+
+def test_learner_is_push_style_and_relocates(small_perception: Perception) -> None:
+    spec = load_map("training")
+    learner = make_learner("wall-following", "rlga", 3, spec, perception=small_perception)
+    assert isinstance(learner, OnlineLearner)
+    drv = SimDriver(spec, seed=3)
+    relocations = 0
+    for _ in range(3000):
+        d = learner.act(drv.observe_sync())
+        if isinstance(d, Relocate):
+            relocations += 1
+            assert all(isinstance(p, Pose) for p in d.path)
+            drv.place_sync(d.pose)
+        else:
+            assert -40.0 <= d <= 40.0
+            drv.command_sync(d)
+    st = learner.status
+    assert relocations > 0 and st.ticks > 0 and st.robot_time_s == st.ticks * 0.3
+    assert st.generation > 0  # failures led to GA explorations
+    pf = learner.checkpoint()
+    assert pf.greedy.shape == (220,) and pf.perception_hash == small_perception.content_hash
+
+
+def test_same_seed_same_run(small_perception: Perception) -> None:
+    a = run_learning("wall-following", "rlga", 4, perception=small_perception, max_minutes=4)
+    b = run_learning("wall-following", "rlga", 4, perception=small_perception, max_minutes=4)
+    assert (a.ticks, a.generations, a.failures) == (b.ticks, b.generations, b.failures)
+
+
+def test_ttd_baseline_runs_trials(small_perception: Perception) -> None:
+    r = run_learning("wall-following", "ttd", 1, perception=small_perception, max_minutes=5)
+    assert not r.converged and r.robot_time_s >= 300.0
+    assert r.learning_time_s is None and r.detected_time_s is None
+
+
+def test_resume_continues_from_checkpoint(tmp_path: Path, small_perception: Perception) -> None:
+    first = run_learning(
+        "wall-following",
+        "rlga",
+        2,
+        perception=small_perception,
+        out_dir=tmp_path,
+        stop_after_ticks=700,
+    )
+    ckpt = load_policy(tmp_path / CHECKPOINT)
+    assert ckpt.learner_state is not None and ckpt.learner_state["ticks"] == first.ticks
+    second = run_learning(
+        "wall-following",
+        "rlga",
+        2,
+        perception=small_perception,
+        out_dir=tmp_path,
+        resume=ckpt,
+        stop_after_ticks=300,
+    )
+    assert second.ticks >= first.ticks + 300
+    again = load_policy(tmp_path / CHECKPOINT)
+    assert again.learner_state is not None and again.learner_state["ticks"] == second.ticks
+    # What was learnt before the stop is where the resumed run started from.
+    assert np.count_nonzero(again.q != ckpt.q) > 0
+
+
+def test_resume_after_kill_via_cli(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "controller.cli", "train", "--seed", "5", "--out", str(out)]
+    proc = subprocess.Popen([*cmd, "--quiet"], stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 20
+    while not (out / CHECKPOINT).exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed = load_policy(out / CHECKPOINT)  # atomic writes: never half a file
+    assert killed.learner_state is not None
+    t_killed = killed.provenance["robot_time_s"]
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "controller.cli",
+            "train",
+            "--resume",
+            str(out),
+            "--max-minutes",
+            str(t_killed / 60 + 3),
+            "--json",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    summary = json.loads(res.stdout)
+    assert summary["seed"] == 5
+    assert summary["robot_time_s"] >= t_killed + 1.0 or summary["converged"]
+
+
+def test_evaluate_counts_clean_ticks(small_perception: Perception) -> None:
+    spec = load_map("training")
+    learner = make_learner(
+        "wall-following", "rlga", 0, spec, LearnerSettings(), perception=small_perception
+    )
+    pf = learner.checkpoint()
+    ev = evaluate_policy(pf, load_map("test"), minutes=1.0)
+    assert ev.ticks == 200 and 0.0 <= ev.fraction_ok <= 1.0
+    assert ev.negative_reinforcements == round((1 - ev.fraction_ok) * 200)
