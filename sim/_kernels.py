@@ -61,6 +61,10 @@ def cast_sonar(
         oy = y + mount * sa
         # Walls wholly to the right of the cone's rightmost ray, or wholly to the left of
         # its leftmost, cannot meet any of its rays (the cone spans less than 180 deg).
+        # The apex of that test sits 2 * _T_BACK behind the mount point so that the cone
+        # also holds each ray's stretch behind the mount point (see _T_BACK).
+        cx0 = ox - 2.0 * _T_BACK * ca
+        cy0 = oy - 2.0 * _T_BACK * sa
         j0 = k * per_cone
         j1 = j0 + per_cone - 1
         rx = rays[j0, 0] * ch - rays[j0, 1] * sh
@@ -69,8 +73,8 @@ def cast_sonar(
         ly = rays[j1, 0] * sh + rays[j1, 1] * ch
         n_near = 0
         for w in range(n_walls):
-            p1x = walls[w, 0] - ox
-            p1y = walls[w, 1] - oy
+            p1x = walls[w, 0] - cx0
+            p1y = walls[w, 1] - cy0
             p2x = p1x + walls[w, 2]
             p2y = p1y + walls[w, 3]
             if rx * p1y - ry * p1x < 0.0 and rx * p2y - ry * p2x < 0.0:

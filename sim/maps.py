@@ -185,6 +185,12 @@ def parse_map(data: object, source: str = "map") -> MapSpec:
     door = None
     if "door" in data and data["door"] is not None:
         door = _door(data["door"], source)
+        for post, (px, py) in (("a", door.a), ("b", door.b)):
+            if not (xmin <= px <= xmax and ymin <= py <= ymax):
+                raise MapError(
+                    f"{source}: door.{post} at ({px}, {py}) is outside the walls' bounds "
+                    f"x {xmin}..{xmax}, y {ymin}..{ymax}"
+                )
     return MapSpec(name=name, walls=walls, starts=tuple(starts), door=door)
 
 

@@ -101,6 +101,7 @@ _DELETE = object()
         (("door", "c"), [0, 0], "door: unknown key 'c'"),
         (("door", "a"), [1, "x"], r"door.a\[1\] must be a number"),
         (("door", "b"), [1.2, 3.0], "are 0.200 m apart: the robot"),
+        (("door", "b"), [5.0, 3.0], r"door.b at \(5.0, 3.0\) is outside the walls' bounds"),
     ],
 )
 def test_each_bad_field_names_itself(path: tuple[Any, ...], value: Any, message: str) -> None:

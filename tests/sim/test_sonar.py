@@ -36,6 +36,23 @@ def test_kernel_matches_the_vectorised_reference(name: str) -> None:
         np.testing.assert_allclose(caster.ranges(x, y, h), caster.ranges_reference(x, y, h))
 
 
+def test_kernel_matches_reference_in_random_clutter() -> None:
+    # Random segments, many crossing or sharing end points: ties, occluded corners, walls
+    # touching the transducers.
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        pts = rng.choice(np.linspace(0.0, 5.0, 11), size=(30, 2))
+        walls = np.concatenate([pts[:-1], pts[1:]], axis=1)
+        walls = walls[np.hypot(walls[:, 2] - walls[:, 0], walls[:, 3] - walls[:, 1]) > 0]
+        caster = SonarCaster(walls)
+        for _ in range(30):
+            x, y = rng.uniform(0.0, 5.0, size=2)
+            h = rng.uniform(-math.pi, math.pi)
+            np.testing.assert_allclose(
+                caster.ranges(x, y, h), caster.ranges_reference(x, y, h), rtol=1e-12
+            )
+
+
 @pytest.mark.parametrize("name", ["training", "door"])
 def test_bumper_kernel_matches_reference_near_walls(name: str) -> None:
     spec = load_map(name)
