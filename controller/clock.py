@@ -21,7 +21,7 @@ import asyncio
 import contextlib
 import math
 from collections.abc import AsyncIterator
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from drivers.base import TICK_S
 
@@ -100,30 +100,43 @@ def _resolve(future: asyncio.Future[None]) -> None:
 class FastClock(Clock):
     """Virtual time that jumps straight to each deadline: no sleeping at all.
 
-    Each wait still yields to the event loop once, so that other tasks (a checkpoint
-    being written, a network link) make progress while the twin runs flat out.
+    Every ``yield_every`` waits it yields to the event loop once, so that other tasks (a
+    checkpoint being written, a network link, a cancellation) make progress while the
+    twin runs flat out. Not at every wait: one pass of the event loop costs about as much
+    as a fifth of a whole twin tick.
     """
 
     realtime = False
 
-    def __init__(self, start_s: float = 0.0) -> None:
+    def __init__(self, start_s: float = 0.0, *, yield_every: int = 16) -> None:
+        if yield_every < 1:
+            raise ValueError("yield_every must be >= 1")
         self._now = float(start_s)
+        self.yield_every = int(yield_every)
+        self._waits = 0
 
     def now(self) -> float:
         """The virtual time."""
         return self._now
 
     async def sleep_until(self, t: float) -> None:
-        """Jump to ``t`` (never backwards) and yield to the event loop once."""
-        self._now = max(self._now, float(t))
-        await asyncio.sleep(0)
+        """Jump to ``t`` (never backwards); now and then, yield to the event loop."""
+        if self.jump_to(t):
+            await asyncio.sleep(0)
+
+    def jump_to(self, t: float) -> bool:
+        """Jump to ``t`` without awaiting; True when it is time to yield to the loop."""
+        if t > self._now:
+            self._now = t
+        self._waits += 1
+        return self._waits % self.yield_every == 0
 
 
 class FakeClock(FastClock):
     """A fast clock for tests: :meth:`advance` fakes time spent working in a tick."""
 
     def __init__(self, start_s: float = 0.0) -> None:
-        super().__init__(start_s)
+        super().__init__(start_s, yield_every=1)
         self.waits: list[float] = []
 
     def advance(self, dt_s: float) -> None:
@@ -132,33 +145,29 @@ class FakeClock(FastClock):
             raise ValueError("time does not go backwards")
         self._now += dt_s
 
-    async def sleep_until(self, t: float) -> None:
+    def jump_to(self, t: float) -> bool:
         """Record the deadline waited for, then jump to it."""
         self.waits.append(float(t))
-        await super().sleep_until(t)
+        return super().jump_to(t)
 
 
-@dataclass(frozen=True, slots=True)
-class TickStart:
+class TickStart(NamedTuple):
     """When a tick began, against when it should have.
 
     Attributes:
-        index: the tick's slot on the deadline grid (0 for the first tick).
+        slot: the tick's slot on the deadline grid (0 for the first tick).
         deadline: when the tick was due, on the clock's time line.
         started: when it actually began.
         missed: grid slots skipped just before this tick because the loop was more
             than one period late (0 in a healthy loop).
+        lateness_s: how late the tick began (never negative).
     """
 
-    index: int
+    slot: int
     deadline: float
     started: float
     missed: int
-
-    @property
-    def lateness_s(self) -> float:
-        """How late the tick began (never negative)."""
-        return max(0.0, self.started - self.deadline)
+    lateness_s: float
 
 
 class Ticker:
@@ -178,6 +187,7 @@ class Ticker:
         self._t0: float | None = None
         self._k = -1
         self.missed_total = 0
+        self._fast = clock if isinstance(clock, FastClock) else None
 
     def deadline(self, index: int) -> float:
         """The deadline of grid slot ``index``."""
@@ -187,22 +197,30 @@ class Ticker:
 
     async def next(self) -> TickStart:
         """Wait for the next tick's deadline and say how late it began."""
-        if self._t0 is None:
-            self._t0 = self.clock.now()
+        clock = self.clock
+        t0 = self._t0
+        if t0 is None:
+            t0 = self._t0 = clock.now()
         k = self._k + 1
-        due = self.deadline(k)
-        await self.clock.sleep_until(due)
-        now = self.clock.now()
+        due = t0 + k * self.period_s
+        if self._fast is not None:
+            # Virtual time: no coroutine to wait on, only an occasional yield.
+            if self._fast.jump_to(due):
+                await asyncio.sleep(0)
+        else:
+            await clock.sleep_until(due)
+        now = clock.now()
         missed = 0
         if now - due > self.period_s:
             # Skip to the latest slot already due; the ones in between never happened.
-            latest = math.floor((now - self._t0) / self.period_s)
+            latest = math.floor((now - t0) / self.period_s)
             missed = latest - k
             k = latest
-            due = self.deadline(k)
+            due = t0 + k * self.period_s
         self._k = k
         self.missed_total += missed
-        return TickStart(index=k, deadline=due, started=now, missed=missed)
+        late = now - due
+        return TickStart(k, due, now, missed, late if late > 0.0 else 0.0)
 
     async def ticks(self) -> AsyncIterator[TickStart]:
         """Tick forever (the caller decides when to stop)."""

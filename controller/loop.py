@@ -20,13 +20,14 @@ Nothing here blocks: sinks only enqueue, and checkpoints are written by
 from __future__ import annotations
 
 import asyncio
+import gc
 import inspect
 import logging
 import math
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, cast, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -66,9 +67,11 @@ Sink = Callable[["TickRecord"], None]
 TickHook = Callable[["ControlLoop"], Awaitable[None] | None]
 
 
-@dataclass(frozen=True, slots=True)
-class TickRecord:
+class TickRecord(NamedTuple):
     """What happened in one tick (sent to every sink).
+
+    A named tuple: immutable, and built every tick at a fraction of a frozen
+    dataclass's cost (the fast twin ticks in about 60 us).
 
     Attributes:
         tick: ticks run by this loop before this one.
@@ -169,10 +172,12 @@ class ControlLoop:
         self._ticker = Ticker(clock, self.period_s)
         self._stop_requested: str | None = None
         self._retracer: Retracer | None = None
-        self._moving = False  # False once stop() was commanded, until the next command
         self._bumper_latched = False
         self._overrun_latched = False
         self._brain_id_cache: tuple[int, str] = (0, "")
+        self._brain_kind: tuple[int, bool] = (0, False)
+        self._realtime = bool(clock.realtime)
+        self._has_link_state = hasattr(type(driver), "link_up")
 
     # ------------------------------------------------------------------ public
 
@@ -218,7 +223,8 @@ class ControlLoop:
     async def _tick(self, start: TickStart) -> None:
         stats = self.stats
         lateness = start.lateness_s
-        stats.max_lateness_s = max(stats.max_lateness_s, lateness)
+        if lateness > stats.max_lateness_s:
+            stats.max_lateness_s = lateness
         events: list[str] = []
         if start.missed:
             stats.missed_ticks += start.missed
@@ -233,13 +239,16 @@ class ControlLoop:
 
         for hook in self.on_tick_start:
             result = hook(self)
-            if inspect.isawaitable(result):
+            if result is not None and inspect.isawaitable(result):
                 await result
 
         record: TickRecord | None = None
         try:
-            async with self.clock.watchdog(start.deadline + self.period_s):
-                work = await self._work(start, events)
+            if self._realtime:
+                async with self.clock.watchdog(start.deadline + self.period_s):
+                    work = await self._work(lateness, events)
+            else:
+                work = await self._work(lateness, events)
         except TimeoutError:
             # The watchdog cut a tick stuck in an await (a serial reply that never came).
             await self._stop_for_overrun(start, late_by_s=self.clock.now() - start.deadline)
@@ -258,13 +267,13 @@ class ControlLoop:
         if record is not None:
             self._publish(record)
 
-    async def _work(self, start: TickStart, events: list[str]) -> TickRecord:
+    async def _work(self, lateness: float, events: list[str]) -> TickRecord:
         """Observe, decide, command: the body of a tick."""
         tick = self.stats.ticks
         robot_time_s = tick * self.period_s
         obs = await self.driver.observe()
         bumped = obs.bumped
-        if not getattr(self.driver, "link_up", True):
+        if self._has_link_state and not self.driver.link_up:  # type: ignore[attr-defined]
             # A body that lost its link hands back its last observation: acting or
             # learning on it would be acting blind.
             await self._link_down(tick)
@@ -278,7 +287,7 @@ class ControlLoop:
                 obs.sonar_m,
                 bumped,
                 self._policy_id(),
-                start.lateness_s,
+                lateness,
                 ("link_down",),
             )
         if self._link_down_since is not None:
@@ -305,27 +314,35 @@ class ControlLoop:
                     obs.sonar_m,
                     bumped,
                     self._policy_id(),
-                    start.lateness_s,
+                    lateness,
                 )
             self._finish_retrace(tick)
 
         brain = self.brain
         state: int | None = None
         reward: float | None = None
-        if isinstance(brain, LearnerBrain):
-            decision = brain.act(obs)
-            status = brain.status
+        if self._is_learner(brain):
+            decision = cast(LearnerBrain, brain).act(obs)
+            status = cast(LearnerBrain, brain).status
             state = _opt_int(getattr(status, "state", None))
             reward = _opt_float(getattr(status, "reward", None))
             stage = str(getattr(status, "stage", "learn"))
         else:
-            decision = brain.decide(obs)
+            decision = cast(PolicyBrain, brain).decide(obs)
             state = self._policy_state(brain, obs)
             reward = None if self.reward_fn is None else float(self.reward_fn(obs))
             stage = "run"
 
         if isinstance(decision, (int, float)):
-            action = await self._command_safely(float(decision), bumped, tick, events)
+            if bumped or self._bumper_latched:
+                action = await self._command_safely(float(decision), bumped, tick, events)
+            else:
+                # The common case, inline: a coroutine call is a measurable share of
+                # a fast twin tick.
+                action = clip_turn(decision)
+                if action != action:  # NaN
+                    raise ValueError(f"the brain chose a turn rate of {decision!r} deg/s")
+                await self.driver.command(action)
         else:
             action = None
             await self._relocate(decision, obs, tick, events)
@@ -339,7 +356,7 @@ class ControlLoop:
             obs.sonar_m,
             bumped,
             self._policy_id(),
-            start.lateness_s,
+            lateness,
         )
 
     async def _command_safely(
@@ -370,7 +387,6 @@ class ControlLoop:
         if not math.isfinite(turn):
             raise ValueError(f"the brain chose a turn rate of {turn_deg_s!r} deg/s")
         await self.driver.command(turn)
-        self._moving = True
         return turn
 
     async def _relocate(self, request: Any, obs: Observation, tick: int, events: list[str]) -> None:
@@ -423,7 +439,6 @@ class ControlLoop:
 
     async def _stop(self) -> None:
         await self.driver.stop()
-        self._moving = False
 
     async def _link_down(self, tick: int) -> None:
         now = self.clock.now()
@@ -470,7 +485,6 @@ class ControlLoop:
                 extra={"event": "stop_failed"},
             )
             raise
-        self._moving = False
         log.info(
             "loop ended after %d ticks (%s): robot stopped; %d overruns, %d missed ticks, "
             "%d bumper stops, max lateness %.1f ms",
@@ -497,6 +511,13 @@ class ControlLoop:
                         extra={"event": "sink_error", "tick": record.tick},
                     )
 
+    def _is_learner(self, brain: Any) -> bool:
+        # Cached per brain: a runtime Protocol isinstance check costs more than a tick
+        # of the fast twin's own bookkeeping.
+        if self._brain_kind[0] != id(brain):
+            self._brain_kind = (id(brain), callable(getattr(brain, "act", None)))
+        return self._brain_kind[1]
+
     def _policy_id(self) -> str:
         brain = self.brain
         key = id(brain)
@@ -520,10 +541,7 @@ class ControlLoop:
 
 
 def _with_events(record: TickRecord, events: list[str], *, stopped: bool) -> TickRecord:
-    from dataclasses import replace
-
-    return replace(
-        record,
+    return record._replace(
         events=tuple(dict.fromkeys((*record.events, *events))),
         action_deg_s=None if stopped else record.action_deg_s,
     )
@@ -535,6 +553,18 @@ def _opt_int(value: Any) -> int | None:
 
 def _opt_float(value: Any) -> float | None:
     return None if value is None else float(value)
+
+
+def freeze_startup_objects() -> None:
+    """Move every object alive now out of the garbage collector's sight.
+
+    Call once, after start-up and before the loop runs. The maps, the perception model,
+    the physics world and the compiled kernels live for the whole run; left in the
+    collector's generations, each full collection walks them all again, a pause of
+    milliseconds every few thousand ticks (and a tenth of the fast twin's throughput).
+    """
+    gc.collect()
+    gc.freeze()
 
 
 class CheckpointWriter:

@@ -54,6 +54,12 @@ def register(subparsers: Any) -> None:
         help="learning task",
     )
     parser.add_argument("--method", default="rlga", choices=("rlga", "ttd"), help="learning method")
+    parser.add_argument(
+        "--brain",
+        choices=("learner", "table"),
+        help="learner: an online learner acting and learning (default in real time); "
+        "table: bench sim's state-lookup policy (default with --fast)",
+    )
     parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
@@ -66,6 +72,7 @@ def handler(args: argparse.Namespace) -> int:
     ticks = args.ticks if args.ticks is not None else (5000 if args.fast else 200)
     if ticks < 1:
         raise NomadLearnError("--ticks must be at least 1")
+    brain = args.brain or ("table" if args.fast else "learner")
     result = asyncio.run(
         bench_loop(
             ticks,
@@ -74,6 +81,7 @@ def handler(args: argparse.Namespace) -> int:
             task=args.task,
             method=args.method,
             seed=args.seed,
+            brain=brain,
         )
     )
     if args.json:
@@ -99,6 +107,47 @@ class _Timing:
         self.lateness_s.append(record.lateness_s)
 
 
+class TablePolicy:
+    """``bench sim``'s brain: the perception state, a random action per state, and a
+    relocation to the next map start on a bumper contact."""
+
+    def __init__(self, map_spec: Any, rng: np.random.Generator) -> None:
+        from controller.learner_api import Relocate
+        from drivers.base import Pose
+
+        self._relocate = Relocate
+        self._state_of = _state_lookup(rng)
+        self._table = np.linspace(-40.0, 40.0, 9)[rng.integers(0, 9, size=1024)]
+        self._starts = [Pose.from_deg(*s) for s in map_spec.starts]
+        self._relocations = 0
+
+    def act(self, obs: Any) -> Any:
+        """The table's turn, or a relocation after a contact."""
+        if obs.bumped:
+            self._relocations += 1
+            return self._relocate(self._starts[self._relocations % len(self._starts)])
+        return float(self._table[self._state_of(obs.sonar_m)])
+
+    @property
+    def status(self) -> None:
+        """No learner status."""
+        return None
+
+
+def _state_lookup(rng: np.random.Generator) -> Any:
+    """The shipped perception model's lookup (or ``bench sim``'s stand-in without it)."""
+    from sim.errors import NomadLearnError
+
+    try:
+        from controller.perception import default_perception
+
+        return default_perception().state
+    except (ImportError, NomadLearnError):
+        from controller.commands.bench_sim import _StandInLookup
+
+        return _StandInLookup(rng).state
+
+
 async def bench_loop(
     ticks: int,
     *,
@@ -107,62 +156,82 @@ async def bench_loop(
     task: str = "wall-following",
     method: str = "rlga",
     seed: int = 0,
+    brain: str = "learner",
 ) -> dict[str, Any]:
-    """Run the loop on the twin with an online learner; return the figures."""
+    """Run the loop on the twin; return the figures.
+
+    ``brain`` is ``"learner"`` (an online learner, acting and learning each tick) or
+    ``"table"`` (:class:`TablePolicy`, the per-tick work ``bench sim`` times).
+    """
     from controller.clock import Clock, FastClock, RealClock
     from controller.learner_api import make_learner
-    from controller.loop import ControlLoop
+    from controller.loop import ControlLoop, freeze_startup_objects
     from drivers.sim import SimDriver
     from sim.maps import load_map
 
     map_spec = load_map(map_name)
-    learner = make_learner(task, method, seed, map_spec)
+    learner: Any = None
+    if brain == "learner":
+        learner = make_learner(task, method, seed, map_spec)
+        chosen: Any = learner
+    else:
+        chosen = TablePolicy(map_spec, np.random.default_rng(seed))
     driver = SimDriver(map_spec, seed=seed)
     clock: Clock = FastClock() if fast else RealClock()
     timing = _Timing()
     load_before = os.getloadavg()
+    # The fast figure is throughput alone: no per-tick timing to weigh it down.
     loop = ControlLoop(
         driver,
         clock,
-        learner,
-        sinks=[timing.sink],
-        on_tick_start=[timing.on_tick_start],
+        chosen,
+        sinks=[] if fast else [timing.sink],
+        on_tick_start=[] if fast else [timing.on_tick_start],
         max_ticks=ticks,
     )
+    # Warm up on a throwaway twin first, as bench sim does: the compiled sonar kernels
+    # load on first use, and that is not the loop's cost.
+    warm = SimDriver(map_spec, seed=seed)
+    warm_brain = TablePolicy(map_spec, np.random.default_rng(seed))
+    async with warm:
+        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200).run()
+    freeze_startup_objects()
     async with driver:
         t0 = time.perf_counter()
         stats = await loop.run()
         wall_s = time.perf_counter() - t0
     load_after = os.getloadavg()
-    lateness_ms = np.asarray(timing.lateness_s) * 1000.0
-    work_ms = np.asarray(timing.work_s) * 1000.0
-    status = learner.status
+    lateness_ms = np.asarray(timing.lateness_s or [0.0]) * 1000.0
+    work_ms = np.asarray(timing.work_s or [0.0]) * 1000.0
     result: dict[str, Any] = {
         "clock": "fast" if fast else "real",
+        "brain": brain,
         "ticks": stats.ticks,
         "wall_s": round(wall_s, 3),
         "ticks_per_s": round(stats.ticks / wall_s, 1),
         "missed_ticks": stats.missed_ticks,
         "overruns": stats.overruns,
-        "work_p50_ms": _pct(work_ms, 50),
-        "work_p99_ms": _pct(work_ms, 99),
-        "work_max_ms": round(float(work_ms.max()), 3),
-        "learner": {
-            "task": task,
-            "method": method,
-            "stage": status.stage,
-            "ticks": status.ticks,
-            "generation": status.generation,
-            "relocations": stats.relocations,
-        },
+        "relocations": stats.relocations,
         "map": map_name,
         "seed": seed,
         "load_avg_1m": [round(load_before[0], 2), round(load_after[0], 2)],
         "cpus": os.cpu_count(),
         "python": sys.version.split()[0],
     }
+    if learner is not None:
+        status = learner.status
+        result["learner"] = {
+            "task": task,
+            "method": method,
+            "stage": status.stage,
+            "ticks": status.ticks,
+            "generation": status.generation,
+        }
     if not fast:
         result.update(
+            work_p50_ms=_pct(work_ms, 50),
+            work_p99_ms=_pct(work_ms, 99),
+            work_max_ms=round(float(work_ms.max()), 3),
             lateness_p50_ms=_pct(lateness_ms, 50),
             lateness_p99_ms=_pct(lateness_ms, 99),
             lateness_max_ms=round(float(lateness_ms.max()), 3),
@@ -183,7 +252,4 @@ def _print_text(r: dict[str, Any]) -> None:
             f"tick work p99 {r['work_p99_ms']} ms (load {r['load_avg_1m']})"
         )
     else:
-        print(
-            f"{r['ticks']} fast ticks in {r['wall_s']} s: {r['ticks_per_s']} ticks/s "
-            f"(tick work p50 {r['work_p50_ms']} ms)"
-        )
+        print(f"{r['ticks']} fast ticks in {r['wall_s']} s: {r['ticks_per_s']} ticks/s")

@@ -17,7 +17,7 @@ async def test_deadlines_do_not_drift_over_10000_ticks() -> None:
         # Work of varying length inside each tick, always shorter than a period.
         clock.advance(0.001 * (k % 250))
     last = starts[-1]
-    assert last.index == 9_999
+    assert last.slot == 9_999
     # Deadline k is t0 + k * period exactly: no accumulated sleep error.
     assert last.deadline == pytest.approx(1000.0 + 9_999 * 0.3, abs=1e-9)
     assert all(s.missed == 0 for s in starts)
@@ -33,10 +33,10 @@ async def test_a_tick_later_than_one_period_skips_its_slot() -> None:
     clock.advance(0.75)  # the work of tick 0 ran past the deadlines at 0.3 and 0.6
     late = await ticker.next()
     assert late.missed == 1
-    assert late.index == 2
+    assert late.slot == 2
     assert late.lateness_s == pytest.approx(0.15)
     following = await ticker.next()
-    assert following.index == 3 and following.deadline == pytest.approx(0.9)
+    assert following.slot == 3 and following.deadline == pytest.approx(0.9)
     assert ticker.missed_total == 1
 
 
