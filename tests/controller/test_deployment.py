@@ -294,3 +294,24 @@ async def test_committed_policy_survives_a_restart(
     ) as robot:
         answer = await robot.send(robot.sign(policy(model, 30.0), 7))
         assert answer["code"] == "stale-version", answer
+
+
+async def test_a_flood_of_garbage_leaves_the_loop_on_time_and_deployments_working(
+    mosquitto: Any, keys: dict[str, Path], model: Perception
+) -> None:
+    rng = np.random.default_rng(7)
+    async with running_robot(mosquitto.url, keys, model) as robot:
+        async with robot.operator.client() as op:
+            for _ in range(300):
+                junk = rng.bytes(int(rng.integers(0, 4000)))
+                await op.publish("nomad/r1/deploy", junk, qos=0)
+        # The robot rejects what it can take in and drops the rest unread (its incoming
+        # queue is bounded); once the flood has passed, deployments work as before.
+        seen = -1
+        while robot.manager.counters.received != seen:
+            seen = robot.manager.counters.received
+            await asyncio.sleep(0.2)
+        answer = await robot.send(robot.sign(policy(model, -60.0), 1))
+        assert answer["status"] == "accepted", answer
+        assert robot.manager.counters.by_code.get("malformed", 0) > 0
+        robot.healthy()
