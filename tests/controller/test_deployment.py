@@ -33,9 +33,9 @@ from drivers.sim import SimDriver
 
 PERIOD_S = 0.05
 ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
-# Open floor of the training map, facing the west wall 1.8 m away: driving straight
-# bumps it within about 40 ticks, circling on the spot never touches anything.
-START = Pose(2.0, 3.0, math.pi)
+# Open floor of the training map, facing the west wall 1 m away: driving straight bumps
+# it within about 20 ticks, circling on the spot (0.37 m swept radius) touches nothing.
+START = Pose(1.0, 3.0, math.pi)
 
 
 def perception(n_states: int, seed: int) -> Perception:

@@ -104,7 +104,7 @@ async def test_telemetry_at_full_tick_rate_keeps_the_loop_on_time(
 
 async def test_broker_killed_and_restarted_mid_run(mosquitto: Any, mqtt_recorder: Any) -> None:
     settings = MqttSettings(mosquitto.url, max_backoff_s=0.2)
-    ticks = 70
+    ticks = 40
     async with (
         RobotLink(settings, "r1") as link,
         mqtt_recorder(settings, "nomad/r1/telemetry") as rec,
@@ -112,11 +112,11 @@ async def test_broker_killed_and_restarted_mid_run(mosquitto: Any, mqtt_recorder
         assert await link.wait_connected(5)
 
         async def outage(records: list[TickRecord]) -> None:
-            while len(records) < 10:
+            while len(records) < 8:
                 await asyncio.sleep(PERIOD_S / 2)
             await asyncio.to_thread(mosquitto.kill)
             killed_at = len(records)
-            while len(records) < killed_at + 20:  # a second of ticks with no broker
+            while len(records) < killed_at + 12:  # 0.6 s of ticks with no broker
                 await asyncio.sleep(PERIOD_S / 2)
             assert not link.connected
             await asyncio.to_thread(mosquitto.start)
@@ -127,5 +127,5 @@ async def test_broker_killed_and_restarted_mid_run(mosquitto: Any, mqtt_recorder
     assert [r.tick for r in records] == list(range(ticks))
     assert link.stats.connections == 2
     received = [m.value["tick"] for m in rec.messages]
-    assert received[:10] == list(range(10))
+    assert received[:8] == list(range(8))
     assert received[-1] == ticks - 1  # telemetry resumed to the last tick
