@@ -1,4 +1,4 @@
-"""The Nomad 200 sonar ring, cast as one vectorised ray-segment intersection.
+"""The Nomad 200 sonar ring: 16 cones cast against the map's walls.
 
 Each of the 16 Polaroid transducers is modelled as a cone of ``SONAR_CONE_DEG`` sampled by
 ``RAYS_PER_CONE`` rays from its mounting point on the body. A ray returns an echo only if
@@ -12,7 +12,20 @@ Noise, drop-outs, clamping and quantisation to whole inches are applied by
 :func:`quantise_readings`, from a ``numpy.random.Generator``.
 
 The per-tick path runs compiled kernels (:mod:`sim._kernels`); the vectorised numpy
-functions here are their readable reference, and the tests hold the two to each other.
+functions here (one intersection of all rays with all walls) are their readable
+reference, and the tests hold the two to each other.
+
+Five rays suffice: the edge rays lie on the cone's edges, so whether a wall can echo at
+all is decided exactly, and the nearest echoing ray is within 3.1 deg of the wall's
+normal, which overstates the range by at most 0.15 %, well under the 1 % noise.
+
+What is approximate, knowingly: the beam is a uniform 25 deg cone (no lobes, no
+range-dependent sensitivity); specular loss is all-or-nothing at 22.5 deg; corners and
+edges echo at full strength at any range up to the maximum; there is no multipath (a
+lost pulse never returns by a second bounce), no cross-talk between transducers and no
+echo from the floor; all 16 fire at the same instant at the end of the tick, where the
+robot fires them in sequence while moving; walls are perfect, infinitely thin planes;
+noise is independent from reading to reading.
 """
 
 from __future__ import annotations
