@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import os
+import signal
+import subprocess
+import sys
 import time
 from types import SimpleNamespace
 from typing import Any
@@ -226,3 +230,49 @@ async def test_the_shipped_broker_config_serves_robots_on_both_listeners(
         with pytest.raises(aiomqtt.MqttError):  # anonymous is refused there too
             async with fast(broker.url).client():
                 pass
+
+
+ROBOT_PROCESS = """
+import asyncio, sys
+from controller.mqtt_link import MqttSettings, RobotLink
+
+async def main():
+    settings = MqttSettings.from_sources(sys.argv[1], ca_file=sys.argv[2])
+    async with RobotLink(settings, "r2") as link:
+        await link.wait_connected(5)
+        print("up", flush=True)
+        await asyncio.Event().wait()
+
+asyncio.run(main())
+"""
+
+
+async def test_will_passes_the_acl_when_a_robot_process_is_killed(
+    shipped_mosquitto: Any, mqtt_recorder: Any
+) -> None:
+    broker = shipped_mosquitto
+    viewer = fast(broker.url, username="viewer", password="v-secret")
+    env = {**os.environ, "MQTT_USERNAME": "r2", "MQTT_PASSWORD": "r2-secret"}
+    url = f"mqtts://127.0.0.1:{broker.tls_port}"
+    async with mqtt_recorder(viewer, "nomad/r2/status") as rec:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", ROBOT_PROCESS, url, str(broker.tls_files["ca"])],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        try:
+            assert proc.stdout is not None
+            line = await asyncio.wait_for(asyncio.to_thread(proc.stdout.readline), 10)
+            assert line.strip() == b"up", proc.stderr.read() if proc.stderr else b""
+            await rec.wait_for(lambda r: r.values("nomad/r2/status") == ["online"])
+            proc.send_signal(signal.SIGKILL)
+            await asyncio.to_thread(proc.wait, 5)
+            await rec.wait_for(lambda r: r.values("nomad/r2/status")[-1:] == ["lost"])
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            for stream in (proc.stdout, proc.stderr):
+                if stream:
+                    stream.close()
