@@ -27,7 +27,7 @@ from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Protocol, Self
+from typing import TYPE_CHECKING, Any, Self
 from urllib.parse import urlsplit
 
 import aiomqtt
@@ -238,18 +238,6 @@ def pack(value: Any) -> bytes:
 def unpack(data: bytes) -> Any:
     """Decode a payload from the wire (raises on garbage)."""
     return msgpack.unpackb(data, raw=False)
-
-
-class _TickRecordLike(Protocol):
-    tick: int
-    robot_time_s: float
-    state: int
-    action_deg_s: float
-    reward: float
-    stage: str
-    bumped: bool
-    policy_id: str | None
-    lateness_s: float
 
 
 def telemetry_payload(record: Any, *, dropped: int = 0) -> dict[str, Any]:
