@@ -96,7 +96,7 @@ def plot_run(
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_title(title or f"{map_spec.name}: {len(poses)} ticks")
-        ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+        ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7)
         fig.tight_layout()
         fig.savefig(out, dpi=dpi)
     finally:
