@@ -59,3 +59,17 @@ def test_same_seed_same_readings() -> None:
         b.command_sync(10.0 * math.sin(k))
         oa, ob = a.observe_sync(), b.observe_sync()
         assert (oa.sonar_m == ob.sonar_m).all() and oa.pose == ob.pose
+
+
+def test_twin_constants_agree_with_the_driver_interface() -> None:
+    # sim cannot import drivers (imports flow one way), so the twin keeps its own copies.
+    import drivers.base as base
+    import sim.sonar as sonar
+    import sim.twin as twin
+
+    assert twin.TICK_S == base.TICK_S
+    assert twin.LINEAR_SPEED_M_S == base.LINEAR_SPEED_M_S
+    assert twin.MAX_TURN_DEG_S == base.MAX_TURN_DEG_S
+    assert twin.N_BUMPERS == base.N_BUMPERS
+    assert sonar.N_SONARS == base.N_SONARS
+    assert sonar.SONAR_SPACING_DEG == base.SONAR_SPACING_DEG
