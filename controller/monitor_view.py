@@ -39,6 +39,7 @@ class MonitorState:
     checkpoint_count: int = 0
     deploy_results: list[dict[str, Any]] = field(default_factory=list)
     garbage: int = 0
+    events: dict[str, int] = field(default_factory=dict)
     _arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=WINDOW_TICKS))
     _rewards: deque[float] = field(default_factory=lambda: deque(maxlen=WINDOW_TICKS))
     _lateness: deque[float] = field(default_factory=lambda: deque(maxlen=WINDOW_TICKS))
@@ -78,6 +79,9 @@ class MonitorState:
         reward = value.get("reward")
         if isinstance(reward, int | float):
             self._rewards.append(float(reward))
+        for event in value.get("events") or ():
+            if isinstance(event, str):
+                self.events[event] = self.events.get(event, 0) + 1
         lateness = value.get("lateness_s")
         if isinstance(lateness, int | float):
             self._lateness.append(float(lateness))
@@ -128,6 +132,7 @@ class MonitorState:
             "telemetry_dropped_by_robot": last.get("dropped"),
             "checkpoints": self.checkpoint_count,
             "checkpoint_bytes": self.checkpoint_bytes,
+            "safety_events": dict(self.events),
             "deploy_results": list(self.deploy_results),
             "undecodable_messages": self.garbage,
         }
@@ -171,6 +176,8 @@ def render(state: MonitorState) -> Group:
         f"{'-' if neg is None else f'{100 * neg:.1f} %'} of the last {WINDOW_TICKS} ticks",
     )
     table.add_row("worst lateness", f"{_fmt(s['max_lateness_s'], '.4f')} s")
+    events = ", ".join(f"{k} x{v}" for k, v in sorted(s["safety_events"].items()))
+    table.add_row("safety events", events or "none")
     table.add_row("active policy", _fmt(s["policy_id"]))
     table.add_row(
         "telemetry",

@@ -254,6 +254,7 @@ def telemetry_payload(record: Any, *, dropped: int = 0) -> dict[str, Any]:
         "bumped": bool(getattr(record, "bumped", False)),
         "policy_id": getattr(record, "policy_id", None),
         "lateness_s": float(getattr(record, "lateness_s", 0.0)),
+        "events": [str(e) for e in getattr(record, "events", ())],
         "dropped": dropped,
     }
 

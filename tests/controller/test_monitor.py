@@ -51,13 +51,15 @@ def test_state_derives_rates_gaps_and_results() -> None:
     for tick in (*range(10), 12):  # ticks 10 and 11 never arrived
         clock.t = 0.3 * tick
         state.on_message("nomad/r1/telemetry", telemetry(tick, reward=-1.0 if tick < 3 else 0.0))
+    state.on_message("nomad/r1/telemetry", {**telemetry(13), "events": ["bumper_stop"]})
     state.on_message("nomad/r1/deploy/result", {"status": "rejected", "reason": "x", "version": 3})
     state.on_message("nomad/r1/telemetry", b"garbage")
     state.on_message("nomad/r2/telemetry", telemetry(99))  # another robot: ignored
     s = state.summary()
-    assert s["status"] == "online" and s["tick"] == 12 and s["missed_ticks"] == 2
-    assert s["tick_rate_hz"] == pytest.approx(10 / 3.6, rel=1e-3)
-    assert s["negative_rate"] == pytest.approx(3 / 11, rel=1e-3)
+    assert s["status"] == "online" and s["tick"] == 13 and s["missed_ticks"] == 2
+    assert s["tick_rate_hz"] == pytest.approx(11 / 3.6, rel=1e-3)
+    assert s["negative_rate"] == pytest.approx(3 / 12, rel=1e-3)
+    assert s["safety_events"] == {"bumper_stop": 1}
     assert s["deploy_results"][0]["status"] == "rejected"
     assert s["undecodable_messages"] == 1
     console = Console(width=100, record=True)
