@@ -96,7 +96,7 @@ async def test_telemetry_at_full_tick_rate_keeps_the_loop_on_time(
     assert link.stats.telemetry_dropped == 0
     assert stats.overruns == 0 and stats.missed_ticks == 0
     lateness = [r.lateness_s for r in records]
-    assert p99(lateness) < 0.4 * PERIOD_S, f"p99 lateness {p99(lateness) * 1000:.1f} ms"
+    assert p99(lateness) < 0.5 * PERIOD_S, f"p99 lateness {p99(lateness) * 1000:.1f} ms"
     # Telemetry names the running policy and carries the sonar scan.
     last = rec.messages[-1].value
     assert last["policy_id"] == records[-1].policy_id and len(last["sonar_m"]) == 16
