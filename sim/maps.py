@@ -33,6 +33,8 @@ ROBOT_RADIUS_M = 0.225  # Nomad 200 base: 18 in diameter
 # start pressed against a wall is refused rather than counted as a collision at t=0).
 START_CLEARANCE_M = ROBOT_RADIUS_M + 0.01
 _KEYS = ("name", "walls", "starts", "door")
+# Coordinates beyond this are a unit mistake (millimetres?), not a building.
+_MAX_ABS = 10_000.0
 
 
 class MapError(NomadLearnError):
@@ -235,6 +237,10 @@ def _numbers(raw: object, n: int, field: str, shape: str, source: str) -> tuple[
             raise MapError(f"{source}: {field}[{k}] must be a number, got {_kind(v)}")
         if not math.isfinite(v):
             raise MapError(f"{source}: {field}[{k}] must be a finite number, got {v}")
+        if abs(v) > _MAX_ABS and "heading" not in shape:
+            raise MapError(
+                f"{source}: {field}[{k}] = {float(v)} is beyond {_MAX_ABS:.0f} m: give metres"
+            )
         out.append(float(v))
     return tuple(out)
 

@@ -9,6 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sim.errors import NomadLearnError
 from sim.maps import BUILTIN_MAPS, ROBOT_RADIUS_M, MapError, load_map, nearest_wall, parse_map
@@ -91,6 +93,7 @@ _DELETE = object()
         (("walls", 2, 1), True, r"walls\[2\]\[1\] must be a number, got a boolean"),
         (("walls", 0, 3), math.inf, r"walls\[0\]\[3\] must be a finite number"),
         (("walls", 3), [1, 1, 1, 1], r"walls\[3\] has zero length"),
+        (("walls", 1, 2), 4000000, r"walls\[1\]\[2\] = 4000000.0 is beyond 10000 m"),
         (("starts",), "here", "'starts' must be a non-empty list"),
         (("starts", 0), [1, 1], r"starts\[0\] must be \[x, y, heading_deg\]"),
         (("starts", 0, 2), math.nan, r"starts\[0\]\[2\] must be a finite number"),
@@ -118,3 +121,22 @@ def test_good_map_parses() -> None:
     spec = parse_map(copy.deepcopy(GOOD))
     assert spec.door is not None and spec.door.centre == (1.5, 3.0)
     assert spec.bounds == (0.0, 0.0, 4.0, 3.0)
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.floats() | st.integers() | st.text(max_size=5),
+    lambda children: (
+        st.lists(children, max_size=5)
+        | st.dictionaries(st.sampled_from(["name", "walls", "starts", "door", "a", "b"]), children)
+    ),
+    max_leaves=30,
+)
+
+
+@given(st.dictionaries(st.sampled_from(["name", "walls", "starts", "door"]), _json) | _json)
+@settings(max_examples=300, deadline=None)
+def test_any_json_value_is_a_map_or_a_map_error(data: Any) -> None:
+    try:
+        parse_map(data, "fuzz.json")
+    except MapError as exc:
+        assert str(exc).startswith("fuzz.json: ")
