@@ -8,10 +8,12 @@ byte for byte as on the robot. The pty's path (or ``--link``) is the only line o
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
 import signal
+import statistics
 import sys
 from pathlib import Path
 from typing import Any
@@ -58,6 +60,14 @@ def register(subparsers: Any) -> None:
         help="also make PATH a symbolic link to the pty (a stable name, as /dev/serial/by-id/)",
     )
     serve.add_argument(
+        "--record",
+        metavar="FILE",
+        help=(
+            "on exit, write every motion command received (turn deg/s, null = stop) as "
+            "JSON, in the format of `run --record`; the first null is the host's st at connect"
+        ),
+    )
+    serve.add_argument(
         "--no-noise", action="store_true", help="noise-free sonars (deterministic replies)"
     )
     serve.set_defaults(func=handler)
@@ -80,6 +90,7 @@ def handler(args: argparse.Namespace) -> int:
     x, y, heading_deg = map_spec.starts[args.start]
     twin.place(x, y, math.radians(heading_deg))
     robot = VirtualNomad200(twin, scout=args.scout)
+    robot.track_wall = args.record is not None
     master_fd, slave_fd, slave_path = open_pty()
     link = Path(args.link) if args.link else None
     if link is not None:
@@ -112,9 +123,19 @@ def handler(args: argparse.Namespace) -> int:
         os.close(slave_fd)
         if link is not None and link.is_symlink():
             link.unlink()
-    print(
+    steps = sum(c is not None for c in robot.commands)
+    summary = (
         f"virtual Nomad 200 served {robot.requests} requests, "
-        f"ignored {robot.bad_packets} bad packets",
-        file=sys.stderr,
+        f"ignored {robot.bad_packets} bad packets; drove {steps} ticks, "
+        f"{twin.collisions} collisions, {robot.watchdog_stops} conf_tm stops"
     )
+    walls = [d for d in robot.true_wall_m if math.isfinite(d)]
+    if walls:
+        summary += (
+            f"; true right-wall distance min {min(walls):.3f} m, "
+            f"median {statistics.median(walls):.3f} m, max {max(walls):.3f} m"
+        )
+    print(summary, file=sys.stderr)
+    if args.record:
+        Path(args.record).write_text(json.dumps(robot.commands))
     return 0

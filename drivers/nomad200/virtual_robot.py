@@ -92,6 +92,11 @@ class VirtualNomad200:
         self.bad_packets = 0
         self.received: list[int] = []
         self.watchdog_stops = 0
+        # Every motion command as the twin's driver records them: the turn in deg/s of
+        # each vm that drives, None for st, lp, zr or a vm with zero translation.
+        self.commands: list[float | None] = []
+        self.true_wall_m: list[float] = []  # ground truth after each step, if tracked
+        self.track_wall = False
         # Faults to inject (test support).
         self._corrupt = 0
         self._junk = b""
@@ -165,6 +170,7 @@ class VirtualNomad200:
                 return self._vm(p.decode_vm(packet.payload))
             if cmd in (p.Command.ST, p.Command.LP):
                 self._expect_empty(packet)
+                self.commands.append(None)
                 self._motion(0, 0, 0)
                 self.twin.halt()
                 return self._state_reply(cmd)
@@ -189,6 +195,7 @@ class VirtualNomad200:
                 return self._state_reply(cmd)
             if cmd == p.Command.ZR:
                 self._expect_empty(packet)
+                self.commands.append(None)
                 self._motion(0, 0, 0)
                 self.twin.halt()
                 tx, ty, th = self.twin.pose
@@ -240,7 +247,10 @@ class VirtualNomad200:
             self._warn_once(
                 "turret", "vm turret rate differs from steering: the twin's sonars follow the body"
             )
+        self.commands.append(req.steer / 10.0 if req.trans else None)
         self.twin.step(req.steer / 10.0, moving=req.trans != 0)
+        if self.track_wall:
+            self.true_wall_m.append(self.twin.right_wall_distance_m())
         return reply
 
     # ------------------------------------------------------------------ state

@@ -238,13 +238,25 @@ async def test_place_is_refused() -> None:
         await driver.place(Pose(0, 0, 0))
 
 
-async def test_cli_serve_serial_prints_the_pty_and_serves() -> None:
+async def test_cli_serve_serial_prints_the_pty_and_serves(tmp_path: Path) -> None:
+    import json
     import signal
     import subprocess
     import sys
 
+    record = tmp_path / "commands.json"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "controller.cli", "sim", "serve-serial", "--map", "corridor"],
+        [
+            sys.executable,
+            "-m",
+            "controller.cli",
+            "sim",
+            "serve-serial",
+            "--map",
+            "corridor",
+            "--record",
+            str(record),
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -254,7 +266,7 @@ async def test_cli_serve_serial_prints_the_pty_and_serves() -> None:
         path = proc.stdout.readline().strip()
         assert path.startswith("/dev/")
         async with Nomad200Driver(path) as driver:
-            await driver.command(0.0)
+            await driver.command(-12.5)
             obs = await driver.observe()
             assert obs.time_s == pytest.approx(0.3)
             assert (obs.sonar_m > 0.1).all()
@@ -262,7 +274,9 @@ async def test_cli_serve_serial_prints_the_pty_and_serves() -> None:
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=10)
     assert proc.returncode == 0
-    assert "served 8 requests" in err
+    assert "served 8 requests" in err and "drove 1 ticks" in err
+    # The host's st at connect, the one vm, the st on the way out.
+    assert json.loads(record.read_text()) == [None, -12.5, None]
 
 
 def _follow_right_wall(sonar_m: np.ndarray) -> float:
