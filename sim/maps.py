@@ -116,6 +116,8 @@ def load_map(name_or_path: str | Path) -> MapSpec:
                 f"unknown map {name_or_path!r}: give one of {', '.join(BUILTIN_MAPS)} "
                 "or the path of a JSON map file"
             )
+        if path.exists():
+            raise MapError(f"map path {str(path)!r} is not a file")
         raise MapError(f"map file {str(path)!r} does not exist")
     try:
         text = path.read_text("utf-8")

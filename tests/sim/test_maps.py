@@ -57,6 +57,8 @@ def test_unknown_name_lists_the_builtins() -> None:
 def test_missing_file_and_bad_json(tmp_path: Path) -> None:
     with pytest.raises(MapError, match="does not exist"):
         load_map(tmp_path / "absent.json")
+    with pytest.raises(MapError, match="is not a file"):
+        load_map(tmp_path)
     bad = tmp_path / "bad.json"
     bad.write_text('{"name": "x", "walls": [')
     with pytest.raises(MapError, match=r"not valid JSON.*line 1"):
