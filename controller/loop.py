@@ -24,6 +24,7 @@ import gc
 import inspect
 import logging
 import math
+import sys
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -194,6 +195,13 @@ class ControlLoop:
     async def run(self) -> LoopStats:
         """Tick until the budget, a stop request or ``stop_when``; always stop the robot."""
         reason = "error"
+        log.info(
+            "control loop running: %.0f ms ticks on the %s clock, %s",
+            self.period_s * 1000,
+            "real" if self._realtime else "fast",
+            "learning" if self._is_learner(self.brain) else "running a policy",
+            extra={"event": "loop_start"},
+        )
         try:
             while True:
                 if self.max_ticks is not None and self.stats.ticks >= self.max_ticks:
@@ -553,6 +561,21 @@ def _opt_int(value: Any) -> int | None:
 
 def _opt_float(value: Any) -> float | None:
     return None if value is None else float(value)
+
+
+#: How long a busy worker thread may keep the interpreter when the loop needs it.
+LOOP_SWITCH_INTERVAL_S = 0.0005
+
+
+def prefer_the_loop_thread(interval_s: float = LOOP_SWITCH_INTERVAL_S) -> None:
+    """Make worker threads hand the interpreter back to the loop's thread promptly.
+
+    A thread running Python code (a checkpoint being encoded, a learner training in the
+    background) keeps the GIL for the switch interval, 5 ms by default, before a waiting
+    thread gets it: a tick's start could be that late for every hand-over. Real-time
+    runs shorten it; it costs nothing while no other thread wants the interpreter.
+    """
+    sys.setswitchinterval(interval_s)
 
 
 def freeze_startup_objects() -> None:

@@ -19,6 +19,7 @@ import json
 import logging
 import os
 import sys
+import threading
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -60,6 +61,11 @@ def register(subparsers: Any) -> None:
         help="learner: an online learner acting and learning (default in real time); "
         "table: bench sim's state-lookup policy (default with --fast)",
     )
+    parser.add_argument(
+        "--background",
+        action="store_true",
+        help="also train a second learner flat out in a worker thread of the same process",
+    )
     parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
@@ -82,6 +88,7 @@ def handler(args: argparse.Namespace) -> int:
             method=args.method,
             seed=args.seed,
             brain=brain,
+            background=args.background,
         )
     )
     if args.json:
@@ -105,6 +112,41 @@ class _Timing:
     def sink(self, record: TickRecord) -> None:
         self.work_s.append(time.perf_counter() - self._start)
         self.lateness_s.append(record.lateness_s)
+
+
+class _BackgroundTrainer:
+    """A second learner training on its own twin, flat out, in a worker thread."""
+
+    def __init__(self, task: str, method: str, seed: int, map_spec: Any) -> None:
+        from controller.learner_api import make_learner
+        from drivers.sim import SimDriver
+
+        self.learner = make_learner(task, method, seed, map_spec)
+        self.driver = SimDriver(map_spec, seed=seed)
+        self.ticks = 0
+        self._stop = threading.Event()
+        self._task: asyncio.Future[None] | None = None
+
+    def start(self) -> None:
+        self._task = asyncio.ensure_future(asyncio.to_thread(self._train))
+
+    async def stop(self) -> None:
+        self._stop.set()
+        if self._task is not None:
+            await self._task
+
+    def _train(self) -> None:
+        from controller.learner_api import Relocate
+
+        drv, learner = self.driver, self.learner
+        while not self._stop.is_set():
+            decision = learner.act(drv.observe_sync())
+            if isinstance(decision, Relocate):
+                drv.place_sync(decision.pose)
+            else:
+                drv.command_sync(decision)
+                drv.commands.clear()
+            self.ticks += 1
 
 
 class TablePolicy:
@@ -157,15 +199,18 @@ async def bench_loop(
     method: str = "rlga",
     seed: int = 0,
     brain: str = "learner",
+    background: bool = False,
 ) -> dict[str, Any]:
     """Run the loop on the twin; return the figures.
 
     ``brain`` is ``"learner"`` (an online learner, acting and learning each tick) or
     ``"table"`` (:class:`TablePolicy`, the per-tick work ``bench sim`` times).
+    ``background`` trains a second learner on its own twin in a worker thread meanwhile,
+    so the loop also competes with it for the interpreter.
     """
     from controller.clock import Clock, FastClock, RealClock
     from controller.learner_api import make_learner
-    from controller.loop import ControlLoop, freeze_startup_objects
+    from controller.loop import ControlLoop, freeze_startup_objects, prefer_the_loop_thread
     from drivers.sim import SimDriver
     from sim.maps import load_map
 
@@ -195,11 +240,20 @@ async def bench_loop(
     warm_brain = TablePolicy(map_spec, np.random.default_rng(seed))
     async with warm:
         await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200).run()
+    if not fast:
+        prefer_the_loop_thread()
     freeze_startup_objects()
+    trainer = _BackgroundTrainer(task, method, seed + 1, map_spec) if background else None
     async with driver:
+        if trainer is not None:
+            trainer.start()
         t0 = time.perf_counter()
-        stats = await loop.run()
-        wall_s = time.perf_counter() - t0
+        try:
+            stats = await loop.run()
+        finally:
+            wall_s = time.perf_counter() - t0
+            if trainer is not None:
+                await trainer.stop()
     load_after = os.getloadavg()
     lateness_ms = np.asarray(timing.lateness_s or [0.0]) * 1000.0
     work_ms = np.asarray(timing.work_s or [0.0]) * 1000.0
@@ -218,6 +272,9 @@ async def bench_loop(
         "cpus": os.cpu_count(),
         "python": sys.version.split()[0],
     }
+    if trainer is not None:
+        result["background_ticks"] = trainer.ticks
+        result["background_ticks_per_s"] = round(trainer.ticks / wall_s, 1)
     if learner is not None:
         status = learner.status
         result["learner"] = {

@@ -234,6 +234,7 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 # exit stack stop and close the driver and say goodbye on MQTT.
                 current.uncancel()
                 stats = loop.stats
+                stats.end_reason = f"{received[0]} received"
                 log.info(
                     "%s received: the robot is stopped, shutting down",
                     received[0],
