@@ -141,7 +141,7 @@ def check_run_args(config: Config, args: argparse.Namespace) -> None:
 
 async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
     from controller.bodies import make_driver
-    from controller.loop import ControlLoop
+    from controller.loop import ControlLoop, freeze_startup_objects, prefer_the_loop_thread
 
     log.info(
         "starting: %s on %s (config: %s)",
@@ -225,6 +225,9 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 # The loop keeps its own copies of the lists it was given.
                 loop.on_tick_start.append(deployment.on_tick_start)
                 loop.sinks.append(deployment.sink)
+            if not args.fast:
+                prefer_the_loop_thread()
+            freeze_startup_objects()
             try:
                 stats = await loop.run()
             except asyncio.CancelledError:
