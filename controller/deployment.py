@@ -380,6 +380,8 @@ class DeploymentManager:
             code="ok",
             latency_ticks=latency.ticks,
             latency_ms=round(latency.ms, 3),
+            health_ticks=self.health_ticks,
+            health_window_s=round(self.health_ticks * float(getattr(loop, "period_s", 0.3)), 3),
         )
 
     def sink(self, record: Any) -> None:

@@ -47,8 +47,10 @@ def register(subparsers: Any) -> None:
             "Broker credentials come from MQTT_USERNAME / MQTT_PASSWORD."
         ),
     )
-    parser.add_argument("--policy", required=True, type=Path, metavar="FILE")
-    parser.add_argument("--robot-id", required=True, metavar="ID")
+    parser.add_argument(
+        "--policy", required=True, type=Path, metavar="FILE", help="policy file to deploy"
+    )
+    parser.add_argument("--robot-id", required=True, metavar="ID", help="the robot to run it")
     parser.add_argument(
         "--mqtt", required=True, metavar="URL", help="mqtt://host[:port] or mqtts://"
     )
@@ -151,8 +153,11 @@ async def deploy(
                 status = value.get("status")
                 if status in FINAL_STATUSES or (status == "accepted" and not wait_commit):
                     return value
-                # Accepted and waiting for the health window: a fresh timeout for it.
-                deadline = time.monotonic() + timeout_s
+                # Accepted and waiting for the health window: as long as the robot says
+                # the window lasts, plus the timeout.
+                window_s = value.get("health_window_s")
+                window_s = float(window_s) if isinstance(window_s, int | float) else 0.0
+                deadline = time.monotonic() + window_s + timeout_s
     except aiomqtt.MqttError as exc:
         raise DeployError(f"cannot reach the broker at {settings.url}: {exc}") from exc
     what = "outcome of the health window" if answers else "answer"

@@ -34,7 +34,7 @@ def register(subparsers: Any) -> None:
             "come from MQTT_USERNAME / MQTT_PASSWORD."
         ),
     )
-    parser.add_argument("--robot-id", required=True, metavar="ID")
+    parser.add_argument("--robot-id", required=True, metavar="ID", help="the robot to watch")
     parser.add_argument(
         "--mqtt", required=True, metavar="URL", help="mqtt://host[:port] or mqtts://"
     )
