@@ -12,10 +12,29 @@ Wall table columns: ``ax, ay, ex, ey, 1/|e|, 1/|e|^2`` (start point, edge vector
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+_njit: Callable[..., Any] | None
+try:
+    from numba import njit as _njit
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps a broken
+    _njit = None  # install working: the same loops run as plain Python, ~100x slower.
+
+COMPILED = _njit is not None
+
+
+def _compiled(f: F) -> F:
+    """Compile ``f`` with numba (cached on disk), or leave it as Python without numba."""
+    if _njit is None:  # pragma: no cover
+        return f
+    return cast(F, _njit(cache=True, nogil=True)(f))
+
 
 Array = npt.NDArray[np.float64]
 
@@ -28,7 +47,7 @@ _T_BACK = 0.02
 _T_CORNER_MAX = 1.0 - 1e-7
 
 
-@njit(cache=True, nogil=True)
+@_compiled
 def cast_sonar(
     x: float,
     y: float,
@@ -148,7 +167,7 @@ def cast_sonar(
         out[k] = best
 
 
-@njit(cache=True, nogil=True)
+@_compiled
 def quantise(
     ranges: Array,
     normal: Array,
@@ -171,7 +190,7 @@ def quantise(
         out[k] = min(max(inches, min_in), max_in) * inch
 
 
-@njit(cache=True, nogil=True)
+@_compiled
 def contacts(
     x: float,
     y: float,
@@ -203,7 +222,7 @@ def contacts(
     return any_closed
 
 
-@njit(cache=True, nogil=True)
+@_compiled
 def sense(
     x: float,
     y: float,

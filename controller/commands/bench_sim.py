@@ -26,6 +26,7 @@ import numpy.typing as npt
 
 from drivers.base import Pose
 from drivers.sim import SimDriver
+from sim._kernels import COMPILED
 from sim.errors import NomadLearnError
 from sim.maps import load_map
 from sim.sonar import RAYS_PER_CONE
@@ -130,6 +131,7 @@ def handler(args: argparse.Namespace) -> int:
         "walls": int(spec.walls.shape[0]),
         "substeps": SUBSTEPS,
         "rays_per_cone": RAYS_PER_CONE,
+        "compiled_kernels": COMPILED,
         "policy_lookup": perception_name,
         "relocations": relocations,
         "detail_us": parts,
