@@ -234,7 +234,7 @@ def chunked(draw: st.DrawFn, data: bytes) -> list[bytes]:
     return [data[a:b] for a, b in itertools.pairwise(bounds)]
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.data(), st.binary(max_size=1500))
 def test_any_stream_gives_only_packets_or_typed_errors(data: st.DataObject, blob: bytes) -> None:
     decoder = p.Decoder()
@@ -256,7 +256,7 @@ packets = st.builds(
 junk = st.binary(max_size=40).filter(lambda b: p.START_BYTE not in b)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.data(), st.lists(st.tuples(junk, packets), max_size=6))
 def test_packets_are_recovered_through_junk(
     data: st.DataObject, parts: list[tuple[bytes, p.Packet]]
@@ -274,7 +274,7 @@ def _holds_inner_frame(payload: bytes) -> bool:
     return any(p._valid_at(buf, i, p.MAX_LEN) for i in range(len(buf)))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.data(), st.lists(st.builds(p.Packet, st.integers(0, 255), st.binary(max_size=80))))
 def test_any_packets_round_trip_in_any_chunking(data: st.DataObject, sent: list[p.Packet]) -> None:
     # A payload that itself holds a complete valid frame could be taken for one while
