@@ -456,7 +456,10 @@ class SensorMask:
 PROJECT_MASK = SensorMask(sonar=0xFFFF, b4=0xFF)
 # Every sensor the protocol knows (IR, sonar, b4, laser, compass).
 ALL_SENSORS_MASK = SensorMask(ir=0xFFFF, sonar=0xFFFF, b4=0xFF, laser=True, compass=True)
-# A Scout or N150 refuses ``ct``: its mask is fixed.
+# A Scout or N150 refuses ``ct``: its mask is fixed. Laid out by the field rules this
+# is 42 payload bytes (the project's 40 plus a 2-byte compass); the protocol file's
+# summary says 43, which no field accounts for: the decoder reports a mismatch, naming
+# the lengths, rather than guessing where an extra byte would sit.
 SCOUT_MASK = SensorMask(sonar=0xFFFF, b4=0xFF, compass=True)
 
 
