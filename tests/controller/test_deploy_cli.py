@@ -1,7 +1,7 @@
-"""The operator's commands against the real daemon: keygen, deploy, exit codes, kill -9.
+"""The operator's command against the real daemon: deploy, its exit codes, kill -9.
 
 Everything runs as a user would run it: ``nomad-learn run`` as a subprocess on the twin,
-``nomad-learn keygen`` and ``nomad-learn deploy`` as subprocesses, a real Mosquitto.
+``nomad-learn deploy`` as subprocesses, a real Mosquitto.
 """
 
 from __future__ import annotations
@@ -70,8 +70,7 @@ def cli(*args: str) -> subprocess.CompletedProcess[str]:
 async def test_deploy_command_exit_codes_against_the_daemon(
     mosquitto: Any, mqtt_recorder: Any, tmp_path: Path
 ) -> None:
-    keygen = await asyncio.to_thread(cli, "keygen", "--out", str(tmp_path / "op"))
-    assert keygen.returncode == 0, keygen.stderr
+    generate_keypair(tmp_path / "op")
     generate_keypair(tmp_path / "intruder")
     running = policy_file(tmp_path / "circle.policy", 60.0)
     other = policy_file(tmp_path / "other.policy", -60.0)
@@ -107,21 +106,24 @@ async def test_deploy_command_exit_codes_against_the_daemon(
             # Circling in the open is no wall following: the task's failure rule (five
             # negative reinforcements in a row) trips in the health window, the robot
             # puts its policy back and says why; deploy exits 1.
-            failed = await asyncio.to_thread(
-                cli,
-                *base,
-                "--key",
-                str(tmp_path / "op" / "deploy.key"),
-                "--version",
-                "3",
-                "--wait-commit",
+            # The forged one goes at the same time: it is refused on its signature alone.
+            failed, forged = await asyncio.gather(
+                asyncio.to_thread(
+                    cli,
+                    *base,
+                    "--key",
+                    str(tmp_path / "op" / "deploy.key"),
+                    "--version",
+                    "3",
+                    "--wait-commit",
+                ),
+                asyncio.to_thread(
+                    cli, *base, "--key", str(tmp_path / "intruder" / "deploy.key"), "--version", "9"
+                ),
             )
             assert failed.returncode == 1, failed.stderr
             assert "accepted" in failed.stderr and "rolled_back" in failed.stderr
             assert "negative reinforcements" in failed.stderr
-            forged = await asyncio.to_thread(
-                cli, *base, "--key", str(tmp_path / "intruder" / "deploy.key"), "--version", "9"
-            )
             assert forged.returncode == 1, forged.stderr
             assert "does not verify" in forged.stderr
             # kill -9: no goodbye from the daemon, the broker publishes its Will.
