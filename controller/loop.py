@@ -33,7 +33,7 @@ from typing import Any, NamedTuple, Protocol, cast, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from controller.clock import Clock, Ticker, TickStart
+from controller.clock import Clock, Ticker
 from controller.retrace import Retracer, RetraceSettings
 from drivers.base import TICK_S, Driver, DriverError, Observation, Pose, clip_turn
 
@@ -203,18 +203,8 @@ class ControlLoop:
             extra={"event": "loop_start"},
         )
         try:
-            while True:
-                if self.max_ticks is not None and self.stats.ticks >= self.max_ticks:
-                    reason = f"tick budget reached ({self.max_ticks} ticks)"
-                    break
-                if self._stop_requested is not None:
-                    reason = self._stop_requested
-                    break
-                start = await self._ticker.next()
-                await self._tick(start)
-                if self.stop_when is not None and self.stop_when(self):
-                    reason = "the run's goal was reached"
-                    break
+            await self._ticks()
+            reason = self.stats.end_reason
         except asyncio.CancelledError:
             reason = "cancelled"
             raise
@@ -228,59 +218,78 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ the tick
 
-    async def _tick(self, start: TickStart) -> None:
+    async def _ticks(self) -> None:
+        """The ticks themselves, one pass of the body per tick.
+
+        One coroutine for the whole tick (with the observe-decide-command body in
+        :meth:`_work`): on the fast clock each extra layer is a measurable share of a
+        twin tick.
+        """
         stats = self.stats
-        lateness = start.lateness_s
-        if lateness > stats.max_lateness_s:
-            stats.max_lateness_s = lateness
-        events: list[str] = []
-        if start.missed:
-            stats.missed_ticks += start.missed
-            if not self._overrun_latched:
-                # The loop lost whole ticks without noticing inside one (the event loop was
-                # blocked between ticks): the last command is stale, so stop first.
-                await self._stop_for_overrun(
-                    start, late_by_s=lateness + start.missed * self.period_s
-                )
-                events.append("overrun_stop")
-        self._overrun_latched = False
+        ticker = self._ticker
+        period = self.period_s
+        while True:
+            if self.max_ticks is not None and stats.ticks >= self.max_ticks:
+                stats.end_reason = f"tick budget reached ({self.max_ticks} ticks)"
+                return
+            if self._stop_requested is not None:
+                stats.end_reason = self._stop_requested
+                return
+            start = await ticker.next()
+            lateness = start.lateness_s
+            if lateness > stats.max_lateness_s:
+                stats.max_lateness_s = lateness
+            events: list[str] = []
+            if start.missed:
+                stats.missed_ticks += start.missed
+                if not self._overrun_latched:
+                    # Whole ticks were lost without one of them noticing (the event loop
+                    # was blocked between ticks): the last command is stale, stop first.
+                    await self._stop_for_overrun(late_by_s=lateness + start.missed * period)
+                    events.append("overrun_stop")
+            self._overrun_latched = False
 
-        for hook in self.on_tick_start:
-            result = hook(self)
-            if result is not None and inspect.isawaitable(result):
-                await result
+            for hook in self.on_tick_start:
+                result = hook(self)
+                if result is not None and inspect.isawaitable(result):
+                    await result
 
-        record: TickRecord | None = None
-        try:
-            if self._realtime:
-                async with self.clock.watchdog(start.deadline + self.period_s):
+            record: TickRecord | None = None
+            try:
+                if self._realtime:
+                    async with self.clock.watchdog(start.deadline + period):
+                        work = await self._work(lateness, events)
+                else:
                     work = await self._work(lateness, events)
-            else:
-                work = await self._work(lateness, events)
-        except TimeoutError:
-            # The watchdog cut a tick stuck in an await (a serial reply that never came).
-            await self._stop_for_overrun(start, late_by_s=self.clock.now() - start.deadline)
-            events.append("overrun_stop")
-            self._overrun_latched = True
-        else:
-            overran = self.clock.now() > start.deadline + self.period_s
-            if overran:
-                await self._stop_for_overrun(start, late_by_s=self.clock.now() - start.deadline)
+            except TimeoutError:
+                # The watchdog cut a tick stuck in an await (a serial reply that never
+                # came): stop, and let the next tick start afresh.
+                await self._stop_for_overrun(late_by_s=self.clock.now() - start.deadline)
                 events.append("overrun_stop")
                 self._overrun_latched = True
-            # The record says what the robot was left doing: stopped after an overrun.
-            record = _with_events(work, events, stopped=overran) if events else work
+            else:
+                overran = self.clock.now() > start.deadline + period
+                if overran:
+                    await self._stop_for_overrun(late_by_s=self.clock.now() - start.deadline)
+                    events.append("overrun_stop")
+                    self._overrun_latched = True
+                # The record says what the robot was left doing: stopped after an overrun.
+                record = _with_events(work, events, stopped=overran) if events else work
 
-        stats.ticks += 1
-        if record is not None:
-            self._publish(record)
+            stats.ticks += 1
+            if record is not None and self.sinks:
+                self._publish(record)
+            if self.stop_when is not None and self.stop_when(self):
+                stats.end_reason = "the run's goal was reached"
+                return
 
     async def _work(self, lateness: float, events: list[str]) -> TickRecord:
         """Observe, decide, command: the body of a tick."""
         tick = self.stats.ticks
         robot_time_s = tick * self.period_s
         obs = await self.driver.observe()
-        bumped = obs.bumped
+        # count_nonzero: a third of what ndarray.any() costs on 20 switches.
+        bumped = bool(np.count_nonzero(obs.bumpers))
         if self._has_link_state and not self.driver.link_up:  # type: ignore[attr-defined]
             # A body that lost its link hands back its last observation: acting or
             # learning on it would be acting blind.
@@ -329,12 +338,18 @@ class ControlLoop:
         brain = self.brain
         state: int | None = None
         reward: float | None = None
-        if self._is_learner(brain):
+        kind = self._brain_kind
+        if kind[0] != id(brain):
+            kind = self._brain_kind = (id(brain), callable(getattr(brain, "act", None)))
+        if kind[1]:
             decision = cast(LearnerBrain, brain).act(obs)
             status = cast(LearnerBrain, brain).status
-            state = _opt_int(getattr(status, "state", None))
-            reward = _opt_float(getattr(status, "reward", None))
-            stage = str(getattr(status, "stage", "learn"))
+            if status is None:
+                stage = "learn"
+            else:
+                state = _opt_int(status.state)
+                reward = _opt_float(status.reward)
+                stage = str(status.stage)
         else:
             decision = cast(PolicyBrain, brain).decide(obs)
             state = self._policy_state(brain, obs)
@@ -466,7 +481,7 @@ class ControlLoop:
                 "(more than link_timeout_s); check the cable and the robot's power"
             )
 
-    async def _stop_for_overrun(self, start: TickStart, *, late_by_s: float) -> None:
+    async def _stop_for_overrun(self, *, late_by_s: float) -> None:
         self.stats.overruns += 1
         await self._stop()
         log.warning(

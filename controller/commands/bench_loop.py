@@ -114,6 +114,57 @@ class _Timing:
         self.lateness_s.append(record.lateness_s)
 
 
+async def interleaved_comparison(
+    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 5
+) -> dict[str, Any]:
+    """The loop against ``bench sim``'s bare tick, in alternating rounds.
+
+    On a shared machine the load changes from one second to the next, so two commands
+    run one after the other measure the neighbours as much as the code. Here each round
+    runs ``bench sim``'s timed loop (observe, look up, command or place, synchronously)
+    and then the same work through :class:`ControlLoop` on the fast clock; the best
+    round of each is the figure, and their ratio is the loop's share.
+    """
+    from controller.clock import FastClock
+    from controller.learner_api import Relocate
+    from controller.loop import ControlLoop
+    from drivers.sim import SimDriver
+
+    def bare() -> float:
+        drv = SimDriver(map_spec, seed=seed)
+        policy = TablePolicy(map_spec, np.random.default_rng(seed))
+        t0 = time.perf_counter()
+        for _ in range(ticks_per_round):
+            decision = policy.act(drv.observe_sync())
+            if isinstance(decision, Relocate):
+                drv.place_sync(decision.pose)
+            else:
+                drv.command_sync(decision)
+        return time.perf_counter() - t0
+
+    async def looped() -> float:
+        drv = SimDriver(map_spec, seed=seed)
+        policy = TablePolicy(map_spec, np.random.default_rng(seed))
+        loop = ControlLoop(drv, FastClock(), policy, max_ticks=ticks_per_round)
+        t0 = time.perf_counter()
+        await loop.run()
+        return time.perf_counter() - t0
+
+    bare_s, loop_s = [], []
+    for _ in range(rounds):
+        bare_s.append(bare())
+        loop_s.append(await looped())
+    bare_tps = ticks_per_round / min(bare_s)
+    loop_tps = ticks_per_round / min(loop_s)
+    return {
+        "rounds": rounds,
+        "ticks_per_round": ticks_per_round,
+        "bench_sim_ticks_per_s": round(bare_tps, 1),
+        "loop_ticks_per_s": round(loop_tps, 1),
+        "loop_vs_bench_sim": round(loop_tps / bare_tps, 3),
+    }
+
+
 class _BackgroundTrainer:
     """A second learner training on its own twin, flat out, in a worker thread."""
 
@@ -272,6 +323,8 @@ async def bench_loop(
         "cpus": os.cpu_count(),
         "python": sys.version.split()[0],
     }
+    if fast and brain == "table":
+        result["interleaved"] = await interleaved_comparison(map_spec, seed, max(ticks // 5, 200))
     if trainer is not None:
         result["background_ticks"] = trainer.ticks
         result["background_ticks_per_s"] = round(trainer.ticks / wall_s, 1)
@@ -309,4 +362,11 @@ def _print_text(r: dict[str, Any]) -> None:
             f"tick work p99 {r['work_p99_ms']} ms (load {r['load_avg_1m']})"
         )
     else:
-        print(f"{r['ticks']} fast ticks in {r['wall_s']} s: {r['ticks_per_s']} ticks/s")
+        line = f"{r['ticks']} fast ticks in {r['wall_s']} s: {r['ticks_per_s']} ticks/s"
+        if "interleaved" in r:
+            i = r["interleaved"]
+            line += (
+                f"; interleaved best rounds: loop {i['loop_ticks_per_s']} vs bench sim's "
+                f"tick {i['bench_sim_ticks_per_s']} ticks/s ({i['loop_vs_bench_sim']:.0%})"
+            )
+        print(line)
