@@ -265,6 +265,7 @@ class Nomad200Driver(Driver):
         self._failures_in_run = 0
         self._drained_total = 0
         self._noisy = False
+        self._said: set[str] = set()
 
     # ------------------------------------------------------------------ Driver API
 
@@ -331,7 +332,11 @@ class Nomad200Driver(Driver):
             self._vm_reply_is_latest = True
 
     async def stop(self) -> None:
-        """Send ``st`` (twice if the first goes unanswered). Never raises for a bad link.
+        """Send ``st``; never raises for a bad link.
+
+        A corrupted reply is retried at once; an unanswered ``st`` is not waited for a
+        second time (the loop, which calls this on every overrun, would stop ticking for
+        as long): the robot's ``conf_tm`` watchdog is the backstop.
 
         If the link is down the robot stops by itself within ``conf_tm`` seconds of
         the last motion command; that is logged instead.
@@ -340,11 +345,11 @@ class Nomad200Driver(Driver):
             self._contact_pending = False
             return
         if not await self._ensure_link():
-            log.warning(
-                "nomad200 %s: link down, cannot send st; the robot's own watchdog stops it "
-                "within %d s of the last motion command",
-                self.port,
-                self.watchdog_s,
+            self._log_once(
+                "stop-down",
+                logging.WARNING,
+                f"nomad200 {self.port}: link down, cannot send st; the robot's own watchdog "
+                f"stops it within {self.watchdog_s} s of the last motion command",
             )
             self._contact_pending = False
             return
@@ -493,12 +498,13 @@ class Nomad200Driver(Driver):
 
     async def _stop_exchange(self) -> None:
         with contextlib.suppress(p.ProtocolError, LinkDownError):
-            await self._state_exchange(p.st(), p.Command.ST, attempts=2, retry_timeouts=True)
+            await self._state_exchange(p.st(), p.Command.ST, attempts=2)
             return
-        log.error(
-            "nomad200 %s: st went unanswered; the robot's own watchdog stops it within %d s",
-            self.port,
-            self.watchdog_s,
+        self._log_once(
+            "stop-unanswered",
+            logging.ERROR,
+            f"nomad200 {self.port}: st went unanswered; the robot's own watchdog stops it "
+            f"within {self.watchdog_s} s",
         )
 
     async def _state_exchange(
@@ -567,21 +573,22 @@ class Nomad200Driver(Driver):
                 self._link_lost(exc)
                 raise
             except p.NakError as exc:
-                self._note_failure("nak", exc, request_type, attempt, attempts)
+                self._note_failure("nak", exc, request_type, False)
                 raise
             except p.ReplyTimeout as exc:
                 self.stats.timeouts += 1
-                self._note_failure("timeout", exc, request_type, attempt, attempts)
+                again = retry_timeouts and attempt < attempts
+                self._note_failure("timeout", exc, request_type, again)
                 last = exc
-                if not retry_timeouts:
+                if not again:
                     raise
             except p.PayloadLengthError as exc:
                 self.stats.unexpected += 1
-                self._note_failure("payload", exc, request_type, attempt, attempts)
+                self._note_failure("payload", exc, request_type, attempt < attempts)
                 last = exc
             except p.ProtocolError as exc:
                 self.stats.corrupted += 1
-                self._note_failure(type(exc).__name__, exc, request_type, attempt, attempts)
+                self._note_failure(type(exc).__name__, exc, request_type, attempt < attempts)
                 last = exc
             else:
                 self.stats.exchanges += 1
@@ -658,9 +665,7 @@ class Nomad200Driver(Driver):
 
     # ------------------------------------------------------------------ logging
 
-    def _note_failure(
-        self, kind: str, exc: BaseException, request_type: int, attempt: int, attempts: int
-    ) -> None:
+    def _note_failure(self, kind: str, exc: BaseException, request_type: int, again: bool) -> None:
         what = p.Command(request_type).name.lower()
         self.stats.errors.append(f"{what}: {exc}")
         del self.stats.errors[:-50]
@@ -669,7 +674,7 @@ class Nomad200Driver(Driver):
             log.debug("nomad200 %s: %s again: %s", self.port, what, exc)
             return
         self._failing = kind
-        then = "retrying" if attempt < attempts else "retrying on the next call"
+        then = "retrying" if again else "trying again on the next call"
         log.warning("nomad200 %s: %s: %s; %s", self.port, what, exc, then)
 
     def _note_noise(self, request_type: int, noise: list[p.ProtocolError]) -> None:
@@ -687,7 +692,16 @@ class Nomad200Driver(Driver):
             "nomad200 %s: %s: reply recovered from line noise (%s)", self.port, what, detail
         )
 
+    def _log_once(self, key: str, level: int, message: str) -> None:
+        """Log ``message`` once until the link is good again (then debug only)."""
+        if key in self._said:
+            log.debug("%s (again)", message)
+            return
+        self._said.add(key)
+        log.log(level, message)
+
     def _note_success(self) -> None:
+        self._said.clear()
         if self._failing is not None:
             log.info(
                 "nomad200 %s: replies are good again after %d failed attempts",
