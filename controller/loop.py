@@ -509,7 +509,7 @@ class ControlLoop:
             )
             raise
         log.info(
-            "loop ended after %d ticks (%s): robot stopped; %d overruns, %d missed ticks, "
+            "loop ended after %d ticks (%s): stop commanded; %d overruns, %d missed ticks, "
             "%d bumper stops, max lateness %.1f ms",
             self.stats.ticks,
             reason,

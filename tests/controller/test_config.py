@@ -91,3 +91,11 @@ def test_a_password_is_never_taken_from_the_command_line() -> None:
 def test_a_missing_file_is_named(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_the_shipped_example_config_is_valid() -> None:
+    example = Path(__file__).parents[2] / "deploy" / "robot.example.toml"
+    config = load_config(example)
+    assert config.driver.kind == "nomad200" and config.driver.port == "/dev/ttyUSB0"
+    assert config.mqtt.url is not None and config.mqtt.url.startswith("mqtts://")
+    assert config.mqtt.password is None  # the example keeps the password out of the file
