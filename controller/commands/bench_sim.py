@@ -66,26 +66,31 @@ class _StandInLookup:
         return int(np.argmin(self._w_sq - 2.0 * (self._w @ x)))
 
 
-def _lookup(rng: np.random.Generator) -> tuple[Callable[[npt.NDArray[np.float64]], int], str]:
+def _lookup(
+    rng: np.random.Generator,
+) -> tuple[Callable[[npt.NDArray[np.float64]], int], int, str]:
+    """The state lookup to time: the shipped perception model, or a stand-in of its cost."""
     try:
         from controller.perception import default_perception
 
         perception = default_perception()
     except (ImportError, NomadLearnError) as exc:
         log.warning("perception model unavailable (%s): timing a stand-in lookup", exc)
-        return _StandInLookup(rng).state, "stand-in nearest of 220 prototypes"
-    return perception.state, "controller.perception.default_perception"
+        return _StandInLookup(rng).state, STAND_IN_STATES, "stand-in nearest of 220 prototypes"
+    return perception.state, perception.n_states, "controller.perception.default_perception"
 
 
 def handler(args: argparse.Namespace) -> int:
     """Run the benchmark and print its figures."""
     if args.ticks < 100:
         raise NomadLearnError(f"--ticks {args.ticks}: give at least 100 ticks")
+    if args.rounds < 1:
+        raise NomadLearnError(f"--rounds {args.rounds}: give at least 1")
     spec = load_map(args.map)
     rng = np.random.default_rng(args.seed)
-    state_of, perception_name = _lookup(rng)
-    # A random greedy policy: one action per state (states beyond 220 never occur).
-    table = np.linspace(-40.0, 40.0, N_ACTIONS)[rng.integers(0, N_ACTIONS, size=1024)]
+    state_of, n_states, perception_name = _lookup(rng)
+    # A random greedy policy: one action per state.
+    table = np.linspace(-40.0, 40.0, N_ACTIONS)[rng.integers(0, N_ACTIONS, size=n_states)]
     starts = [Pose.from_deg(*s) for s in spec.starts]
 
     def fresh() -> SimDriver:
@@ -97,8 +102,6 @@ def handler(args: argparse.Namespace) -> int:
         obs = drv.observe_sync()
         drv.command_sync(float(table[state_of(obs.sonar_m)]))
 
-    if args.rounds < 1:
-        raise NomadLearnError(f"--rounds {args.rounds}: give at least 1")
     log.info("timing %d rounds of %d ticks in map %r", args.rounds, args.ticks, spec.name)
     round_s = []
     relocations = 0
