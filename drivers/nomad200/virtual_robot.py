@@ -89,7 +89,8 @@ class VirtualNomad200:
         self._origin = (0.0, 0.0)
         # Counters and a log of the request types, for tests and the CLI summary.
         self.requests = 0
-        self.bad_packets = 0
+        self.bad_packets = 0  # complete packets with a bad checksum or end byte
+        self.junk_runs = 0  # stretches of bytes that started no packet
         self.received: list[int] = []
         self.watchdog_stops = 0
         # Every motion command as the twin's driver records them: the turn in deg/s of
@@ -129,7 +130,10 @@ class VirtualNomad200:
             self._decoder.feed(data)
             for event in self._decoder.events():
                 if isinstance(event, p.ProtocolError):
-                    self.bad_packets += 1
+                    if isinstance(event, p.ChecksumError | p.EndByteError):
+                        self.bad_packets += 1
+                    else:
+                        self.junk_runs += 1
                     log.debug("virtual Nomad 200: bad host packet, no reply: %s", event)
                     continue
                 if self._clock() < self._silent_until:
