@@ -66,19 +66,23 @@ class PolicyShape:
         perception_hash: content hash of the robot's perception model (its states).
         n_states: number of perceptual states.
         actions_deg_s: the turn rates the policy chooses among, in order.
+        task: the task the robot runs and judges the health window by (None: any).
     """
 
     perception_hash: str
     n_states: int
     actions_deg_s: tuple[float, ...]
+    task: str | None = None
 
     @classmethod
     def of(cls, pf: Any) -> PolicyShape:
         """The shape of a policy file (``PolicyFile`` or anything with its fields)."""
+        task = getattr(pf, "task", None)
         return cls(
             perception_hash=str(pf.perception_hash),
             n_states=int(pf.n_states),
             actions_deg_s=tuple(float(a) for a in pf.actions_deg_s),
+            task=None if task is None else str(task),
         )
 
 
@@ -327,7 +331,15 @@ class DeploymentManager:
             raise DeploymentRejected(
                 "invalid-policy", f"policy file refused: {exc}", signed.version
             ) from exc
-        problem = _shape_problem(PolicyShape.of(pf), self.expected)
+        got = PolicyShape.of(pf)
+        if self.expected.task is not None and got.task != self.expected.task:
+            raise DeploymentRejected(
+                "wrong-task",
+                f"policy is for {got.task}, this robot runs {self.expected.task} "
+                "(and judges the health window by it)",
+                signed.version,
+            )
+        problem = _shape_problem(got, self.expected)
         if problem:
             raise DeploymentRejected("wrong-shape", problem, signed.version)
         try:

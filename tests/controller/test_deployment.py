@@ -53,14 +53,19 @@ def perception(n_states: int, seed: int) -> Perception:
     )
 
 
-def policy(model: Perception, turn_deg_s: float, actions: tuple[float, ...] = ACTIONS) -> bytes:
+def policy(
+    model: Perception,
+    turn_deg_s: float,
+    actions: tuple[float, ...] = ACTIONS,
+    task: str = "wall-following",
+) -> bytes:
     """A policy file that turns at ``turn_deg_s`` in every state."""
     n = model.n_states
     a = actions.index(turn_deg_s)
     q = np.full((n, len(actions)), -1.0)
     q[:, a] = 0.0
     pf = PolicyFile(
-        task="wall-following",
+        task=task,
         actions_deg_s=actions,
         q=q,
         greedy=np.full(n, a, dtype=np.int64),
@@ -180,6 +185,7 @@ async def test_each_bad_deployment_is_rejected_with_its_own_reason(
             "stale-version": robot.sign(good, 9),
             "invalid-policy": robot.sign(b"not a policy file", 11),
             "wrong-shape": robot.sign(other_perception, 11),
+            "wrong-task": robot.sign(policy(model, 0.0, task="door-traversal"), 11),
         }
         reasons = {}
         for code, envelope in cases.items():
