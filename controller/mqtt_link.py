@@ -392,6 +392,11 @@ class RobotLink:
                 # One warning per outage, not one per attempt.
                 level = logging.WARNING if failures == 1 else logging.DEBUG
                 log.log(level, "MQTT broker %s unavailable (%s); retrying", self.settings.url, exc)
+            except Exception:
+                # Anything else is a fault in this process, not the network's; the robot
+                # still needs its link, so say so loudly and start a new session.
+                failures += 1
+                log.exception("MQTT session failed; starting a new one")
             finally:
                 self.stats.connected = False
                 self._connected_event.clear()
