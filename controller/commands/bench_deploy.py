@@ -10,7 +10,9 @@ phase of the tick (seeded), so the figures cover the whole period:
   the part of it spent verifying (signature, policy file, shape) in a worker thread;
 - round trip: the operator's whole ``deploy`` (connect, subscribe, publish, ``accepted``);
 - the loop meanwhile: tick lateness p50 / p99 / max, overruns, missed ticks;
-- telemetry: ticks published against ticks received by a subscriber.
+- telemetry: ticks published against ticks received by a subscriber;
+- with ``--compare-ticks N``: the loop's lateness over N ticks without any MQTT link and
+  over N ticks with telemetry every tick, side by side.
 
 Without ``--mqtt`` a private Mosquitto is started on a free loopback port.
 """
@@ -60,6 +62,14 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--period-s", type=float, default=0.3, metavar="S", help="tick period (0.3)"
+    )
+    parser.add_argument(
+        "--compare-ticks",
+        type=int,
+        default=0,
+        metavar="N",
+        help="first run N ticks without MQTT and N with telemetry only, to compare the "
+        "loop's lateness (0: skip)",
     )
     parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed of arrival phases")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -182,6 +192,49 @@ async def _telemetry_counter(settings: Any, topic: str) -> AsyncIterator[list[in
             await task
 
 
+async def lateness_with_and_without_telemetry(
+    url: str, policy_bytes: bytes, *, ticks: int, period_s: float, seed: int
+) -> dict[str, Any]:
+    """Tick lateness of the same loop with no MQTT link, then with telemetry every tick."""
+    from controller.clock import RealClock
+    from controller.loop import ControlLoop, TickRecord
+    from controller.mqtt_link import MqttSettings, RobotLink
+    from controller.policy_file import policy_from_bytes
+    from controller.policy_runtime import GreedyPolicy
+    from drivers.base import Pose
+    from drivers.sim import SimDriver
+
+    pf = policy_from_bytes(policy_bytes)
+    start = Pose(2.0, 3.0, math.pi)
+    out: dict[str, Any] = {"ticks": ticks}
+    for name in ("without_mqtt", "with_telemetry"):
+        records: list[TickRecord] = []
+        async with contextlib.AsyncExitStack() as stack:
+            sinks: list[Any] = [records.append]
+            if name == "with_telemetry":
+                link = await stack.enter_async_context(RobotLink(MqttSettings(url), "bench"))
+                if not await link.wait_connected(5):
+                    raise BenchDeployError(f"cannot reach the broker at {url}")
+                sinks.insert(0, link.telemetry_sink)
+            driver = await stack.enter_async_context(SimDriver("training", seed=seed, start=start))
+            loop = ControlLoop(
+                driver,
+                RealClock(),
+                GreedyPolicy(pf),
+                sinks=sinks,
+                max_ticks=ticks,
+                period_s=period_s,
+            )
+            stats = await loop.run()
+        print(f"{name}: {stats.ticks} ticks", file=sys.stderr)
+        out[name] = {
+            "lateness_ms": _stats_ms([r.lateness_s * 1000 for r in records]),
+            "overruns": stats.overruns,
+            "missed_ticks": stats.missed_ticks,
+        }
+    return out
+
+
 async def bench_deploy(
     url: str, policy_bytes: bytes, *, count: int, period_s: float, seed: int
 ) -> dict[str, Any]:
@@ -299,12 +352,28 @@ def handler(args: argparse.Namespace) -> int:
             raise BenchDeployError(f"cannot read {args.policy}: {exc.strerror}") from exc
     else:
         policy_bytes = _default_policy()
-    kwargs = {"count": args.count, "period_s": args.period_s, "seed": args.seed}
+    if args.compare_ticks < 0:
+        raise BenchDeployError("--compare-ticks must be >= 0")
+
+    async def both(url: str) -> dict[str, Any]:
+        result = await bench_deploy(
+            url, policy_bytes, count=args.count, period_s=args.period_s, seed=args.seed
+        )
+        if args.compare_ticks:
+            result["lateness_comparison"] = await lateness_with_and_without_telemetry(
+                url,
+                policy_bytes,
+                ticks=args.compare_ticks,
+                period_s=args.period_s,
+                seed=args.seed,
+            )
+        return result
+
     if args.mqtt:
-        result = asyncio.run(bench_deploy(args.mqtt, policy_bytes, **kwargs))
+        result = asyncio.run(both(args.mqtt))
     else:
         with private_broker() as url:
-            result = asyncio.run(bench_deploy(url, policy_bytes, **kwargs))
+            result = asyncio.run(both(url))
     if args.json:
         print(json.dumps(result))
     else:
@@ -322,4 +391,11 @@ def handler(args: argparse.Namespace) -> int:
             f"{lp['lateness_ms']['p99']} ms, {lp['overruns']} overruns, {lp['missed_ticks']} "
             f"missed; telemetry {result['telemetry']['received']}/{lp['ticks']} ticks received"
         )
+        cmp = result.get("lateness_comparison")
+        if cmp:
+            print(
+                f"lateness p99 over {cmp['ticks']} ticks: without MQTT "
+                f"{cmp['without_mqtt']['lateness_ms']['p99']} ms, with telemetry every tick "
+                f"{cmp['with_telemetry']['lateness_ms']['p99']} ms"
+            )
     return 0
