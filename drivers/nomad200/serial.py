@@ -440,11 +440,12 @@ class Nomad200Driver(Driver):
             await self._open_and_configure()
         except (LinkDownError, p.ProtocolError, RobotConfigError) as exc:
             self._next_attempt = time.monotonic() + self._backoff_s
-            log.debug(
-                "nomad200 %s: reconnection failed (%s); next try in %.2f s",
-                self.port,
-                exc,
-                self._backoff_s,
+            self._log_once(
+                f"reconnect-{type(exc).__name__}",
+                logging.WARNING,
+                f"nomad200 {self.port}: reconnection failed ({exc}); trying again with "
+                f"backoff (next in {self._backoff_s:.2f} s, at most every "
+                f"{RECONNECT_BACKOFF_S[1]:.0f} s)",
             )
             self._backoff_s = min(self._backoff_s * 2, RECONNECT_BACKOFF_S[1])
             return False
