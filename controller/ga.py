@@ -33,6 +33,8 @@ class GASettings:
         pop_min: smallest population (paper: 3).
         pop_max: largest population (paper: 20).
         q_bias: False draws mutations uniformly (the ``no-qbias`` ablation).
+        q_bias_new_genes: a chromosome meeting a state for the first time draws its
+            gene in proportion to ``exp(Q / T)`` (else: the greedy action).
     """
 
     p_max: float = 0.5
@@ -43,6 +45,7 @@ class GASettings:
     pop_min: int = 3
     pop_max: int = 20
     q_bias: bool = True
+    q_bias_new_genes: bool = True
 
 
 def population_size(best_fitness: float, settings: GASettings = GASettings()) -> int:
@@ -109,6 +112,18 @@ def mutate(
             cand = np.array([b for b in range(n_actions) if b != cur])
             out[s] = int(rng.choice(cand))
     return out
+
+
+def draw_action(
+    row: FloatArray, rng: np.random.Generator, settings: GASettings = GASettings()
+) -> int:
+    """An action drawn with probability proportional to ``exp(Q / T)`` (uniform without
+    ``q_bias``)."""
+    if not settings.q_bias:
+        return int(rng.integers(len(row)))
+    w = row / settings.mutation_temperature
+    w = np.exp(w - w.max())
+    return int(rng.choice(len(row), p=w / w.sum()))
 
 
 def tournament_select(fitness: npt.ArrayLike, rng: np.random.Generator, size: int = 2) -> int:

@@ -112,6 +112,13 @@ class CycleSettings:
             ticks with no negative reinforcement (the robot still has the wall).
         replays: off-line replays of the best chromosome through TTD.
         max_generations: generations per local problem before giving up on it.
+        progress_m: a chromosome failing at least this far from the local problem's
+            failure point (and later) has solved it: its failure becomes the next local
+            problem at once (None: only ``max_fitness`` ticks solve a problem).
+        pin_learnt: a state labelled learnt keeps the action the greedy policy took
+            there during its proper run.
+        size_by_greedy_run: the first population of a local problem is sized by the
+            greedy policy's run before the failure (else by its ticks from the start).
         given_up_radius_m: a failure this close to one given up on before starts
             ``k_back`` ticks further back per earlier give-up.
         trial_every: TTD baseline: a greedy trial every this many learning ticks.
@@ -128,6 +135,9 @@ class CycleSettings:
     replays: int = 10
     max_generations: int = 5
     given_up_radius_m: float = 0.5
+    size_by_greedy_run: bool = False
+    pin_learnt: bool = False
+    progress_m: float | None = 1.0
     trial_every: int = 200
     max_robot_s: float = 300.0 * 60.0
     imprint: bool = True

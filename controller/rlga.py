@@ -35,6 +35,7 @@ from drivers.base import Observation, Pose
 from sim.maps import MapSpec
 
 IntArray = npt.NDArray[np.int64]
+UNSET = -1  # a gene the chromosome does not carry yet
 
 
 class RLGALearner(LearnerBase):
@@ -68,6 +69,7 @@ class RLGALearner(LearnerBase):
         self.chrom_index = 0
         self.given_up: list[Pose] = []
         self.fail_pose: Pose | None = None
+        self._problem_ticks = 0
         self.met_before = np.zeros(self.n_states, dtype=bool)
         self.problem_generations = 0
         self.local_problems = 0
@@ -90,9 +92,9 @@ class RLGALearner(LearnerBase):
         self.window_start_s = self.robot_time_s
         return self.relocate(pose, from_index)
 
-    def _on_greedy_failure(self) -> Decision:
+    def _on_greedy_failure(self, greedy: bool = True) -> Decision:
         cyc = self.settings.cycle
-        self.end_failure(greedy=True)
+        self.end_failure(greedy=greedy)
         rewards = self.ep_rewards
         n_obs = len(rewards)
         streak = self.monitor.streak
@@ -103,6 +105,13 @@ class RLGALearner(LearnerBase):
         head = set(self.ep_states[: max(0, m_proper - k)])
         for st in head:
             self.learnt[st] = True
+        if cyc.pin_learnt:
+            # A learnt state keeps the action that ran properly there: TTD goes on
+            # learning its Q, but argmax Q would leave it for an untried action, whose
+            # random initial value looks better than any real policy's.
+            cut = max(0, m_proper - k)
+            for st, a in zip(self.ep_states[:cut], self.ep_actions[:cut], strict=False):
+                self.pinned[st] = a
         for st in tail:
             self.learnt[st] = False
             # The local problem's states are open to the search again.
@@ -126,16 +135,27 @@ class RLGALearner(LearnerBase):
             return self._start_greedy(start, i)
         self.start_pose = start
         self.fail_pose = fail_pose
+        self._problem_ticks = n_obs - 1 - i
         self.met_before = self.counts.counts.sum(axis=1) > 0
         self.focus = np.zeros(self.n_states, dtype=bool)
         self.focus[list(tail)] = True
-        greedy_fitness = float(n_obs - 1 - i)
+        # The first population is sized by the greedy policy's own run before it failed
+        # (the fitness it showed as a chromosome, capped): a policy that ran long is
+        # near a solution and needs few variants.
+        if cyc.size_by_greedy_run:
+            greedy_fitness = float(min(m_proper, self.settings.ga.max_fitness))
+        else:
+            greedy_fitness = float(n_obs - 1 - i)
         self.problem_generations = 0
         self._new_generation_masks()
         size = ga.population_size(greedy_fitness, self.settings.ga)
         self.population = ga.initial_population(
             self.greedy_table(), self.ttd.q, self.mutable, size, self.rng, self.settings.ga
         )
+        for c in self.population[1:]:
+            # Genes outside the local problem are left unset: met again, they take the
+            # greedy action; met for the first time, a Q-biased draw (see below).
+            c[~self.mutable] = UNSET
         return self._begin_exploration(from_index=i)
 
     # ----- stage b: exploration -------------------------------------------------------
@@ -162,7 +182,45 @@ class RLGALearner(LearnerBase):
             # The greedy chromosome, and every chromosome in a learnt state, does what
             # the greedy policy does now; the gene records it.
             chrom[s] = self._greedy_action(s)
+        elif chrom[s] == UNSET:
+            if self.met_before[s] or not self.settings.ga.q_bias_new_genes:
+                chrom[s] = self._greedy_action(s)
+            else:
+                # A state first met by this chromosome gets its own gene, drawn in
+                # proportion to exp(Q / T): with the greedy action there, every
+                # chromosome would act alike beyond the known part and fail alike.
+                chrom[s] = ga.draw_action(self.ttd.q[s], self.rng, self.settings.ga)
         return int(chrom[s])
+
+    def _got_past_problem(self) -> bool:
+        # A chromosome that fails well beyond the local problem's failure point has
+        # solved that problem and met the next one.
+        d = self.settings.cycle.progress_m
+        if d is None or self.fail_pose is None or self.chrom_index == 0:
+            return False
+        p = self.ep_poses[-1]
+        far = (p.x - self.fail_pose.x) ** 2 + (p.y - self.fail_pose.y) ** 2 >= d * d
+        return far and len(self.ep_actions) > self._problem_ticks
+
+    def _move_on(self) -> Decision:
+        # The chromosome becomes the greedy policy where it ran properly, its run is
+        # replayed like a best chromosome's, and its failure is the next local problem,
+        # found without driving the greedy policy back there.
+        self.generation += 1
+        self.solved_problems += 1
+        states = list(self.ep_states)
+        actions = list(self.ep_actions)
+        rewards = list(self.ep_rewards[1:])
+        streak = max(1, self.monitor.streak)
+        keep = max(0, len(states) - streak - self.settings.cycle.k_learnt)
+        if self.settings.cycle.imprint:
+            self._imprint(states[:keep], actions[:keep])
+        self.stage = "greedy"
+        self.window_start_s = self.robot_time_s
+        decision = self._on_greedy_failure(greedy=False)
+        for _ in range(self.settings.cycle.replays):
+            self.ttd.replay(states, actions, rewards, "failure", None)
+        return decision
 
     def _focus_on_failure(self) -> None:
         # Where a chromosome fails is part of the local problem too: the states of its
@@ -224,6 +282,10 @@ class RLGALearner(LearnerBase):
         # Stage c: the next population.
         self._new_generation_masks()
         size = ga.population_size(self.fitness[best], gs)
+        greedy = self.greedy_table()
+        for c in self.population:
+            hole = self.mutable & (c == UNSET)
+            c[hole] = greedy[hole]
         self.population = ga.next_population(
             self.population,
             self.fitness,
@@ -274,6 +336,8 @@ class RLGALearner(LearnerBase):
         # explore
         if out.failed:
             fitness = float(len(self.ep_actions))
+            if self._got_past_problem():
+                return self._move_on()
             self.frontiers.append(np.zeros(self.n_states, dtype=bool))
             self._focus_on_failure()
             self.end_failure(greedy=False)
