@@ -436,18 +436,20 @@ class Nomad200Driver(Driver):
         now = time.monotonic()
         if now < self._next_attempt:
             return False
+        # Book the next attempt first: an attempt cut short by the loop's watchdog
+        # (a cancellation) must not make every later call retry at once.
+        self._next_attempt = now + self._backoff_s
+        self._backoff_s = min(self._backoff_s * 2, RECONNECT_BACKOFF_S[1])
         try:
             await self._open_and_configure()
         except (LinkDownError, p.ProtocolError, RobotConfigError) as exc:
-            self._next_attempt = time.monotonic() + self._backoff_s
             self._log_once(
                 f"reconnect-{type(exc).__name__}",
                 logging.WARNING,
                 f"nomad200 {self.port}: reconnection failed ({exc}); trying again with "
-                f"backoff (next in {self._backoff_s:.2f} s, at most every "
-                f"{RECONNECT_BACKOFF_S[1]:.0f} s)",
+                f"backoff (next in {self._next_attempt - time.monotonic():.2f} s, at most "
+                f"every {RECONNECT_BACKOFF_S[1]:.0f} s)",
             )
-            self._backoff_s = min(self._backoff_s * 2, RECONNECT_BACKOFF_S[1])
             return False
         down_for = 0.0 if self._down_since is None else time.monotonic() - self._down_since
         self._down_since = None
