@@ -6,9 +6,10 @@ the action in a policy table, then command the twin, which runs the physics of t
 A bumper contact relocates the robot to a map start, as a learner does after a failure.
 
 The timed passes run the ticks bare, in several rounds: the machine is shared, so the
-figure is the best round (as ``timeit`` does), with the mean over all rounds and the load
-average beside it. A last, instrumented pass times each part (microseconds per tick).
-Progress goes to stderr, ``--json`` prints one object.
+figure is the best round (as ``timeit`` does), with the mean over all rounds, the load
+average and the rate per second of this process's CPU time beside it. A last,
+instrumented pass times each part (microseconds per tick). Progress goes to stderr,
+``--json`` prints one object.
 """
 
 from __future__ import annotations
@@ -103,11 +104,13 @@ def handler(args: argparse.Namespace) -> int:
         drv.command_sync(float(table[state_of(obs.sonar_m)]))
 
     log.info("timing %d rounds of %d ticks in map %r", args.rounds, args.ticks, spec.name)
-    round_s = []
+    round_s: list[float] = []
+    round_cpu_s: list[float] = []
     relocations = 0
     for _ in range(args.rounds):
         drv = fresh()
         relocations = 0
+        c0 = time.process_time()
         t0 = time.perf_counter()
         for _ in range(args.ticks):
             obs = drv.observe_sync()
@@ -118,6 +121,7 @@ def handler(args: argparse.Namespace) -> int:
             else:
                 drv.command_sync(action)
         round_s.append(time.perf_counter() - t0)
+        round_cpu_s.append(time.process_time() - c0)
     wall_s = min(round_s)
 
     parts = _parts(fresh(), state_of, table, starts, args.ticks)
@@ -125,6 +129,9 @@ def handler(args: argparse.Namespace) -> int:
         "ticks_per_s": round(args.ticks / wall_s, 1),
         "us_per_tick": round(wall_s / args.ticks * 1e6, 2),
         "ticks_per_s_mean": round(args.ticks * len(round_s) / sum(round_s), 1),
+        # CPU time of this process: what the tick costs on one core, even while other
+        # processes share the machine (wall time then also counts their turns).
+        "ticks_per_cpu_s": round(args.ticks / max(min(round_cpu_s), 1e-9), 1),
         "ticks": args.ticks,
         "rounds": args.rounds,
         "wall_s": round(sum(round_s), 4),

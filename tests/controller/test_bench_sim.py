@@ -14,6 +14,7 @@ def test_bench_sim_json(capsys: pytest.CaptureFixture[str]) -> None:
     out = json.loads(capsys.readouterr().out)
     assert out["ticks_per_s"] > 0 and out["ticks"] == 300 and out["rounds"] == 2
     assert out["ticks_per_s"] >= out["ticks_per_s_mean"]
+    assert out["ticks_per_cpu_s"] > 0
     parts = out["detail_us"]
     for key in ("physics", "sonar_cones", "sensors", "observation", "policy_lookup"):
         assert parts[key] > 0
