@@ -175,8 +175,15 @@ class Twin:
             self.collisions += 1
 
     def advance(self, turn_deg_s: float, *, moving: bool = True) -> None:
-        """The physics of :meth:`step` alone (readings are not refreshed)."""
-        w = math.radians(max(-MAX_TURN_DEG_S, min(MAX_TURN_DEG_S, float(turn_deg_s))))
+        """The physics of :meth:`step` alone (readings are not refreshed).
+
+        Raises:
+            ValueError: a turn rate that is not a finite number.
+        """
+        turn = float(turn_deg_s)
+        if not math.isfinite(turn):
+            raise ValueError(f"turn rate must be a finite number of deg/s, got {turn}")
+        w = math.radians(max(-MAX_TURN_DEG_S, min(MAX_TURN_DEG_S, turn)))
         v = LINEAR_SPEED_M_S
         if not moving:
             w = v = 0.0

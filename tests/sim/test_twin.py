@@ -195,3 +195,10 @@ def test_a_transducer_pressed_into_a_wall_reads_the_minimum_not_through_it() -> 
     # 5 mm into the wall: sonar 0's mount point is just behind the surface.
     t = twin(room([1.0, -2.0, 1.0, 2.0]), 1.0 - ROBOT_RADIUS_M + 0.005, 0.0, 0.0)
     assert t.sonar_m()[0] == pytest.approx(6 * INCH_M)
+
+
+def test_a_non_finite_turn_is_refused_not_clipped() -> None:
+    t = twin(room())
+    with pytest.raises(ValueError, match="finite"):
+        t.step(math.nan)
+    assert t.time_s == 0.0
