@@ -321,3 +321,17 @@ async def test_a_flood_of_garbage_leaves_the_loop_on_time_and_deployments_workin
         assert answer["status"] == "accepted", answer
         assert robot.manager.counters.by_code.get("malformed", 0) > 0
         robot.healthy()
+
+
+async def test_deployments_reach_the_robot_after_a_broker_restart(
+    mosquitto: Any, keys: dict[str, Path], model: Perception
+) -> None:
+    async with running_robot(mosquitto.url, keys, model) as robot:
+        await asyncio.to_thread(mosquitto.restart)
+        for _ in range(100):  # the link reconnects with backoff and subscribes again
+            if robot.link.stats.connections == 2 and robot.link.connected:
+                break
+            await asyncio.sleep(0.05)
+        answer = await robot.send(robot.sign(policy(model, -60.0), 1))
+        assert answer["status"] == "accepted", answer
+        robot.healthy()
