@@ -18,6 +18,7 @@ def test_every_subcommand_registers() -> None:
         ["bench", "sim", "--help"],
         ["bench", "learning", "--help"],
         ["bench", "loop", "--help"],
+        ["bench", "deploy", "--help"],
         ["perception", "check", "--help"],
         ["run", "--help"],
         ["sim", "serve-serial", "--help"],
