@@ -40,6 +40,10 @@ from drivers.base import TICK_S, Driver, DriverError, Observation, Pose, clip_tu
 log = logging.getLogger(__name__)
 
 
+class RobotStuckError(DriverError):
+    """The robot is held by a bumper contact it cannot drive away from."""
+
+
 @runtime_checkable
 class PolicyBrain(Protocol):
     """A fixed policy: one turn rate per observation."""
@@ -138,6 +142,10 @@ class ControlLoop:
         link_timeout_s: a body whose ``link_up`` stays False this long ends the run
             with a :class:`~drivers.base.DriverError` (None: wait for ever). While the
             link is down the brain is not called.
+        stuck_after_ticks: a bumper contact that lasts this many ticks while the brain
+            wants to move ends the run with :class:`RobotStuckError` (None: wait for
+            ever). The robot only drives forward; pressed against something in front,
+            it cannot free itself, and waiting for ever helps nobody.
     """
 
     def __init__(
@@ -154,6 +162,7 @@ class ControlLoop:
         stop_when: Callable[[ControlLoop], bool] | None = None,
         retrace: RetraceSettings | None = None,
         link_timeout_s: float | None = 30.0,
+        stuck_after_ticks: int | None = 20,
     ) -> None:
         if max_ticks is not None and max_ticks < 0:
             raise ValueError("max_ticks must be >= 0")
@@ -168,12 +177,14 @@ class ControlLoop:
         self.stop_when = stop_when
         self.retrace_settings = retrace or RetraceSettings()
         self.link_timeout_s = link_timeout_s
+        self.stuck_after_ticks = stuck_after_ticks
         self._link_down_since: float | None = None
         self.stats = LoopStats()
         self._ticker = Ticker(clock, self.period_s)
         self._stop_requested: str | None = None
         self._retracer: Retracer | None = None
         self._bumper_latched = False
+        self._bumped_ticks = 0
         self._overrun_latched = False
         self._brain_id_cache: tuple[int, str] = (0, "")
         self._brain_kind: tuple[int, bool] = (0, False)
@@ -388,9 +399,10 @@ class ControlLoop:
         """Command ``turn_deg_s`` unless a bumper is closed; returns what was commanded."""
         if bumped:
             await self._stop()
-            self.stats.bumper_stops += 1
             events.append("bumper_stop")
             if not self._bumper_latched:
+                self.stats.bumper_stops += 1
+                self._bumped_ticks = 0
                 log.warning(
                     "bumper contact at tick %d: stopped the robot; it stays stopped while "
                     "the contact lasts",
@@ -398,6 +410,13 @@ class ControlLoop:
                     extra={"event": "bumper_stop", "tick": tick},
                 )
             self._bumper_latched = True
+            self._bumped_ticks += 1
+            if self.stuck_after_ticks is not None and self._bumped_ticks >= self.stuck_after_ticks:
+                raise RobotStuckError(
+                    f"the robot has been pressed against an obstacle for {self._bumped_ticks} "
+                    "ticks and drives forward only, so it cannot back away: move it clear "
+                    "and start again"
+                )
             return None
         if self._bumper_latched:
             log.info(

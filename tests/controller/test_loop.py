@@ -207,3 +207,14 @@ async def test_a_lost_link_stops_the_robot_and_ends_the_run_after_its_timeout() 
     assert driver.commands[:5] == [6.0, 6.0, None, 6.0, 6.0]
     assert policy.seen == 4
     assert driver.commands[-1] is None
+
+
+async def test_a_contact_that_lasts_ends_the_run_saying_the_robot_is_stuck() -> None:
+    from controller.loop import RobotStuckError
+
+    driver = RecordingDriver(bumped_at=set(range(2, 100)))
+    loop = ControlLoop(driver, FakeClock(), ConstantPolicy(5.0), max_ticks=50, stuck_after_ticks=4)
+    with pytest.raises(RobotStuckError, match="cannot back away"):
+        await loop.run()
+    assert driver.commands == [5.0, 5.0, None, None, None, None, None]
+    assert loop.stats.bumper_stops == 1
