@@ -137,7 +137,7 @@ class CycleSettings:
     given_up_radius_m: float = 0.5
     size_by_greedy_run: bool = False
     pin_learnt: bool = False
-    progress_m: float | None = 1.0
+    progress_m: float | None = 2.0
     trial_every: int = 200
     max_robot_s: float = 300.0 * 60.0
     imprint: bool = True

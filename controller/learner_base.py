@@ -102,7 +102,7 @@ class LearnerBase:
         self.map_spec = map_spec
         self.settings = settings
         self.rng = np.random.default_rng(seed)
-        self.perception = perception or default_perception()
+        self.perception = perception or default_perception(task)
         self.n_states = self.perception.n_states
         self.actions = ACTIONS_DEG_S
         self.n_actions = len(ACTIONS_DEG_S)

@@ -38,6 +38,8 @@ MAX_RANGE_M = 3.0
 FRONT_SONARS = (2, 1, 0, 15, 14)
 RIGHT_SONARS = (14, 13, 12, 11, 10)
 DEFAULT_MODEL = "perception.msgpack"
+# One shipped model per task, each fitted on scans of that task's training map.
+TASK_MODELS = {"wall-following": DEFAULT_MODEL, "door-traversal": "perception-door.msgpack"}
 
 
 class PerceptionError(NomadLearnError):
@@ -343,14 +345,17 @@ def fit_perception(
 
 
 @functools.cache
-def default_perception() -> Perception:
-    """The fitted model shipped with the package (``controller/models/``)."""
-    ref = resources.files("controller").joinpath("models", DEFAULT_MODEL)
+def default_perception(task: str = "wall-following") -> Perception:
+    """The fitted model shipped with the package for ``task`` (``controller/models/``)."""
+    name = TASK_MODELS.get(task)
+    if name is None:
+        raise PerceptionError(f"no perception model for task {task!r}")
+    ref = resources.files("controller").joinpath("models", name)
     try:
         data = ref.read_bytes()
     except (FileNotFoundError, OSError):
         raise PerceptionError(
-            f"the shipped perception model controller/models/{DEFAULT_MODEL} is missing; "
+            f"the shipped perception model controller/models/{name} is missing; "
             "fit one with `nomad-learn perception fit --out FILE`"
         ) from None
     return Perception.from_bytes(data)

@@ -28,10 +28,15 @@ import numpy.typing as npt
 
 from controller.learner_api import ACTIONS_DEG_S
 from controller.perception import Perception, default_perception, fit_perception
-from controller.tasks import WALL_FOLLOWING, TaskMonitor, right_wall_distance_m
+from controller.tasks import (
+    DOOR_TRAVERSAL,
+    WALL_FOLLOWING,
+    DoorGeometry,
+    TaskMonitor,
+    right_wall_distance_m,
+)
 from drivers.base import Pose
 from drivers.sim import SimDriver
-from sim.maps import load_map
 
 FOLLOW_GAIN = 3.5  # rad/s per metre of distance error
 ALIGN_GAIN = 2.0  # rad/s per metre of back-right minus front-right range
@@ -89,6 +94,56 @@ def gather_scans(
         else:
             drv.command_sync(ACTIONS_DEG_S[labels[i]])
     return scans, labels
+
+
+def gather_door_scans(n: int, seed: int, *, disturb: float = 0.25) -> npt.NDArray[np.float64]:
+    """Scans of a robot heading for the door of the ``door`` map, with disturbances.
+
+    The wanderer steers at the door centre by odometry (what a door-traversal episode
+    sees), holding a random turn now and then; every episode starts from a map start
+    with some jitter and ends past the door or on a failure.
+    """
+    rng = np.random.default_rng(seed)
+    drv = SimDriver("door", rng=np.random.default_rng(seed + 1))
+    spec = drv.map_spec
+    assert spec.door is not None
+    door = DoorGeometry(spec.door.a, spec.door.b)
+    cx, cy = door.centre
+    mon = TaskMonitor(DOOR_TRAVERSAL, door)
+    scans = np.zeros((n, 16))
+    hold = 0
+    held = 0.0
+
+    def restart() -> None:
+        x, y, h = spec.starts[int(rng.integers(len(spec.starts)))]
+        pose = Pose.from_deg(
+            x + float(rng.uniform(-0.2, 0.2)),
+            y + float(rng.uniform(-0.2, 0.2)),
+            h + float(rng.uniform(-25, 25)),
+        )
+        drv.place_sync(pose)
+        mon.reset(pose)
+
+    restart()
+    for i in range(n):
+        obs = drv.observe_sync()
+        out = mon.step(obs)
+        scans[i] = obs.sonar_m
+        if out.failed or out.succeeded:
+            restart()
+            continue
+        if hold == 0 and rng.random() < disturb / 4:
+            hold = int(rng.integers(2, 8))
+            held = float(rng.choice(ACTIONS_DEG_S))
+        if hold > 0:
+            hold -= 1
+            drv.command_sync(held)
+            continue
+        p = obs.pose
+        target = math.atan2(cy - p.y, cx - p.x) if not mon.crossed else p.heading
+        err = (target - p.heading + math.pi) % (2 * math.pi) - math.pi
+        drv.command_sync(float(np.clip(math.degrees(2.0 * err), -40, 40)))
+    return scans
 
 
 def project(
@@ -193,9 +248,11 @@ def check_command(args: argparse.Namespace) -> int:
 
 def fit_command(args: argparse.Namespace) -> int:
     """``nomad-learn perception fit``."""
-    load_map("training")
     t0 = time.perf_counter()
-    scans, _ = gather_scans("training", int(args.ticks), int(args.seed))
+    if args.task == DOOR_TRAVERSAL:
+        scans = gather_door_scans(int(args.ticks), int(args.seed))
+    else:
+        scans, _ = gather_scans("training", int(args.ticks), int(args.seed))
     model = fit_perception(scans, np.random.default_rng(args.seed), layers=int(args.layers))
     model.save(Path(args.out))
     out = {
