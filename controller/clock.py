@@ -188,6 +188,7 @@ class Ticker:
         self._k = -1
         self.missed_total = 0
         self._fast = clock if isinstance(clock, FastClock) else None
+        self.yield_due = False
 
     def deadline(self, index: int) -> float:
         """The deadline of grid slot ``index``."""
@@ -197,19 +198,37 @@ class Ticker:
 
     async def next(self) -> TickStart:
         """Wait for the next tick's deadline and say how late it began."""
-        clock = self.clock
-        t0 = self._t0
-        if t0 is None:
-            t0 = self._t0 = clock.now()
-        k = self._k + 1
-        due = t0 + k * self.period_s
         if self._fast is not None:
-            # Virtual time: no coroutine to wait on, only an occasional yield.
-            if self._fast.jump_to(due):
+            start = self.next_virtual()
+            if self.yield_due:
                 await asyncio.sleep(0)
-        else:
-            await clock.sleep_until(due)
-        now = clock.now()
+            return start
+        due = self._due()
+        await self.clock.sleep_until(due)
+        return self._began(due, self.clock.now())
+
+    def next_virtual(self) -> TickStart:
+        """The next tick on a :class:`FastClock`, at once (no coroutine to await).
+
+        Afterwards :attr:`yield_due` says whether the caller should now let the event
+        loop run once (the fast clock's ``yield_every``).
+        """
+        fast = self._fast
+        if fast is None:
+            raise RuntimeError("next_virtual needs a FastClock")
+        due = self._due()
+        self.yield_due = fast.jump_to(due)
+        return self._began(due, fast.now())
+
+    def _due(self) -> float:
+        if self._t0 is None:
+            self._t0 = self.clock.now()
+        return self._t0 + (self._k + 1) * self.period_s
+
+    def _began(self, due: float, now: float) -> TickStart:
+        t0 = self._t0
+        assert t0 is not None
+        k = self._k + 1
         missed = 0
         if now - due > self.period_s:
             # Skip to the latest slot already due; the ones in between never happened.

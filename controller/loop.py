@@ -28,12 +28,12 @@ import sys
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol, cast, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-from controller.clock import Clock, Ticker
+from controller.clock import Clock, FastClock, Ticker
 from controller.retrace import Retracer, RetraceSettings
 from drivers.base import TICK_S, Driver, DriverError, Observation, Pose, clip_turn
 
@@ -190,6 +190,16 @@ class ControlLoop:
         self._brain_kind: tuple[int, bool] = (0, False)
         self._realtime = bool(clock.realtime)
         self._has_link_state = hasattr(type(driver), "link_up")
+        # On the fast clock, a body with synchronous twins of observe and command (the
+        # twin's driver: its async methods only call them) is called directly, without
+        # two coroutines a tick. In real time every call goes through the async API.
+        sync_ok = not self._realtime and callable(getattr(driver, "observe_sync", None))
+        self._observe_now: Callable[[], Observation] | None = (
+            driver.observe_sync if sync_ok else None  # type: ignore[attr-defined]
+        )
+        self._command_now: Callable[[float], None] | None = (
+            getattr(driver, "command_sync", None) if sync_ok else None
+        )
 
     # ------------------------------------------------------------------ public
 
@@ -239,6 +249,7 @@ class ControlLoop:
         stats = self.stats
         ticker = self._ticker
         period = self.period_s
+        virtual = isinstance(self.clock, FastClock)
         while True:
             if self.max_ticks is not None and stats.ticks >= self.max_ticks:
                 stats.end_reason = f"tick budget reached ({self.max_ticks} ticks)"
@@ -246,7 +257,13 @@ class ControlLoop:
             if self._stop_requested is not None:
                 stats.end_reason = self._stop_requested
                 return
-            start = await ticker.next()
+            if virtual:
+                # The fast clock: the tick starts at once, the event loop runs now and then.
+                start = ticker.next_virtual()
+                if ticker.yield_due:
+                    await asyncio.sleep(0)
+            else:
+                start = await ticker.next()
             lateness = start.lateness_s
             if lateness > stats.max_lateness_s:
                 stats.max_lateness_s = lateness
@@ -298,9 +315,8 @@ class ControlLoop:
         """Observe, decide, command: the body of a tick."""
         tick = self.stats.ticks
         robot_time_s = tick * self.period_s
-        obs = await self.driver.observe()
-        # count_nonzero: a third of what ndarray.any() costs on 20 switches.
-        bumped = bool(np.count_nonzero(obs.bumpers))
+        obs = self._observe_now() if self._observe_now is not None else await self.driver.observe()
+        bumped = _any_contact(obs.bumpers)
         if self._has_link_state and not self.driver.link_up:  # type: ignore[attr-defined]
             # A body that lost its link hands back its last observation: acting or
             # learning on it would be acting blind.
@@ -353,8 +369,9 @@ class ControlLoop:
         if kind[0] != id(brain):
             kind = self._brain_kind = (id(brain), callable(getattr(brain, "act", None)))
         if kind[1]:
-            decision = cast(LearnerBrain, brain).act(obs)
-            status = cast(LearnerBrain, brain).status
+            learner: Any = brain
+            decision = learner.act(obs)
+            status = learner.status
             if status is None:
                 stage = "learn"
             else:
@@ -362,7 +379,8 @@ class ControlLoop:
                 reward = _opt_float(status.reward)
                 stage = str(status.stage)
         else:
-            decision = cast(PolicyBrain, brain).decide(obs)
+            policy: Any = brain
+            decision = policy.decide(obs)
             state = self._policy_state(brain, obs)
             reward = None if self.reward_fn is None else float(self.reward_fn(obs))
             stage = "run"
@@ -376,7 +394,10 @@ class ControlLoop:
                 action = clip_turn(decision)
                 if action != action:  # NaN
                     raise ValueError(f"the brain chose a turn rate of {decision!r} deg/s")
-                await self.driver.command(action)
+                if self._command_now is not None:
+                    self._command_now(action)
+                else:
+                    await self.driver.command(action)
         else:
             action = None
             await self._relocate(decision, obs, tick, events)
@@ -580,6 +601,17 @@ class ControlLoop:
             return int(last)
         state_of = getattr(brain, "state_of", None)
         return None if state_of is None else int(state_of(obs))
+
+
+def _any_contact(bumpers: npt.NDArray[np.bool_]) -> bool:
+    """True when any switch is closed.
+
+    A byte search over the bool array: ``ndarray.any()`` costs ten times as much on 20
+    switches, a tenth of a fast twin tick.
+    """
+    if bumpers.dtype != np.bool_:
+        return bool(np.count_nonzero(bumpers))
+    return b"\x01" in bumpers.tobytes()
 
 
 def _with_events(record: TickRecord, events: list[str], *, stopped: bool) -> TickRecord:

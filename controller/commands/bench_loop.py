@@ -115,7 +115,7 @@ class _Timing:
 
 
 async def interleaved_comparison(
-    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 5
+    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 10
 ) -> dict[str, Any]:
     """The loop against ``bench sim``'s bare tick, in alternating rounds.
 
@@ -151,17 +151,22 @@ async def interleaved_comparison(
         return time.perf_counter() - t0
 
     bare_s, loop_s = [], []
-    for _ in range(rounds):
-        bare_s.append(bare())
-        loop_s.append(await looped())
-    bare_tps = ticks_per_round / min(bare_s)
-    loop_tps = ticks_per_round / min(loop_s)
+    for r in range(rounds):
+        # Alternate which goes first, so a load that rises or falls favours neither.
+        if r % 2:
+            loop_s.append(await looped())
+            bare_s.append(bare())
+        else:
+            bare_s.append(bare())
+            loop_s.append(await looped())
+    ratios = [b / lp for b, lp in zip(bare_s, loop_s, strict=True)]
     return {
         "rounds": rounds,
         "ticks_per_round": ticks_per_round,
-        "bench_sim_ticks_per_s": round(bare_tps, 1),
-        "loop_ticks_per_s": round(loop_tps, 1),
-        "loop_vs_bench_sim": round(loop_tps / bare_tps, 3),
+        "bench_sim_ticks_per_s": round(ticks_per_round / min(bare_s), 1),
+        "loop_ticks_per_s": round(ticks_per_round / min(loop_s), 1),
+        # Per round, the loop's ticks/s over bench sim's; the median of the rounds.
+        "loop_vs_bench_sim": round(float(np.median(ratios)), 3),
     }
 
 
@@ -324,7 +329,9 @@ async def bench_loop(
         "python": sys.version.split()[0],
     }
     if fast and brain == "table":
-        result["interleaved"] = await interleaved_comparison(map_spec, seed, max(ticks // 5, 200))
+        result["interleaved"] = await interleaved_comparison(
+            map_spec, seed, max(ticks // 10, 200), rounds=10
+        )
     if trainer is not None:
         result["background_ticks"] = trainer.ticks
         result["background_ticks_per_s"] = round(trainer.ticks / wall_s, 1)
@@ -366,7 +373,8 @@ def _print_text(r: dict[str, Any]) -> None:
         if "interleaved" in r:
             i = r["interleaved"]
             line += (
-                f"; interleaved best rounds: loop {i['loop_ticks_per_s']} vs bench sim's "
-                f"tick {i['bench_sim_ticks_per_s']} ticks/s ({i['loop_vs_bench_sim']:.0%})"
+                f"; interleaved rounds: loop {i['loop_ticks_per_s']} vs bench sim's tick "
+                f"{i['bench_sim_ticks_per_s']} ticks/s at best, median ratio "
+                f"{i['loop_vs_bench_sim']:.0%}"
             )
         print(line)
