@@ -65,7 +65,7 @@ class SimConfig:
     """``[sim]``: the twin's map and randomness."""
 
     map: str = "training"
-    seed: int | None = None
+    seed: int = 0  # the same seed, the same run: learner and twin noise alike
     noise: bool = True
 
 

@@ -289,7 +289,7 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
                 path,
                 extra={"event": "resume", "path": str(path)},
             )
-        seed = config.sim.seed if config.sim.seed is not None else 0
+        seed = config.sim.seed
         learner = make_learner(
             task,
             config.learn.method,
