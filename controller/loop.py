@@ -5,7 +5,11 @@ policy), observe, decide (a policy's ``decide`` or a learner's ``act``, which al
 learns), command, publish a :class:`TickRecord` to the sinks. Safety lives here, not in
 the brain:
 
-- a bumper contact commands stop in the same tick, whatever the brain chose;
+- a bumper contact commands stop in the same tick, whatever the brain chose; the robot
+  stays stopped while the contact lasts, and a contact that lasts ``stuck_after_ticks``
+  ends the run (:class:`RobotStuckError`: driving forward only, it cannot back away);
+- a body that reports its link down (``link_up`` False) is not acted on: stop once, wait,
+  and end the run with a :class:`~drivers.base.DriverError` after ``link_timeout_s``;
 - a tick whose work is not done by the next tick's deadline (an overrun of more than one
   period) commands stop and is counted; on a real clock a watchdog cancels such a tick
   while it is still stuck in an await;
