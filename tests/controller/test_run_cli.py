@@ -37,6 +37,8 @@ def test_learn_fast_on_the_twin_converges_and_leaves_a_loadable_checkpoint(
             "--fast",
             "--seed",
             "2",
+            "--ticks",
+            "40000",  # a bound, so that a learner that no longer converges fails quickly
             "--out",
             str(out),
             "--json",
