@@ -115,6 +115,8 @@ class CycleSettings:
         progress_m: a chromosome failing at least this far from the local problem's
             failure point (and later) has solved it: its failure becomes the next local
             problem at once (None: only ``max_fitness`` ticks solve a problem).
+        unpin_from_start: a local problem frees the pinned actions of the states met
+            from its starting position on (else: of its last K ticks).
         pin_learnt: a state labelled learnt keeps the action the greedy policy took
             there during its proper run.
         size_by_greedy_run: the first population of a local problem is sized by the
@@ -137,6 +139,7 @@ class CycleSettings:
     given_up_radius_m: float = 0.5
     size_by_greedy_run: bool = False
     pin_learnt: bool = False
+    unpin_from_start: bool = True
     progress_m: float | None = 2.0
     trial_every: int = 200
     max_robot_s: float = 300.0 * 60.0

@@ -114,8 +114,6 @@ class RLGALearner(LearnerBase):
                 self.pinned[st] = a
         for st in tail:
             self.learnt[st] = False
-            # The local problem's states are open to the search again.
-            self.pinned[st] = -1
         # The new starting position: k_back ticks before the first negative tick, moved
         # back until the robot had some clean ticks there (it still had the wall).
         # A problem given up on before, near here, gets a start further back each time.
@@ -130,6 +128,11 @@ class RLGALearner(LearnerBase):
         while i > 0 and any(r < 0 for r in rewards[max(0, i - need) : i + 1]):
             i -= 1
         start = self.ep_poses[i]
+        # The states the chromosomes will drive through are open to the search again;
+        # those before the start keep any pinned action, as they stand for other places
+        # too and no chromosome will try them here.
+        unpin = self.ep_states[i:] if cyc.unpin_from_start else list(tail)
+        self.pinned[unpin] = -1
         self.local_problems += 1
         if not self.settings.use_ga:
             return self._start_greedy(start, i)
