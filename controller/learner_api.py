@@ -148,7 +148,19 @@ class CycleSettings:
 
 @dataclass(frozen=True)
 class LearnerSettings:
-    """Every named setting of a learning run, grouped by part."""
+    """Every named setting of a learning run, grouped by part.
+
+    Attributes:
+        ttd: TTD(lambda, m) constants.
+        ga: genetic operators.
+        markov: steady-vector estimate.
+        task: reinforcement and failure rule.
+        cycle: RL + GA cycle and convergence.
+        use_markov: restrict the genes to the steady vector's support.
+        use_ga: run the GA exploration stage (False: greedy stage and TTD only).
+        fill_unmet: a policy file gives states never met the action of the nearest
+            met state instead of the argmax of their initial random Q-values.
+    """
 
     ttd: TTDSettings = field(default_factory=TTDSettings)
     ga: GASettings = field(default_factory=GASettings)
@@ -157,6 +169,7 @@ class LearnerSettings:
     cycle: CycleSettings = field(default_factory=CycleSettings)
     use_markov: bool = True
     use_ga: bool = True
+    fill_unmet: bool = True
 
 
 def settings_for_method(method: str, base: LearnerSettings | None = None) -> LearnerSettings:

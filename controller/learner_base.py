@@ -239,6 +239,22 @@ class LearnerBase:
         """The greedy action of every state."""
         return self.ttd.greedy_policy()
 
+    def policy_table(self) -> npt.NDArray[np.int64]:
+        """The greedy table a policy file carries.
+
+        A state the robot never met still holds the random Q-values it started with,
+        which mean nothing; it takes the greedy action of the nearest met state (the
+        units of the map are ordered, so a near unit stands for a similar scan).
+        """
+        table = self.greedy_table()
+        if not self.settings.fill_unmet:
+            return table
+        c = self.counts.counts
+        met = (c.sum(axis=1) > 0) | (c.sum(axis=0) > 0)
+        if met.all() or not met.any():
+            return table
+        return table[self.perception.nearest_within(met)]
+
     def checkpoint(self) -> PolicyFile:
         """A snapshot of what has been learnt (no I/O)."""
         state = {
@@ -255,7 +271,7 @@ class LearnerBase:
             task=self.task,
             actions_deg_s=self.actions,
             q=self.ttd.q.copy(),
-            greedy=self.greedy_table(),
+            greedy=self.policy_table(),
             active=self.active.copy(),
             learnt=self.learnt.copy(),
             perception=self.perception.params,

@@ -224,6 +224,15 @@ class Perception:
             raise PerceptionError("perception parameters must be a map")
         return cls(params)
 
+    def nearest_within(self, allowed: npt.NDArray[np.bool_]) -> npt.NDArray[np.int64]:
+        """For every state, the closest state (by unit weights) among ``allowed``."""
+        idx = np.flatnonzero(allowed)
+        if idx.size == 0:
+            return np.arange(self.n_states, dtype=np.int64)
+        w = self._w2
+        d = ((w[:, None, :] - w[None, idx, :]) ** 2).sum(axis=2)
+        return idx[np.argmin(d, axis=1)].astype(np.int64)
+
     def features(self, sonar_m: npt.ArrayLike) -> FloatArray:
         """The last layer's input for a batch ``(n, 16)`` of scans."""
         scaled = scale_ranges(np.atleast_2d(sonar_m))
