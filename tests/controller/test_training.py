@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.learner_api import LearnerSettings, OnlineLearner, Relocate, make_learner
+from controller.learner_base import LearnerBase
 from controller.perception import Perception
 from controller.policy_file import load_policy
 from controller.training import CHECKPOINT, evaluate_policy, run_learning
@@ -125,3 +126,25 @@ def test_evaluate_counts_clean_ticks(small_perception: Perception) -> None:
     ev = evaluate_policy(pf, load_map("test"), minutes=1.0)
     assert ev.ticks == 200 and 0.0 <= ev.fraction_ok <= 1.0
     assert ev.negative_reinforcements == round((1 - ev.fraction_ok) * 200)
+
+
+def test_policy_file_fills_states_never_met(small_perception: Perception) -> None:
+    spec = load_map("training")
+    learner = make_learner("wall-following", "rlga", 6, spec, perception=small_perception)
+    drv = SimDriver(spec, seed=6)
+    for _ in range(400):
+        d = learner.act(drv.observe_sync())
+        if isinstance(d, Relocate):
+            drv.place_sync(d.pose)
+        else:
+            drv.command_sync(d)
+    assert isinstance(learner, LearnerBase)
+    c = learner.counts.counts
+    met = (c.sum(axis=1) > 0) | (c.sum(axis=0) > 0)
+    assert 0 < met.sum() < 220
+    table = learner.greedy_table()
+    pf = learner.checkpoint()
+    assert np.array_equal(pf.greedy[met], table[met])
+    nearest = small_perception.nearest_within(met)
+    assert np.all(met[nearest])
+    assert np.array_equal(pf.greedy[~met], table[nearest[~met]])
