@@ -9,6 +9,7 @@ Runs that hit the robot-time cap count as not converged and stay in the table.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import multiprocessing as mp
 import os
@@ -136,6 +137,25 @@ def plot_curves(result: dict[str, Any], path: str | Path) -> None:
                 xs.append((r["learning_time_s"] + 600.0) / 60.0)
                 ys.append(600.0)
             ax.plot(xs, ys, ".-", color=c, alpha=0.35, lw=0.8, ms=2, label=name if j == 0 else None)
+        # The median over seeds of the time to failure, in 5-minute bins (a converged
+        # run counts as 600 s from the start of its window on).
+        edges = list(range(0, 305, 5))
+        med_x, med_y = [], []
+        for lo, hi in itertools.pairwise(edges):
+            vals = []
+            for r in runs:
+                if (
+                    r["converged"]
+                    and r["learning_time_s"] is not None
+                    and (r["learning_time_s"] / 60.0 < lo)
+                ):
+                    vals.append(600.0)
+                    continue
+                vals += [n * 0.3 for t, n in r["failures"] if lo <= t / 60.0 < hi]
+            if vals:
+                med_x.append((lo + hi) / 2.0)
+                med_y.append(statistics.median(vals))
+        ax.plot(med_x, med_y, "-", color=c, lw=2.4, label=f"{name} (median)")
     ax.axhline(600.0, color="k", lw=0.6, ls="--")
     ax.set_yscale("log")
     ax.set_xlabel("robot time (min)")
