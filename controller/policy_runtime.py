@@ -23,6 +23,9 @@ class GreedyPolicy:
         self.actions = pf.actions_deg_s
         self.table = pf.greedy.copy()
         self.policy_id = pf.policy_id
+        #: The state of the last observation ``decide`` saw (telemetry reads it rather
+        #: than looking the state up a second time).
+        self.last_state: int | None = None
 
     def state_of(self, obs: Observation) -> int:
         """The perception state of an observation."""
@@ -30,4 +33,6 @@ class GreedyPolicy:
 
     def decide(self, obs: Observation) -> float:
         """The turn rate (deg/s) for this tick."""
-        return float(self.actions[int(self.table[self.state_of(obs)])])
+        state = self.state_of(obs)
+        self.last_state = state
+        return float(self.actions[int(self.table[state])])
