@@ -162,7 +162,8 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
     brain, learner, checkpoints, reward_fn = _make_brain(config, args)
     if checkpoints is not None:
         sinks.append(checkpoints)
-    sinks.append(ProgressLog(learner, every_ticks=2000 if args.fast else 100))
+    progress = ProgressLog(learner, every_ticks=2000 if args.fast else 100)
+    sinks.append(progress)
 
     stop_when = None
     if learner is not None:
@@ -258,6 +259,8 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
 
         stats = LoopStats(end_reason=f"{received[0]} before the loop started")
     summary = _summary(config, args, stats, learner, checkpoints, wall_s, received)
+    if learner is None:
+        summary["negative_reinforcements"] = progress.negative
     log.info(
         "run over: %d ticks in %.1f s (%s)",
         stats.ticks,
