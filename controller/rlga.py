@@ -199,7 +199,11 @@ class RLGALearner(LearnerBase):
         # A chromosome that fails well beyond the local problem's failure point has
         # solved that problem and met the next one.
         d = self.settings.cycle.progress_m
-        if d is None or self.fail_pose is None or self.chrom_index == 0:
+        if (
+            d is None
+            or self.fail_pose is None
+            or (self.chrom_index == 0 and not self.settings.cycle.greedy_moves_on)
+        ):
             return False
         p = self.ep_poses[-1]
         far = (p.x - self.fail_pose.x) ** 2 + (p.y - self.fail_pose.y) ** 2 >= d * d
