@@ -206,15 +206,137 @@ class _BackgroundTrainer:
 
 
 class TablePolicy:
-    """``bench sim``'s brain: the perception state, a random action per state, and a
-    relocation to the next map start on a bumper contact."""
+    """``bench sim``'s brain: the shipped perception model's state, a random action per
+    state, and a relocation to the next map start on a bumper contact."""
 
     def __init__(self, map_spec: Any, rng: np.random.Generator) -> None:
         from controller.learner_api import Relocate
         from drivers.base import Pose
 
         self._relocate = Relocate
-        self._state_of = _state_lookup(rng)
+        from controller.perception import default_perception
+
+        self._state_of = default_perception().state
+        self._table = np.linspace(-40.0, 40.0, 9)[rng.integers(0, 9, size=1024)]
+        self._starts = [Pose.from_deg(*s) for s in map_spec.starts]
+        self._relocations = 0
+
+    def act(self, obs: Any) -> Any:
+        """The table's turn, or a relocation after a contact."""
+        if obs.bumped:
+            self._relocations += 1
+            return self._relocate(self._starts[self._relocations % len(self._starts)])
+        return float(self._table[self._state_of(obs.sonar_m)])
+
+    @property
+    def status(self) -> None:
+        """No learner status."""
+        return None
+
+
+async def interleaved_comparison(
+    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 10
+) -> dict[str, Any]:
+    """The loop against ``bench sim``'s bare tick, in alternating rounds.
+
+    On a shared machine the load changes from one second to the next, so two commands
+    run one after the other measure the neighbours as much as the code. Here each round
+    runs ``bench sim``'s timed loop (observe, look up, command or place, synchronously)
+    and then the same work through :class:`ControlLoop` on the fast clock; the best
+    round of each is the figure, and their ratio is the loop's share.
+    """
+    from controller.clock import FastClock
+    from controller.learner_api import Relocate
+    from controller.loop import ControlLoop
+    from drivers.sim import SimDriver
+
+    def bare() -> float:
+        drv = SimDriver(map_spec, seed=seed)
+        policy = TablePolicy(map_spec, np.random.default_rng(seed))
+        t0 = time.perf_counter()
+        for _ in range(ticks_per_round):
+            decision = policy.act(drv.observe_sync())
+            if isinstance(decision, Relocate):
+                drv.place_sync(decision.pose)
+            else:
+                drv.command_sync(decision)
+        return time.perf_counter() - t0
+
+    async def looped() -> float:
+        drv = SimDriver(map_spec, seed=seed)
+        policy = TablePolicy(map_spec, np.random.default_rng(seed))
+        loop = ControlLoop(drv, FastClock(), policy, max_ticks=ticks_per_round)
+        t0 = time.perf_counter()
+        await loop.run()
+        return time.perf_counter() - t0
+
+    bare_s, loop_s = [], []
+    for r in range(rounds):
+        # Alternate which goes first, so a load that rises or falls favours neither.
+        if r % 2:
+            loop_s.append(await looped())
+            bare_s.append(bare())
+        else:
+            bare_s.append(bare())
+            loop_s.append(await looped())
+    ratios = [b / lp for b, lp in zip(bare_s, loop_s, strict=True)]
+    return {
+        "rounds": rounds,
+        "ticks_per_round": ticks_per_round,
+        "bench_sim_ticks_per_s": round(ticks_per_round / min(bare_s), 1),
+        "loop_ticks_per_s": round(ticks_per_round / min(loop_s), 1),
+        # Per round, the loop's ticks/s over bench sim's; the median of the rounds.
+        "loop_vs_bench_sim": round(float(np.median(ratios)), 3),
+    }
+
+
+class _BackgroundTrainer:
+    """A second learner training on its own twin, flat out, in a worker thread."""
+
+    def __init__(self, task: str, method: str, seed: int, map_spec: Any) -> None:
+        from controller.learner_api import make_learner
+        from drivers.sim import SimDriver
+
+        self.learner = make_learner(task, method, seed, map_spec)
+        self.driver = SimDriver(map_spec, seed=seed)
+        self.ticks = 0
+        self._stop = threading.Event()
+        self._task: asyncio.Future[None] | None = None
+
+    def start(self) -> None:
+        self._task = asyncio.ensure_future(asyncio.to_thread(self._train))
+
+    async def stop(self) -> None:
+        self._stop.set()
+        if self._task is not None:
+            await self._task
+
+    def _train(self) -> None:
+        from controller.learner_api import Relocate
+
+        drv, learner = self.driver, self.learner
+        while not self._stop.is_set():
+            decision = learner.act(drv.observe_sync())
+            if isinstance(decision, Relocate):
+                drv.place_sync(decision.pose)
+            else:
+                drv.command_sync(decision)
+                drv.commands.clear()
+            self.ticks += 1
+
+
+class TablePolicy:
+    """``bench sim``'s brain: the shipped perception model's state, a random action per
+    state, and a relocation to the next map start on a bumper contact."""
+
+    def __init__(self, map_spec: Any, rng: np.random.Generator) -> None:
+        from controller.learner_api import Relocate
+        from drivers.base import Pose
+
+        self._relocate = Relocate
+        from controller.perception import default_perception
+
+        self._state_of = default_perception().state
         self._table = np.linspace(-40.0, 40.0, 9)[rng.integers(0, 9, size=1024)]
         self._starts = [Pose.from_deg(*s) for s in map_spec.starts]
         self._relocations = 0
