@@ -473,6 +473,19 @@ class ControlLoop:
                 extra={"event": "place", "tick": tick},
             )
             return
+        if not path:
+            # No recorded way there (a fresh start the learner picked from the map): the
+            # robot knows no free path to it, so the next episode begins where it is.
+            events.append("start_here")
+            log.info(
+                "tick %d: this body cannot be placed and there is no recorded path to the "
+                "start pose (%.2f, %.2f); the next episode starts where the robot is",
+                tick,
+                pose.x,
+                pose.y,
+                extra={"event": "start_here", "tick": tick},
+            )
+            return
         self._retracer = Retracer(pose, path, obs.pose, self.retrace_settings)
         events.append("retrace_start")
         log.info(

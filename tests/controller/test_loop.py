@@ -218,3 +218,17 @@ async def test_a_contact_that_lasts_ends_the_run_saying_the_robot_is_stuck() -> 
         await loop.run()
     assert driver.commands == [5.0, 5.0, None, None, None, None, None]
     assert loop.stats.bumper_stops == 1
+
+
+async def test_without_place_or_a_recorded_path_the_next_episode_starts_where_it_is() -> None:
+    from drivers.base import Capabilities
+
+    driver = RecordingDriver()
+    driver.capabilities = Capabilities(place=False)
+    brain = _Relocating()  # asks for (1, 2) with an empty path on its third tick
+    records: list[TickRecord] = []
+    stats = await ControlLoop(driver, FakeClock(), brain, sinks=[records.append], max_ticks=5).run()
+    assert driver.placed == [] and stats.retrace_ticks == 0
+    assert "start_here" in records[2].events
+    assert brain.seen[3] == Pose(0.0, 0.0, 0.0)  # the learner goes on from here
+    assert driver.commands == [0.0, 0.0, None, 0.0, 0.0, None]
