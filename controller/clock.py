@@ -216,9 +216,19 @@ class Ticker:
         fast = self._fast
         if fast is None:
             raise RuntimeError("next_virtual needs a FastClock")
-        due = self._due()
+        t0 = self._t0
+        if t0 is None:
+            t0 = self._t0 = fast.now()
+        k = self._k + 1
+        due = t0 + k * self.period_s
         self.yield_due = fast.jump_to(due)
-        return self._began(due, fast.now())
+        now = fast.now()
+        if now - due > self.period_s:  # a fake clock pushed past a whole period
+            return self._began(due, now)
+        # The common case inline: on time, nothing missed (this runs every fast tick).
+        self._k = k
+        late = now - due
+        return TickStart(k, due, now, 0, late if late > 0.0 else 0.0)
 
     def _due(self) -> float:
         if self._t0 is None:
