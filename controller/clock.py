@@ -102,13 +102,13 @@ class FastClock(Clock):
 
     Every ``yield_every`` waits it yields to the event loop once, so that other tasks (a
     checkpoint being written, a network link, a cancellation) make progress while the
-    twin runs flat out. Not at every wait: one pass of the event loop costs about as much
-    as a fifth of a whole twin tick.
+    twin runs flat out. Not at every wait: one pass of the event loop costs about 15 us,
+    a third of a whole twin tick; every 64 ticks is every 3 or 4 ms.
     """
 
     realtime = False
 
-    def __init__(self, start_s: float = 0.0, *, yield_every: int = 16) -> None:
+    def __init__(self, start_s: float = 0.0, *, yield_every: int = 64) -> None:
         if yield_every < 1:
             raise ValueError("yield_every must be >= 1")
         self._now = float(start_s)

@@ -39,7 +39,15 @@ import numpy.typing as npt
 
 from controller.clock import Clock, FastClock, Ticker
 from controller.retrace import Retracer, RetraceSettings
-from drivers.base import TICK_S, Driver, DriverError, Observation, Pose, clip_turn
+from drivers.base import (
+    MAX_TURN_DEG_S,
+    TICK_S,
+    Driver,
+    DriverError,
+    Observation,
+    Pose,
+    clip_turn,
+)
 
 log = logging.getLogger(__name__)
 
@@ -395,9 +403,11 @@ class ControlLoop:
             else:
                 # The common case, inline: a coroutine call is a measurable share of
                 # a fast twin tick.
-                action = clip_turn(decision)
-                if action != action:  # NaN
-                    raise ValueError(f"the brain chose a turn rate of {decision!r} deg/s")
+                action = float(decision)
+                if not -MAX_TURN_DEG_S <= action <= MAX_TURN_DEG_S:
+                    if action != action:  # NaN
+                        raise ValueError(f"the brain chose a turn rate of {decision!r} deg/s")
+                    action = clip_turn(action)
                 if self._command_now is not None:
                     self._command_now(action)
                 else:
