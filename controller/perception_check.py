@@ -219,6 +219,8 @@ def gate(perception: Perception, ticks: int, seed: int) -> dict[str, Any]:
         "perception_hash": perception.content_hash,
         "layers": perception.layers,
         "maps": maps,
+        "training": maps["training"],
+        "test": maps["test"],
         "passes": all(v["longest_run"] >= 2000 for v in maps.values()) if ticks >= 2000 else None,
     }
 
