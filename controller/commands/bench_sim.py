@@ -20,23 +20,20 @@ import logging
 import os
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from drivers.base import Pose
-from drivers.sim import SimDriver
-from sim._kernels import COMPILED
 from sim.errors import NomadLearnError
-from sim.maps import load_map
-from sim.sonar import RAYS_PER_CONE
-from sim.twin import SUBSTEPS
+
+if TYPE_CHECKING:
+    from drivers.sim import SimDriver
 
 log = logging.getLogger("controller.bench_sim")
 
 N_ACTIONS = 9
-STAND_IN_STATES = 220
 
 
 def register(subparsers: Any) -> None:
@@ -54,30 +51,11 @@ def register(subparsers: Any) -> None:
     parser.set_defaults(func=handler)
 
 
-class _StandInLookup:
-    """Nearest of 220 prototypes over 0.15 / range, vectorised: the cost of a state lookup
-    when the shipped perception model is not available."""
+def _lookup() -> tuple[Callable[[npt.NDArray[np.float64]], int], int, str]:
+    """The state lookup to time: the shipped perception model, as every run uses it."""
+    from controller.perception import default_perception
 
-    def __init__(self, rng: np.random.Generator) -> None:
-        self._w = rng.uniform(0.02, 1.0, size=(STAND_IN_STATES, 16))
-        self._w_sq = (self._w**2).sum(axis=1)
-
-    def state(self, sonar_m: npt.NDArray[np.float64]) -> int:
-        x = 0.15 / np.clip(sonar_m, 0.15, 3.0)
-        return int(np.argmin(self._w_sq - 2.0 * (self._w @ x)))
-
-
-def _lookup(
-    rng: np.random.Generator,
-) -> tuple[Callable[[npt.NDArray[np.float64]], int], int, str]:
-    """The state lookup to time: the shipped perception model, or a stand-in of its cost."""
-    try:
-        from controller.perception import default_perception
-
-        perception = default_perception()
-    except (ImportError, NomadLearnError) as exc:
-        log.warning("perception model unavailable (%s): timing a stand-in lookup", exc)
-        return _StandInLookup(rng).state, STAND_IN_STATES, "stand-in nearest of 220 prototypes"
+    perception = default_perception()
     return perception.state, perception.n_states, "controller.perception.default_perception"
 
 
@@ -87,9 +65,17 @@ def handler(args: argparse.Namespace) -> int:
         raise NomadLearnError(f"--ticks {args.ticks}: give at least 100 ticks")
     if args.rounds < 1:
         raise NomadLearnError(f"--rounds {args.rounds}: give at least 1")
+    # Imported here, not at the top: the twin pulls in numba, and every CLI call would
+    # pay for it at start-up.
+    from drivers.sim import SimDriver
+    from sim._kernels import COMPILED
+    from sim.maps import load_map
+    from sim.sonar import RAYS_PER_CONE
+    from sim.twin import SUBSTEPS
+
     spec = load_map(args.map)
     rng = np.random.default_rng(args.seed)
-    state_of, n_states, perception_name = _lookup(rng)
+    state_of, n_states, perception_name = _lookup()
     # A random greedy policy: one action per state.
     table = np.linspace(-40.0, 40.0, N_ACTIONS)[rng.integers(0, N_ACTIONS, size=n_states)]
     starts = [Pose.from_deg(*s) for s in spec.starts]
