@@ -25,7 +25,7 @@ def register(subparsers: Any) -> None:
     fit.add_argument("--out", required=True, metavar="FILE", help="model file to write")
     fit.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
     fit.add_argument("--ticks", type=int, default=30000, metavar="N", help="scans to gather")
-    fit.add_argument("--layers", type=int, choices=(1, 2), default=1, help="Kohonen layers")
+    fit.add_argument("--layers", type=int, choices=(1, 2), default=2, help="Kohonen layers")
     fit.add_argument(
         "--task",
         choices=("wall-following", "door-traversal"),
