@@ -1,13 +1,15 @@
 """Perception: sonar ranges to one of 220 states through two layers of Kohonen maps.
 
-Layer 1 is one self-organising map per sonar group (front, right); each group's output
-is the grid position of its winning unit, so a group of five ranges becomes two
-topologically ordered numbers. Layer 2 is a 220-unit map over the layer-1 outputs; its
-winner is the state. Ranges are clipped to [0.15, 3.0] m and scaled as ``0.15 / range``
-so that the near readings, which decide a move, get the resolution.
+Layer 1 is one self-organising map per sonar group (front: sonars 2, 1, 0, 15, 14;
+right: 14, 13, 12, 11, 10); each passes on its winning unit's weights (a quantised,
+denoised copy of the group's scan) or, as an option, the unit's two grid coordinates.
+Layer 2 is a 220-unit map over the layer-1 outputs; its winner is the state. Ranges are
+clipped to [0.15, 3.0] m and scaled as ``0.15 / range`` so that the near readings, which
+decide a move, get the resolution.
 
 A one-layer variant (a 220-unit map straight over the scaled ranges) exists to be
-measured against: ``nomad-learn perception check`` says which one holds a wall follower.
+measured against: ``nomad-learn perception check --model FILE`` reports how well a
+model's states hold a hand-written wall follower.
 
 The maps are a short vectorised numpy batch SOM rather than a library: the batch rule
 is deterministic for a given ``numpy.random.Generator`` (MiniSom seeds a legacy
