@@ -2,9 +2,11 @@
 
 Every body (the pymunk twin, a Nomad 200 on a serial line) is driven through
 :class:`Driver`: one :class:`Observation` per tick in, one turn command per tick
-out. The linear velocity is fixed by the task (15.24 cm/s) and only the turn rate
-is chosen. Extra abilities are declared, not inferred from the class: a learner
-asks ``driver.capabilities.place`` before teleporting the robot.
+out. The linear velocity is fixed by the task (15.24 cm/s) and policies and learners
+choose only the turn rate. The control loop alone may also give a linear speed
+(backwards, or zero to turn in place), to free a robot held by a bumper contact.
+Extra abilities are declared, not inferred from the class: a learner asks
+``driver.capabilities.place`` before teleporting the robot.
 """
 
 from __future__ import annotations
@@ -23,9 +25,18 @@ from sim.errors import NomadLearnError
 N_SONARS = 16
 N_BUMPERS = 20
 SONAR_SPACING_DEG = 22.5
+BUMPER_SPACING_DEG = 360.0 / N_BUMPERS  # switch k at k x 18 degrees CCW from the front
+# Switches wholly behind the robot's centre line (|bearing| > 90 deg): what a backwards
+# motion can press into. The two at +-90 deg lie beside it, slid along either way.
+REAR_BUMPERS: tuple[int, ...] = tuple(range(N_BUMPERS // 4 + 1, 3 * N_BUMPERS // 4))
 TICK_S = 0.3
 LINEAR_SPEED_M_S = 0.1524  # 6.0 in/s, the paper's constant velocity
 MAX_TURN_DEG_S = 60.0  # the Nomad 200's steering limit
+# The fastest linear speed, either way, a body is asked for: the task's own. The twin's
+# contact model is validated up to it, and backing away from a contact needs no more.
+MAX_LINEAR_SPEED_M_S = LINEAR_SPEED_M_S
+# The bytes of a bool bumper array with no switch closed, for Observation.bumped.
+_NO_CONTACT = bytes(N_BUMPERS)
 
 
 class DriverError(NomadLearnError):
@@ -64,8 +75,14 @@ class Observation:
 
     @property
     def bumped(self) -> bool:
-        """True when any bumper switch is closed."""
-        return bool(self.bumpers.any())
+        """True when any bumper switch is closed.
+
+        A comparison of the array's bytes with all-zero ones: ``ndarray.any()`` costs
+        about fifteen times as much on 20 switches, and the loop asks every tick.
+        """
+        raw = self.bumpers.tobytes()
+        # Any non-zero byte is a closed switch; a wrong-length array is checked in full.
+        return raw != _NO_CONTACT and (len(raw) == N_BUMPERS or any(raw))
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,11 +117,18 @@ class Driver(abc.ABC):
         """Return this tick's sensor readings."""
 
     @abc.abstractmethod
-    async def command(self, turn_deg_s: float) -> None:
-        """Move at the fixed linear speed turning at ``turn_deg_s`` (CCW positive).
+    async def command(self, turn_deg_s: float, *, speed_m_s: float = LINEAR_SPEED_M_S) -> None:
+        """Move at ``speed_m_s`` turning at ``turn_deg_s`` (CCW positive).
 
-        The command holds until the next one; values beyond +-MAX_TURN_DEG_S are
-        clipped by the body.
+        The command holds until the next one; turn rates beyond +-MAX_TURN_DEG_S and
+        speeds beyond +-MAX_LINEAR_SPEED_M_S are clipped by the body.
+
+        Args:
+            turn_deg_s: turn rate, degrees per second, counter-clockwise positive.
+            speed_m_s: linear speed along the heading, metres per second; negative
+                drives backwards, zero turns in place. Policies and learners never pass
+                it (the task's speed is fixed); only the control loop's recovery from a
+                bumper contact and the retrace do.
         """
 
     @abc.abstractmethod
@@ -138,3 +162,8 @@ class Driver(abc.ABC):
 def clip_turn(turn_deg_s: float) -> float:
     """Clip a turn rate to what the Nomad 200 can steer."""
     return max(-MAX_TURN_DEG_S, min(MAX_TURN_DEG_S, float(turn_deg_s)))
+
+
+def clip_speed(speed_m_s: float) -> float:
+    """Clip a linear speed (negative: backwards) to +-MAX_LINEAR_SPEED_M_S."""
+    return max(-MAX_LINEAR_SPEED_M_S, min(MAX_LINEAR_SPEED_M_S, float(speed_m_s)))

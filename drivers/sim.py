@@ -13,7 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.base import Capabilities, Driver, Observation, Pose, clip_turn
+from drivers.base import (
+    LINEAR_SPEED_M_S,
+    Capabilities,
+    Driver,
+    Observation,
+    Pose,
+    clip_speed,
+    clip_turn,
+)
 from sim.maps import MapSpec, load_map
 from sim.twin import Twin
 
@@ -44,6 +52,9 @@ class SimDriver(Driver):
         self.rng = rng if rng is not None else np.random.default_rng(seed)
         self.twin = Twin(self.map_spec, self.rng, noise=noise)
         self.commands: list[float | None] = []
+        # The linear speed of each command that was not the fixed one: (index into
+        # ``commands``, m/s). Kept apart so the common tick records nothing extra.
+        self.speeds: list[tuple[int, float]] = []
         self.connected = False
         self._stopped = False
         if start is None:
@@ -63,14 +74,29 @@ class SimDriver(Driver):
             time_s=self.twin.time_s,
         )
 
-    def command_sync(self, turn_deg_s: float) -> None:
-        """Drive one tick at the fixed speed turning at ``turn_deg_s`` (clipped)."""
+    def command_sync(self, turn_deg_s: float, *, speed_m_s: float = LINEAR_SPEED_M_S) -> None:
+        """Drive one tick at ``speed_m_s`` turning at ``turn_deg_s`` (both clipped).
+
+        The default speed is the task's fixed one; see :meth:`Driver.command` for who
+        passes another.
+        """
         w = float(turn_deg_s)
         if not math.isfinite(w):
             # A NaN from a broken policy must not reach the physics; stopping is safe.
             self.stop_sync()
             return
         w = clip_turn(w)
+        if speed_m_s != LINEAR_SPEED_M_S:
+            v = float(speed_m_s)
+            if not math.isfinite(v):
+                self.stop_sync()
+                return
+            v = clip_speed(v)
+            self.speeds.append((len(self.commands), v))
+            self.commands.append(w)
+            self._stopped = False
+            self.twin.step(w, speed_m_s=v)
+            return
         self.commands.append(w)
         self._stopped = False
         self.twin.step(w)
@@ -95,9 +121,9 @@ class SimDriver(Driver):
         """See :meth:`observe_sync`."""
         return self.observe_sync()
 
-    async def command(self, turn_deg_s: float) -> None:
+    async def command(self, turn_deg_s: float, *, speed_m_s: float = LINEAR_SPEED_M_S) -> None:
         """See :meth:`command_sync`."""
-        self.command_sync(turn_deg_s)
+        self.command_sync(turn_deg_s, speed_m_s=speed_m_s)
 
     async def stop(self) -> None:
         """See :meth:`stop_sync`."""

@@ -161,30 +161,44 @@ class Twin:
         self._control.velocity = (0.0, 0.0)
         self._control.angular_velocity = 0.0
 
-    def step(self, turn_deg_s: float, *, moving: bool = True) -> None:
+    def step(
+        self, turn_deg_s: float, *, moving: bool = True, speed_m_s: float = LINEAR_SPEED_M_S
+    ) -> None:
         """Advance one 300 ms tick holding the command, then take the tick's readings.
 
         Args:
             turn_deg_s: turn rate, CCW positive; clipped to +-60 deg/s.
             moving: False holds the robot stopped for the tick.
+            speed_m_s: linear speed along the heading (negative: backwards, zero: turn
+                in place); clipped to +-LINEAR_SPEED_M_S, the fastest the contact
+                model is validated for.
         """
-        self.advance(turn_deg_s, moving=moving)
+        self.advance(turn_deg_s, moving=moving, speed_m_s=speed_m_s)
         was_bumped = self._bumped
         self.sense()
         if self._bumped and not was_bumped:
             self.collisions += 1
 
-    def advance(self, turn_deg_s: float, *, moving: bool = True) -> None:
+    def advance(
+        self, turn_deg_s: float, *, moving: bool = True, speed_m_s: float = LINEAR_SPEED_M_S
+    ) -> None:
         """The physics of :meth:`step` alone (readings are not refreshed).
 
         Raises:
-            ValueError: a turn rate that is not a finite number.
+            ValueError: a turn rate or speed that is not a finite number.
         """
         turn = float(turn_deg_s)
         if not math.isfinite(turn):
             raise ValueError(f"turn rate must be a finite number of deg/s, got {turn}")
         w = math.radians(max(-MAX_TURN_DEG_S, min(MAX_TURN_DEG_S, turn)))
-        v = LINEAR_SPEED_M_S
+        v = speed_m_s
+        if v != LINEAR_SPEED_M_S:
+            # Off the fixed speed (the controller backing away from a contact): checked
+            # and clipped here, so the common tick pays one comparison.
+            v = float(v)
+            if not math.isfinite(v):
+                raise ValueError(f"speed must be a finite number of m/s, got {v}")
+            v = max(-LINEAR_SPEED_M_S, min(LINEAR_SPEED_M_S, v))
         if not moving:
             w = v = 0.0
         dt = TICK_S / self.substeps

@@ -45,11 +45,14 @@ from typing import Literal
 import numpy as np
 
 from drivers.base import (
+    LINEAR_SPEED_M_S,
+    REAR_BUMPERS,
     Capabilities,
     Driver,
     DriverError,
     Observation,
     Pose,
+    clip_speed,
     clip_turn,
 )
 from drivers.nomad200 import protocol as p
@@ -300,23 +303,37 @@ class Nomad200Driver(Driver):
         self.stats.stale_observations += 1
         return self._last_obs
 
-    async def command(self, turn_deg_s: float) -> None:
-        """Drive at 15.24 cm/s turning at ``turn_deg_s``: ``vm(60, w, w)``, w in 0.1 deg/s.
+    async def command(self, turn_deg_s: float, *, speed_m_s: float = LINEAR_SPEED_M_S) -> None:
+        """Drive at ``speed_m_s`` turning at ``turn_deg_s``: ``vm(v, w, w)``.
 
-        Steering and turret turn together so sonar 0 keeps facing the direction of
-        travel. After a reply that showed a bumper contact the robot is stopped instead,
-        until :meth:`stop` acknowledges the contact.
+        ``v`` is in 0.1 in/s (60 for the default 15.24 cm/s; negative backwards, zero
+        turns in place), ``w`` in 0.1 deg/s. Steering and turret turn together so
+        sonar 0 keeps facing the heading. After a reply that showed a bumper contact a
+        forward command is replaced by a stop until :meth:`stop` acknowledges the
+        contact; a turn in place is let through, and so is a backwards one unless a
+        switch of the rear half is closed, so that the controller can back away.
         """
-        if not math.isfinite(turn_deg_s):
+        if not (math.isfinite(turn_deg_s) and math.isfinite(speed_m_s)):
             # A broken policy must not move the robot: stop, as the twin's driver does.
             log.error(
-                "nomad200 %s: turn rate %r deg/s is not a number: stopping", self.port, turn_deg_s
+                "nomad200 %s: turn rate %r deg/s or speed %r m/s is not a number: stopping",
+                self.port,
+                turn_deg_s,
+                speed_m_s,
             )
             await self.stop()
             return
         if not await self._ensure_link():
             return
-        if self._contact_pending:
+        trans = (
+            p.LINEAR_SPEED_WIRE
+            if speed_m_s == LINEAR_SPEED_M_S
+            else round(clip_speed(speed_m_s) / p.TENTH_INCH_M)
+        )
+        # A contact blocks what would press on into it: any forward motion, as before,
+        # and backwards motion only while a rear switch is closed. Turning in place
+        # presses a round robot into nothing.
+        if self._contact_pending and (trans > 0 or (trans < 0 and self._rear_contact())):
             self.stats.bumper_stops += 1
             log.warning(
                 "nomad200 %s: the last reply showed bumper contact (switches %s): "
@@ -328,8 +345,13 @@ class Nomad200Driver(Driver):
             return
         w = round(clip_turn(turn_deg_s) * 10)
         with contextlib.suppress(p.ProtocolError, LinkDownError):
-            await self._state_exchange(p.vm(p.LINEAR_SPEED_WIRE, w, w), p.Command.VM)
+            await self._state_exchange(p.vm(trans, w, w), p.Command.VM)
             self._vm_reply_is_latest = True
+
+    def _rear_contact(self) -> bool:
+        """True when the last reply showed a switch of the rear half closed."""
+        state = self._last_state
+        return state is None or bool(state.bumpers[list(REAR_BUMPERS)].any())
 
     async def stop(self) -> None:
         """Send ``st``; never raises for a bad link.

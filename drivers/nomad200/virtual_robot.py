@@ -11,9 +11,10 @@ How it maps the protocol onto the twin:
   with the state at the moment it arrived, then the twin steps one tick under it. A
   ``gs`` that follows reads the end of that tick, exactly what the twin's own driver
   returns after ``command()``.
-- ``vm``'s translation is either zero (stand still) or the twin's fixed 15.24 cm/s (any
-  other value drives at 15.24 cm/s, logged once); the steering rate turns the robot; the
-  twin's sonars are fixed to its body, so the turret is reported as the steering angle.
+- ``vm``'s translation drives the twin at that signed speed (negative backwards, zero
+  turns in place), up to the twin's 15.24 cm/s either way (a faster one is clipped,
+  logged once); the steering rate turns the robot; the twin's sonars are fixed to its
+  body, so the turret is reported as the steering angle.
 - ``conf_tm`` is kept in wall-clock time: with no motion command for that long the
   robot stops (velocities and motor status read zero) until the next ``vm``.
 - Odometry starts in the map's frame; ``dp`` and ``zr`` move the frame as on the robot.
@@ -39,7 +40,7 @@ import tty
 from collections.abc import Callable, Sequence
 
 from drivers.nomad200 import protocol as p
-from sim.twin import Twin
+from sim.twin import LINEAR_SPEED_M_S, Twin
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +95,7 @@ class VirtualNomad200:
         self.received: list[int] = []
         self.watchdog_stops = 0
         # Every motion command as the twin's driver records them: the turn in deg/s of
-        # each vm that drives, None for st, lp, zr or a vm with zero translation.
+        # each vm that moves the robot, None for st, lp, zr or a vm of all zeros.
         self.commands: list[float | None] = []
         self.true_wall_m: list[float] = []  # ground truth after each step, if tracked
         self.track_wall = False
@@ -242,17 +243,22 @@ class VirtualNomad200:
         # The reply carries the state at the moment the command arrived.
         reply = self._state_reply(p.Command.VM)
         self._motion(req.trans, req.steer, req.turret)
-        if req.trans not in (0, p.LINEAR_SPEED_WIRE):
+        if abs(req.trans) > p.LINEAR_SPEED_WIRE:
             self._warn_once(
                 "speed",
-                f"vm translation {req.trans} (0.1 in/s): the twin drives only at 15.24 cm/s",
+                f"vm translation {req.trans} (0.1 in/s): the twin drives at most 15.24 cm/s "
+                "either way",
             )
         if req.turret != req.steer:
             self._warn_once(
                 "turret", "vm turret rate differs from steering: the twin's sonars follow the body"
             )
-        self.commands.append(req.steer / 10.0 if req.trans else None)
-        self.twin.step(req.steer / 10.0, moving=req.trans != 0)
+        # The fixed speed goes through as the twin's own constant (the same physics, to
+        # the last bit, as the twin's driver); any other is converted from 0.1 in/s.
+        speed = LINEAR_SPEED_M_S if req.trans == p.LINEAR_SPEED_WIRE else req.trans * p.TENTH_INCH_M
+        moving = bool(req.trans or req.steer)
+        self.commands.append(req.steer / 10.0 if moving else None)
+        self.twin.step(req.steer / 10.0, moving=moving, speed_m_s=speed)
         if self.track_wall:
             self.true_wall_m.append(self.twin.right_wall_distance_m())
         return reply

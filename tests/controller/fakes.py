@@ -6,11 +6,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from drivers.base import Capabilities, Driver, Observation, Pose
+from drivers.base import LINEAR_SPEED_M_S, Capabilities, Driver, Observation, Pose
 
 
 class RecordingDriver(Driver):
     """Records every command (a float turn, or None for stop) and every placement.
+
+    ``speeds`` holds each command's linear speed alongside (0.0 for a stop).
 
     ``on_observe(tick)`` runs inside each ``observe`` (tests use it to advance a fake
     clock, close a bumper, or raise); ``bumped_at`` closes a bumper on those ticks.
@@ -25,6 +27,7 @@ class RecordingDriver(Driver):
         on_observe: Callable[[int], None] | None = None,
     ) -> None:
         self.commands: list[float | None] = []
+        self.speeds: list[float] = []
         self.placed: list[Pose] = []
         self.events: list[str] = []
         self.observed = 0
@@ -45,11 +48,13 @@ class RecordingDriver(Driver):
             bumpers[0] = True
         return Observation(np.full(16, 2.0), bumpers, self.pose, tick * 0.3)
 
-    async def command(self, turn_deg_s: float) -> None:
+    async def command(self, turn_deg_s: float, *, speed_m_s: float = LINEAR_SPEED_M_S) -> None:
         self.commands.append(float(turn_deg_s))
+        self.speeds.append(float(speed_m_s))
 
     async def stop(self) -> None:
         self.commands.append(None)
+        self.speeds.append(0.0)
         self.events.append("stop")
 
     async def close(self) -> None:
