@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from controller.config import PROJECT_MASK, Config, ConfigError
 from drivers.base import Driver
 
@@ -17,7 +19,12 @@ def make_driver(config: Config) -> Driver:
         from drivers.sim import SimDriver
         from sim.maps import load_map
 
-        return SimDriver(load_map(config.sim.map), seed=config.sim.seed, noise=config.sim.noise)
+        driver = SimDriver(load_map(config.sim.map), seed=config.sim.seed, noise=config.sim.noise)
+        if not config.sim.place:
+            # A twin that cannot be teleported stands in for a real robot: the learner's
+            # relocations are driven back by odometry, as on a Nomad 200.
+            driver.capabilities = replace(driver.capabilities, place=False)
+        return driver
     if kind == "nomad200":
         d = config.driver
         if not d.port:

@@ -4,7 +4,7 @@
 [driver]            # kind = "sim" | "nomad200"; port, baud, mask and the serial options
                     # (scout, watchdog_s, reply_timeout_s, bumper_angles_deg, observation,
                     # link_timeout_s)
-[sim]               # map, seed, noise (the twin)
+[sim]               # map, seed, noise, place (the twin)
 [robot]             # id (MQTT topics), policy (the policy file to run)
 [mqtt]              # url, username, password, trust = [public key files], keepalive_s
 [mqtt.tls]          # ca, cert, key
@@ -67,6 +67,9 @@ class SimConfig:
     map: str = "training"
     seed: int = 0  # the same seed, the same run: learner and twin noise alike
     noise: bool = True
+    # False: the twin cannot be teleported, as a real robot cannot; a learner's
+    # relocations are driven (retrace) and contacts are backed away from.
+    place: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +150,19 @@ def _int(lo: int | None = None, hi: int | None = None) -> Check:
     return check
 
 
+def _watchdog(value: Any, where: str, base: Path) -> int:
+    # conf_tm 0 would switch the robot's own watchdog off: nothing would stop it when
+    # the controller dies mid-command.
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 255:
+        raise _bad(
+            where,
+            "whole seconds in [1, 255] (the robot's own watchdog, conf_tm, which stops it "
+            "when commands stop coming; it cannot be switched off)",
+            value,
+        )
+    return value
+
+
 def _float(lo: float, hi: float) -> Check:
     def check(value: Any, where: str, base: Path) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -218,14 +234,17 @@ _SECTIONS: dict[str, tuple[type[Any], dict[str, Check]]] = {
             "baud": _int(300, 1_000_000),
             "mask": _mask,
             "scout": _bool,
-            "watchdog_s": _int(0, 255),
+            "watchdog_s": _watchdog,
             "reply_timeout_s": _float(0.01, 60.0),
             "bumper_angles_deg": _angles,
             "observation": _choice(("gs", "vm-reply")),
             "link_timeout_s": _float(1.0, 86400.0),
         },
     ),
-    "sim": (SimConfig, {"map": _str, "seed": _int(0, 2**63 - 1), "noise": _bool}),
+    "sim": (
+        SimConfig,
+        {"map": _str, "seed": _int(0, 2**63 - 1), "noise": _bool, "place": _bool},
+    ),
     "robot": (RobotConfig, {"id": _str, "policy": _path}),
     "mqtt": (
         MqttConfig,
@@ -316,8 +335,8 @@ def _others_can_read(p: Path) -> bool:
 def apply_flags(config: Config, flags: Mapping[str, Any]) -> Config:
     """Override the config with command-line flags (a None flag leaves the value alone).
 
-    Recognised flags: driver, port, baud, map, seed, robot_id, policy, task, method, out,
-    mqtt, trust. There is deliberately no password flag.
+    Recognised flags: driver, port, baud, map, seed, no_place, robot_id, policy, task,
+    method, out, mqtt, trust. There is deliberately no password flag.
     """
     base = Path.cwd()
     cli = "command line"
@@ -337,6 +356,8 @@ def apply_flags(config: Config, flags: Mapping[str, Any]) -> Config:
         sim = replace(sim, map=_str(given("map"), "--map", base))
     if given("seed") is not None:
         sim = replace(sim, seed=_int(0, 2**63 - 1)(given("seed"), "--seed", base))
+    if given("no_place"):
+        sim = replace(sim, place=False)
     robot = config.robot
     if given("robot_id") is not None:
         robot = replace(robot, id=_str(given("robot_id"), "--robot-id", base))

@@ -5,9 +5,15 @@ policy), observe, decide (a policy's ``decide`` or a learner's ``act``, which al
 learns), command, publish a :class:`TickRecord` to the sinks. Safety lives here, not in
 the brain:
 
-- a bumper contact commands stop in the same tick, whatever the brain chose; the robot
-  stays stopped while the contact lasts, and a contact that lasts ``stuck_after_ticks``
-  ends the run (:class:`RobotStuckError`: driving forward only, it cannot back away);
+- a bumper contact commands stop in the same tick, whatever the brain chose. A contact
+  still there on the next tick holds the robot (the task drives forward only): the loop
+  takes the body over and backs it away (:mod:`controller.recovery`: turn in place to
+  face the contact, a short straight move away from it with the bumpers watched, a turn
+  in place to the clearer side), after which the brain, or the retrace, drives again.
+  Contacts all round, or a robot still held after a few back-offs in a row, end the
+  run (:class:`RobotStuckError`). With backing
+  off disabled the robot stays stopped and a contact that lasts ``stuck_after_ticks``
+  ends the run;
 - a body that reports its link down (``link_up`` False) is not acted on: stop once, wait,
   and end the run with a :class:`~drivers.base.DriverError` after ``link_timeout_s``;
 - a tick whose work is not done by the next tick's deadline (an overrun of more than one
@@ -38,6 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.clock import Clock, FastClock, Ticker
+from controller.recovery import BackOff, BackOffSettings, Outcome
 from controller.retrace import Retracer, RetraceSettings
 from drivers.base import (
     MAX_TURN_DEG_S,
@@ -54,6 +61,10 @@ log = logging.getLogger(__name__)
 
 class RobotStuckError(DriverError):
     """The robot is held by a bumper contact it cannot drive away from."""
+
+
+#: The loop's back-off from a contact that holds the robot, unless told otherwise.
+DEFAULT_BACKOFF = BackOffSettings()
 
 
 @runtime_checkable
@@ -127,6 +138,8 @@ class LoopStats:
     bumper_stops: int = 0
     relocations: int = 0
     retrace_ticks: int = 0
+    backoffs: int = 0
+    backoff_ticks: int = 0
     sink_errors: int = 0
     max_lateness_s: float = 0.0
     end_reason: str = ""
@@ -154,10 +167,12 @@ class ControlLoop:
         link_timeout_s: a body whose ``link_up`` stays False this long ends the run
             with a :class:`~drivers.base.DriverError` (None: wait for ever). While the
             link is down the brain is not called.
-        stuck_after_ticks: a bumper contact that lasts this many ticks while the brain
-            wants to move ends the run with :class:`RobotStuckError` (None: wait for
-            ever). The robot only drives forward; pressed against something in front,
-            it cannot free itself, and waiting for ever helps nobody.
+        stuck_after_ticks: with ``backoff`` None, a bumper contact that lasts this many
+            ticks while the brain wants to move ends the run with
+            :class:`RobotStuckError` (None: wait for ever). Driving forward only, a
+            robot pressed against something in front cannot free itself.
+        backoff: how a robot held by a contact is backed away (None: it is not; it
+            stays stopped while the contact lasts).
     """
 
     def __init__(
@@ -175,6 +190,7 @@ class ControlLoop:
         retrace: RetraceSettings | None = None,
         link_timeout_s: float | None = 30.0,
         stuck_after_ticks: int | None = 20,
+        backoff: BackOffSettings | None = DEFAULT_BACKOFF,
     ) -> None:
         if max_ticks is not None and max_ticks < 0:
             raise ValueError("max_ticks must be >= 0")
@@ -190,6 +206,10 @@ class ControlLoop:
         self.retrace_settings = retrace or RetraceSettings()
         self.link_timeout_s = link_timeout_s
         self.stuck_after_ticks = stuck_after_ticks
+        self.backoff_settings = backoff
+        self._backoff: BackOff | None = None
+        self._backoff_attempts = 0
+        self._prev_bumped = False
         self._link_down_since: float | None = None
         self.stats = LoopStats()
         self._ticker = Ticker(clock, self.period_s)
@@ -328,7 +348,7 @@ class ControlLoop:
         tick = self.stats.ticks
         robot_time_s = tick * self.period_s
         obs = self._observe_now() if self._observe_now is not None else await self.driver.observe()
-        bumped = _any_contact(obs.bumpers)
+        bumped = obs.bumped
         if self._has_link_state and not self.driver.link_up:  # type: ignore[attr-defined]
             # A body that lost its link hands back its last observation: acting or
             # learning on it would be acting blind.
@@ -354,6 +374,15 @@ class ControlLoop:
                 extra={"event": "link_up", "tick": tick},
             )
             self._link_down_since = None
+
+        # A contact seen on the last tick too holds the robot: back away before anything
+        # else drives it (the brain's and the retrace's motions are forward only).
+        held = bumped and self._prev_bumped
+        self._prev_bumped = bumped
+        if self._backoff is not None or (held and self.backoff_settings is not None):
+            backing = await self._back_off(obs, bumped, tick, lateness, events)
+            if backing is not None:
+                return backing
 
         if self._retracer is not None:
             turn = self._retracer.step(obs)
@@ -439,9 +468,11 @@ class ControlLoop:
                 self.stats.bumper_stops += 1
                 self._bumped_ticks = 0
                 log.warning(
-                    "bumper contact at tick %d: stopped the robot; it stays stopped while "
-                    "the contact lasts",
+                    "bumper contact at tick %d: stopped the robot; %s",
                     tick,
+                    "it stays stopped while the contact lasts"
+                    if self.backoff_settings is None
+                    else "it backs away if the contact holds it",
                     extra={"event": "bumper_stop", "tick": tick},
                 )
             self._bumper_latched = True
@@ -449,8 +480,8 @@ class ControlLoop:
             if self.stuck_after_ticks is not None and self._bumped_ticks >= self.stuck_after_ticks:
                 raise RobotStuckError(
                     f"the robot has been pressed against an obstacle for {self._bumped_ticks} "
-                    "ticks and drives forward only, so it cannot back away: move it clear "
-                    "and start again"
+                    "ticks and, with backing off disabled, drives forward only, so it cannot "
+                    "back away: move it clear and start again"
                 )
             return None
         if self._bumper_latched:
@@ -465,6 +496,109 @@ class ControlLoop:
             raise ValueError(f"the brain chose a turn rate of {turn_deg_s!r} deg/s")
         await self.driver.command(turn)
         return turn
+
+    async def _back_off(
+        self, obs: Observation, bumped: bool, tick: int, lateness: float, events: list[str]
+    ) -> TickRecord | None:
+        """One tick of backing away from a holding contact.
+
+        Returns the tick's record while the back-off drives, or None once it has freed
+        the robot (the brain or the retrace drives in this same tick).
+
+        Raises:
+            RobotStuckError: the robot is boxed in, or back-offs in a row left it held.
+        """
+        settings = self.backoff_settings or DEFAULT_BACKOFF
+        backoff = self._backoff
+        if backoff is None:
+            if BackOff.boxed_in(obs):
+                raise RobotStuckError(
+                    "the robot is boxed in: bumper switches are closed all round it "
+                    f"({_switches(obs)}), so no straight line leads away from them all: "
+                    "move it clear and start again"
+                )
+            if self._backoff_attempts >= settings.max_attempts:
+                raise RobotStuckError(
+                    f"{self._backoff_attempts} back-offs in a row left the robot held by a "
+                    f"bumper contact (switches {_switches(obs)}): move it clear and start "
+                    "again"
+                )
+            backoff = self._backoff = BackOff(obs, settings)
+            self._backoff_attempts += 1
+            self.stats.backoffs += 1
+            log.warning(
+                "tick %d: a bumper contact at %.0f deg holds the robot; turning to face it, "
+                "%s %d ticks away from it, then turning in place to the clearer side "
+                "(attempt %d of %d)",
+                tick,
+                backoff.bearing_deg,
+                "backing up" if backoff.direction < 0 else "driving forward",
+                settings.move_ticks,
+                self._backoff_attempts,
+                settings.max_attempts,
+                extra={"event": "backoff_start", "tick": tick},
+            )
+            events.append("backoff_start")
+        motion = backoff.step(obs)
+        if motion is not None:
+            turn, speed = motion
+            self.stats.backoff_ticks += 1
+            await self.driver.command(turn, speed_m_s=speed)
+            return TickRecord(
+                tick,
+                tick * self.period_s,
+                None,
+                turn,
+                None,
+                "back_off",
+                obs.sonar_m,
+                bumped,
+                self._policy_id(),
+                lateness,
+                (*events, "back_off"),
+            )
+        self._backoff = None
+        note = getattr(self.brain, "note_retrace_ticks", None)
+        if callable(note):
+            note(backoff.ticks)  # robot time the learner did not see go by
+        # Every end of a back-off commands stop: at once when it was blocked or is still
+        # held; when free, so that the next motion starts from rest.
+        await self._stop()
+        if backoff.outcome is Outcome.FREE:
+            self._backoff_attempts = 0
+            self._bumper_latched = False
+            events.append("backoff_free")
+            log.info(
+                "tick %d: backed off in %d ticks; the robot is free and drives on",
+                tick,
+                backoff.ticks,
+                extra={"event": "backoff_free", "tick": tick},
+            )
+            return None
+        self._bumper_latched = True
+        self._prev_bumped = True  # a contact still there next tick starts another back-off
+        outcome = "blocked by a new contact" if backoff.outcome is Outcome.BLOCKED else "held"
+        log.warning(
+            "tick %d: the back-off ended %s after %d ticks (switches %s): stopped the robot",
+            tick,
+            outcome,
+            backoff.ticks,
+            _switches(obs),
+            extra={"event": "backoff_stop", "tick": tick},
+        )
+        return TickRecord(
+            tick,
+            tick * self.period_s,
+            None,
+            None,
+            None,
+            "back_off",
+            obs.sonar_m,
+            bumped,
+            self._policy_id(),
+            lateness,
+            (*events, "bumper_stop"),
+        )
 
     async def _relocate(self, request: Any, obs: Observation, tick: int, events: list[str]) -> None:
         """Put the robot at the learner's start pose: teleport if the body can, else retrace."""
@@ -630,15 +764,9 @@ class ControlLoop:
         return None if state_of is None else int(state_of(obs))
 
 
-def _any_contact(bumpers: npt.NDArray[np.bool_]) -> bool:
-    """True when any switch is closed.
-
-    A byte search over the bool array: ``ndarray.any()`` costs ten times as much on 20
-    switches, a tenth of a fast twin tick.
-    """
-    if bumpers.dtype != np.bool_:
-        return bool(np.count_nonzero(bumpers))
-    return b"\x01" in bumpers.tobytes()
+def _switches(obs: Observation) -> str:
+    """The closed bumper switches, for messages."""
+    return ",".join(str(int(k)) for k in np.flatnonzero(obs.bumpers)) or "none"
 
 
 def _with_events(record: TickRecord, events: list[str], *, stopped: bool) -> TickRecord:

@@ -66,6 +66,13 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument("--ticks", type=int, metavar="N", help="end after N ticks")
     parser.add_argument("--fast", action="store_true", help="no sleeping between ticks (twin)")
+    parser.add_argument(
+        "--no-place",
+        dest="no_place",
+        action="store_true",
+        help="twin: it cannot be teleported, like a real robot ([sim] place = false); "
+        "relocations are driven back by odometry",
+    )
     parser.add_argument("--mqtt", metavar="URL", help="broker, e.g. mqtts://host:8883")
     parser.add_argument("--robot-id", metavar="ID", help="robot id used in MQTT topics")
     parser.add_argument(
@@ -116,6 +123,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
             "out",
             "mqtt",
             "trust",
+            "no_place",
         )
     }
     return resolve(args.config, flags)
@@ -502,6 +510,8 @@ def _summary(
         "bumper_stops": stats.bumper_stops,
         "relocations": stats.relocations,
         "retrace_ticks": stats.retrace_ticks,
+        "backoffs": stats.backoffs,
+        "backoff_ticks": stats.backoff_ticks,
         "max_lateness_ms": round(stats.max_lateness_s * 1000, 3),
         "end_reason": stats.end_reason,
         "signal": received[0] if received else None,

@@ -61,6 +61,10 @@ def test_a_good_config_is_read_with_paths_relative_to_the_file(tmp_path: Path) -
         ("[learn]\ntask = 'dancing'\n", ["[learn] task", "'dancing'"]),
         ("[driver]\nmask = 'zz'\n", ["[driver] mask"]),
         ("[driver\n", ["not valid TOML"]),
+        ("[driver]\nwatchdog_s = 0\n", ["[driver] watchdog_s", "[1, 255]", "got 0"]),
+        ("[driver]\nwatchdog_s = 256\n", ["[driver] watchdog_s", "got 256"]),
+        ("[driver]\nwatchdog_s = 1.5\n", ["[driver] watchdog_s", "whole seconds"]),
+        ("[sim]\nplace = 'no'\n", ["[sim] place"]),
     ],
 )
 def test_a_bad_key_gets_one_clear_error_naming_it(text: str, names: list[str]) -> None:
@@ -99,3 +103,13 @@ def test_the_shipped_example_config_is_valid() -> None:
     assert config.driver.kind == "nomad200" and config.driver.port == "/dev/ttyUSB0"
     assert config.mqtt.url is not None and config.mqtt.url.startswith("mqtts://")
     assert config.mqtt.password is None  # the example keeps the password out of the file
+
+
+def test_the_watchdog_takes_its_whole_range_and_place_can_be_switched_off() -> None:
+    for seconds in (1, 255):
+        config = parse_config(f"[driver]\nwatchdog_s = {seconds}\n", source="robot.toml")
+        assert config.driver.watchdog_s == seconds
+    config = parse_config("[sim]\nplace = false\n", source="robot.toml")
+    assert config.sim.place is False
+    assert apply_flags(parse_config("", source="x"), {"no_place": True}).sim.place is False
+    assert apply_flags(parse_config("", source="x"), {"no_place": False}).sim.place is True

@@ -209,15 +209,100 @@ async def test_a_lost_link_stops_the_robot_and_ends_the_run_after_its_timeout() 
     assert driver.commands[-1] is None
 
 
-async def test_a_contact_that_lasts_ends_the_run_saying_the_robot_is_stuck() -> None:
+async def test_without_backing_off_a_contact_that_lasts_ends_the_run_as_stuck() -> None:
     from controller.loop import RobotStuckError
 
     driver = RecordingDriver(bumped_at=set(range(2, 100)))
-    loop = ControlLoop(driver, FakeClock(), ConstantPolicy(5.0), max_ticks=50, stuck_after_ticks=4)
+    loop = ControlLoop(
+        driver, FakeClock(), ConstantPolicy(5.0), max_ticks=50, stuck_after_ticks=4, backoff=None
+    )
     with pytest.raises(RobotStuckError, match="cannot back away"):
         await loop.run()
     assert driver.commands == [5.0, 5.0, None, None, None, None, None]
     assert loop.stats.bumper_stops == 1
+
+
+async def test_a_held_contact_is_backed_away_from_then_the_policy_drives_again() -> None:
+    from controller.recovery import BackOffSettings
+
+    driver = RecordingDriver(bumped_at={2, 3, 4})  # front switch; clear from tick 5
+    records: list[TickRecord] = []
+    # The fake's odometry never moves: each turn in place runs its tick limit.
+    settings = BackOffSettings(speed_m_s=0.1, move_ticks=3, turn_deg_s=60.0, max_turn_ticks=2)
+    loop = ControlLoop(
+        driver,
+        FakeClock(),
+        ConstantPolicy(5.0),
+        sinks=[records.append],
+        max_ticks=10,
+        backoff=settings,
+    )
+    stats = await loop.run()
+    # Tick 2: stop at once. A head-on contact needs no turn to face it: ticks 3-5 back
+    # up straight, 6-7 turn in place (the sonars read alike on both sides: left), tick 8
+    # stops the back-off and the policy drives on in the same tick.
+    assert driver.commands == [5.0, 5.0, None, 0.0, 0.0, 0.0, 60.0, 60.0, None, 5.0, 5.0, None]
+    assert driver.speeds[3:8] == [-0.1, -0.1, -0.1, 0.0, 0.0]
+    assert [r.stage for r in records[3:8]] == ["back_off"] * 5
+    assert "backoff_start" in records[3].events and "backoff_free" in records[8].events
+    assert records[8].stage == "run" and records[8].action_deg_s == 5.0
+    assert stats.backoffs == 1 and stats.backoff_ticks == 5 and stats.bumper_stops == 1
+
+
+async def test_a_rear_contact_while_backing_up_stops_at_once() -> None:
+    class Wall(RecordingDriver):
+        async def observe(self) -> Observation:
+            obs = await super().observe()
+            if self.observed - 1 == 5:  # the second tick of backing up meets something
+                obs.bumpers[10] = True
+            return obs
+
+    driver = Wall(bumped_at={2, 3})
+    records: list[TickRecord] = []
+    loop = ControlLoop(driver, FakeClock(), ConstantPolicy(5.0), sinks=[records.append])
+    loop.max_ticks = 7
+    await loop.run()
+    assert driver.commands[:6] == [5.0, 5.0, None, 0.0, 0.0, None]
+    assert driver.speeds[3:5] == [-0.1, -0.1]
+    assert "bumper_stop" in records[5].events and records[5].action_deg_s is None
+    # The rear contact is gone on tick 6: nothing holds the robot and the policy drives.
+    assert driver.commands[6:] == [5.0, None]
+
+
+async def test_back_offs_that_leave_the_robot_held_end_the_run_as_stuck() -> None:
+    from controller.loop import RobotStuckError
+    from controller.recovery import BackOffSettings
+
+    driver = RecordingDriver(bumped_at=set(range(2, 100)))
+    loop = ControlLoop(
+        driver,
+        FakeClock(),
+        ConstantPolicy(5.0),
+        max_ticks=50,
+        backoff=BackOffSettings(move_ticks=2, max_turn_ticks=1, max_attempts=2),
+    )
+    with pytest.raises(RobotStuckError, match="2 back-offs in a row"):
+        await loop.run()
+    # Stop; two back-offs of two ticks, each ended by a stop; the final stop on the way out.
+    assert driver.commands == [5.0, 5.0, None, 0.0, 0.0, None, 0.0, 0.0, None, None]
+    assert loop.stats.backoffs == 2
+
+
+async def test_a_robot_boxed_in_front_and_behind_ends_the_run_as_stuck() -> None:
+    from controller.loop import RobotStuckError
+
+    class Boxed(RecordingDriver):
+        async def observe(self) -> Observation:
+            obs = await super().observe()
+            if self.observed - 1 >= 2:
+                obs.bumpers[[0, 10]] = True
+            return obs
+
+    driver = Boxed()
+    loop = ControlLoop(driver, FakeClock(), ConstantPolicy(5.0), max_ticks=50)
+    with pytest.raises(RobotStuckError, match="boxed in"):
+        await loop.run()
+    assert driver.commands == [5.0, 5.0, None, None]
 
 
 async def test_without_place_or_a_recorded_path_the_next_episode_starts_where_it_is() -> None:

@@ -127,3 +127,24 @@ def test_fast_is_refused_on_a_real_robot(capsys: pytest.CaptureFixture[str]) -> 
     )
     assert code == 2
     assert "--fast is for the twin only" in capsys.readouterr().err
+
+
+def test_without_place_learning_and_a_policy_run_get_past_collisions(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The twin standing in for a real robot: nothing teleports it, so every collision
+    # is backed away from and every relocation is driven.
+    out = tmp_path / "out"
+    common = ["run", "--driver", "sim", "--fast", "--no-place", "--seed", "2", "--json"]
+    learn = ["--learn", "--task", "wall-following", "--ticks", "1000", "--out", str(out)]
+    assert main([*common, *learn]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["end_reason"] == "tick budget reached (1000 ticks)"
+    assert summary["backoffs"] > 3 and summary["relocations"] > 3
+    assert summary["retrace_ticks"] > 0
+    # A barely learnt policy hits walls often: each time it backs off and carries on.
+    policy = ["--policy", str(out / "checkpoint.policy"), "--ticks", "2000"]
+    assert main([*common, *policy]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["end_reason"] == "tick budget reached (2000 ticks)"
+    assert summary["backoffs"] > 10 and summary["relocations"] == 0
