@@ -1,10 +1,12 @@
 """Driving a robot that cannot be placed back to a learner's start pose, by odometry.
 
 The GA re-runs each chromosome from the same starting position. The twin teleports
-there; a Nomad 200 has to drive. It moves forward only, at the fixed 15.24 cm/s, turning
-at most 60 deg/s (a turning radius of 0.146 m), so it cannot simply back up. The
-retrace therefore follows a path it knows to be free, the one it has just driven, the
-other way round:
+there; a Nomad 200 has to drive. The retrace drives as the task does, forward at the
+fixed 15.24 cm/s, turning at most 60 deg/s (a turning radius of 0.146 m); reversing is
+kept for freeing the robot from a bumper contact, which is the control loop's job
+(:mod:`controller.recovery`), after which the retrace carries on from where the robot
+is. It follows a path it knows to be free, the one it has just driven, the other way
+round:
 
 1. turn round (to the side the sonars say is clearer) and follow the recorded odometry
    path backwards to the start position;
