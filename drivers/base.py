@@ -78,7 +78,7 @@ class Observation:
         """True when any bumper switch is closed.
 
         A comparison of the array's bytes with all-zero ones: ``ndarray.any()`` costs
-        about fifteen times as much on 20 switches, and the loop asks every tick.
+        several times as much on 20 switches, and the loop asks every tick.
         """
         raw = self.bumpers.tobytes()
         # Any non-zero byte is a closed switch; a wrong-length array is checked in full.
