@@ -105,3 +105,32 @@ async def test_after_a_rear_contact_backwards_is_refused() -> None:
             await driver.command(0.0, speed_m_s=-0.1)
             assert robot.received[-1] == C.ST
             assert driver.stats.bumper_stops == 1
+
+
+async def test_the_loop_backs_a_robot_on_the_serial_line_off_a_wall() -> None:
+    from controller.clock import FastClock
+    from controller.loop import ControlLoop
+
+    class Straight:
+        policy_id = "straight"
+
+        def decide(self, obs: object) -> float:
+            return 0.0
+
+    robot = RecordingRobot(_twin(5.0, 0.8, -90.0))  # 0.8 m from the bottom wall, facing it
+    with PtyServer(robot) as server:
+        async with Nomad200Driver(server.path) as driver:
+            trace: list[tuple[tuple[str, ...], float, bool]] = []
+            loop = ControlLoop(
+                driver,
+                FastClock(),
+                Straight(),
+                max_ticks=30,
+                sinks=[lambda r: trace.append((r.events, robot.twin.pose[1], robot.twin.bumped))],
+            )
+            stats = await loop.run()
+    assert stats.end_reason.startswith("tick budget") and stats.backoffs >= 1
+    # The back-off went out as backwards vm requests, and the robot left the wall, free.
+    assert any(p.decode_vm(f[4:-2]).trans < 0 for f in robot.vm_frames)
+    free = next(i for i, (events, _, _) in enumerate(trace) if "backoff_free" in events)
+    assert trace[free - 1][1] > 0.226 + 0.05 and not trace[free - 1][2]
