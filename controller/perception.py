@@ -208,6 +208,40 @@ class Perception:
         self.content_hash: str = hashlib.sha256(
             msgpack.packb(params, use_bin_type=True)
         ).hexdigest()[:16]
+        self._one_scan = self._one_scan_lookup()
+
+    def _one_scan_lookup(self) -> tuple[Any, ...]:
+        """What :meth:`state` needs, prepared once.
+
+        With two layers, the state is a function of the layer-1 winners alone (layer 2
+        sees only what they pass on), so it is tabulated for every combination of
+        winners: a tick then costs one small winner search per group and a table read
+        instead of the layer-2 search.
+        """
+        if self.layers == 1:
+            return ((np.array(self._sonars), self._w2, self._w2_sq, 1),), None
+        groups = []
+        stride = 1
+        for g in reversed(self._l1):
+            groups.append((np.array(g.sonars), g.weights, (g.weights**2).sum(axis=1), stride))
+            stride *= g.weights.shape[0]
+        groups.reverse()
+        if stride > 1 << 20:  # too many combinations to tabulate: search layer 2 each tick
+            return tuple(groups), None
+        # Every combination of winners, in the order the strides index them.
+        units = [np.arange(g.weights.shape[0]) for g in self._l1]
+        combos = np.stack(np.meshgrid(*units, indexing="ij"), axis=-1).reshape(-1, len(units))
+        outputs = []
+        for k, g in enumerate(self._l1):
+            if g.output == "codebook":
+                per_unit = g.gain * g.weights
+            else:
+                span = np.array([max(1, g.rows - 1), max(1, g.cols - 1)], dtype=np.float64)
+                per_unit = g.gain * grid(g.rows, g.cols) / span
+            outputs.append(per_unit[combos[:, k]])
+        x = np.concatenate(outputs, axis=1)
+        table = np.argmin(self._w2_sq[None, :] - 2.0 * x @ self._w2.T, axis=1)
+        return tuple(groups), table.astype(np.int64)
 
     @property
     def n_states(self) -> int:
@@ -249,8 +283,17 @@ class Perception:
         return np.argmin(d, axis=1).astype(np.int64)
 
     def state(self, sonar_m: npt.ArrayLike) -> int:
-        """State of one scan of 16 ranges in metres."""
-        return int(self.states(np.asarray(sonar_m).reshape(1, -1))[0])
+        """State of one scan of 16 ranges in metres (the per-tick call; same as
+        :meth:`states` on a batch of one, at a fraction of its cost)."""
+        groups, table = self._one_scan
+        if table is None and self.layers == 2:
+            return int(self.states(np.asarray(sonar_m).reshape(1, -1))[0])
+        r = np.asarray(sonar_m, dtype=np.float64).reshape(-1)
+        scaled = MIN_RANGE_M / np.minimum(np.maximum(r, MIN_RANGE_M), MAX_RANGE_M)
+        index = 0
+        for sonars, w, w_sq, stride in groups:
+            index += stride * int(np.argmin(w_sq - 2.0 * (w @ scaled[sonars])))
+        return index if table is None else int(table[index])
 
     def to_bytes(self) -> bytes:
         """Serialise the model."""
