@@ -111,7 +111,12 @@ class CycleSettings:
         clean_before_start: the starting position must follow at least this many
             ticks with no negative reinforcement (the robot still has the wall).
         replays: off-line replays of the best chromosome through TTD.
-        max_generations: generations per local problem before giving up on it.
+        max_generations: generations per local problem before giving up on it. A
+            problem still unsolved after three rarely yields to more: the robot time
+            goes further coming at it again from another start (development seeds
+            0-11, shipped perception: wall following 45.2 min mean with 3 against
+            49.2 with 5; door traversal 12/12 converged, 48.0 min, against 11/12 and
+            70.6 min counting the capped run at 150).
         progress_m: a chromosome failing at least this far from the local problem's
             failure point (and later) has solved it: its failure becomes the next local
             problem at once (None: only ``max_fitness`` ticks solve a problem).
@@ -136,7 +141,7 @@ class CycleSettings:
     k_learnt: int = 20
     clean_before_start: int = 3
     replays: int = 10
-    max_generations: int = 5
+    max_generations: int = 3
     given_up_radius_m: float = 0.5
     size_by_greedy_run: bool = False
     pin_learnt: bool = False
