@@ -24,6 +24,7 @@ from controller.learner_base import LearnerBase
 from controller.perception import Perception
 from controller.policy_file import PolicyFile, PolicyFileError, load_policy, save_policy
 from controller.policy_runtime import GreedyPolicy
+from controller.recovery import BackOff, BackOffSettings, Outcome
 from controller.tasks import DOOR_TRAVERSAL, WALL_FOLLOWING, DoorGeometry, TaskMonitor
 from drivers.base import TICK_S, Pose
 from drivers.sim import SimDriver
@@ -200,6 +201,11 @@ class EvalResult:
         collisions: contact onsets counted by the twin.
         fraction_ok: share of ticks without negative reinforcement.
         longest_run: longest stretch without a failure, ticks.
+        backoffs: times a contact held the robot and it was backed away from it, as
+            the control loop does on a deployed robot.
+        stuck_ticks: ticks left when the robot could not be backed free (boxed in, or
+            several back-offs in a row left it held: the loop ends such a run); they
+            count as negative.
     """
 
     map: str
@@ -210,6 +216,8 @@ class EvalResult:
     fraction_ok: float
     longest_run: int
     policy_id: str
+    backoffs: int = 0
+    stuck_ticks: int = 0
 
 
 def evaluate_policy(
@@ -220,11 +228,17 @@ def evaluate_policy(
     seed: int = 0,
     record: list[tuple[float, float, float]] | None = None,
     hits: list[Any] | None = None,
+    backoff: bool = True,
 ) -> EvalResult:
     """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
 
     The robot starts at the map's start ``seed % len(starts)`` and is never placed
-    again: a failure is counted and the policy carries on, as on a real floor.
+    again: a failure is counted and the policy carries on, as on a real floor. A
+    contact that holds the robot (closed on two ticks in a row) is backed away from
+    as the control loop does (:mod:`controller.recovery`): the task drives forward
+    only, so without it a robot against a wall would stay there for the rest of the
+    run, which no deployed robot does. Back-off ticks are scored like any other;
+    ``backoff=False`` leaves a held robot where it is (the policy alone).
     """
     policy = GreedyPolicy(pf)
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
@@ -238,7 +252,12 @@ def evaluate_policy(
     mon.reset(Pose.from_deg(x, y, h))
     n = round(minutes * 60.0 / TICK_S)
     neg = failures = run = longest = 0
-    for _ in range(n):
+    backoff_on = backoff
+    backoff_settings = BackOffSettings()
+    backing: BackOff | None = None
+    attempts = backoffs = stuck = 0
+    prev_bumped = False
+    for i in range(n):
         obs = drv.observe_sync()
         out = mon.step(obs)
         neg += out.reward < 0
@@ -258,9 +277,39 @@ def evaluate_policy(
             sx, sy, sh = map_spec.starts[(failures + run) % len(map_spec.starts)]
             drv.place_sync(Pose.from_deg(sx, sy, sh))
             mon.reset(Pose.from_deg(sx, sy, sh))
+            prev_bumped, backing = False, None
+            continue
+        held = obs.bumped and prev_bumped
+        prev_bumped = obs.bumped
+        if backoff_on and backing is None and held:
+            if BackOff.boxed_in(obs) or attempts >= backoff_settings.max_attempts:
+                stuck = n - 1 - i
+                break
+            backing = BackOff(obs, backoff_settings)
+            attempts += 1
+            backoffs += 1
+        if backing is not None:
+            motion = backing.step(obs)
+            if motion is not None:
+                drv.command_sync(motion[0], speed_m_s=motion[1])
+                continue
+            if backing.outcome is Outcome.FREE:
+                attempts = 0
+            else:
+                # Still held or blocked: a contact still there next tick starts
+                # another back-off.
+                prev_bumped = True
+                drv.stop_sync()
+                backing = None
+                continue
+            backing = None
+        if obs.bumped and backoff_on:
+            # The loop's safety rule: a closed bumper stops the robot in the same tick.
+            drv.stop_sync()
             continue
         drv.command_sync(policy.decide(obs))
     longest = max(longest, run)
+    neg += stuck
     return EvalResult(
         map=map_spec.name,
         ticks=n,
@@ -270,6 +319,8 @@ def evaluate_policy(
         fraction_ok=1.0 - neg / n,
         longest_run=longest,
         policy_id=pf.policy_id,
+        backoffs=backoffs,
+        stuck_ticks=stuck,
     )
 
 

@@ -148,3 +148,17 @@ def test_policy_file_fills_states_never_met(small_perception: Perception) -> Non
     nearest = small_perception.nearest_within(met)
     assert np.all(met[nearest])
     assert np.array_equal(pf.greedy[~met], table[nearest[~met]])
+
+
+def test_evaluate_backs_a_held_robot_off_as_the_loop_does(
+    small_perception: Perception,
+) -> None:
+    spec = load_map("training")
+    learner = make_learner("wall-following", "rlga", 0, spec, perception=small_perception)
+    pf = learner.checkpoint()
+    # A policy that drives straight on meets a wall and, alone, stays pressed to it.
+    pf.greedy = np.full_like(pf.greedy, len(pf.actions_deg_s) // 2)
+    alone = evaluate_policy(pf, load_map("test"), minutes=2.0, backoff=False)
+    backed = evaluate_policy(pf, load_map("test"), minutes=2.0)
+    assert alone.backoffs == 0 and alone.collisions == 1
+    assert backed.backoffs > 0 and backed.collisions > 1
