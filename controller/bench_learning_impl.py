@@ -73,6 +73,8 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "test_fraction_ok_min": min(t["fraction_ok"] for t in tests) if tests else None,
         "test_collisions_total": sum(t["collisions"] for t in tests) if tests else None,
         "test_runs_with_collision": sum(1 for t in tests if t["collisions"] > 0),
+        "test_backoffs_total": sum(t.get("backoffs", 0) for t in tests) if tests else None,
+        "test_runs_stuck": sum(1 for t in tests if t.get("stuck_ticks", 0) > 0),
     }
 
 
@@ -81,6 +83,14 @@ def _fmt_t(s: float | None) -> str:
         return "-"
     m, sec = divmod(round(s), 60)
     return f"{m} min {sec:02d} s"
+
+
+def _count(total: int | None, runs: int | None, what: str = "") -> str:
+    if total is None:
+        return "-"
+    if runs is None:
+        return str(total)
+    return f"{total} ({runs}{' ' + what if what else ''})"
 
 
 def markdown(result: dict[str, Any]) -> str:
@@ -92,8 +102,9 @@ def markdown(result: dict[str, Any]) -> str:
         "10-minute convergence window).",
         "",
         "| method | runs | converged | mean learning time | median | min | max "
-        "| test map: clean ticks (mean / min) | test collisions | paper |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| test map: clean ticks (mean / min) | test collisions (runs with one) "
+        "| test back-offs | paper |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     paper = PAPER.get(task, {})
     for name, st in result["methods"].items():
@@ -106,7 +117,8 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {name} | {st['runs']} | {st['converged']} | {_fmt_t(st['mean_learning_time_s'])}"
             f" | {_fmt_t(st['median_learning_time_s'])} | {_fmt_t(st['min_learning_time_s'])}"
             f" | {_fmt_t(st['max_learning_time_s'])} | {clean}"
-            f" | {st['test_collisions_total'] if st['test_collisions_total'] is not None else '-'}"
+            f" | {_count(st['test_collisions_total'], st['test_runs_with_collision'])}"
+            f" | {_count(st.get('test_backoffs_total'), st.get('test_runs_stuck'), 'stuck')}"
             f" | {ptxt} |"
         )
     if result.get("speedup_mean") is not None:
@@ -114,7 +126,14 @@ def markdown(result: dict[str, Any]) -> str:
             "",
             f"TTD / RL+GA mean learning time: {result['speedup_mean']:.2f}x (paper 3.9x).",
         ]
-    lines += ["", f"Wall clock {result['wall_s']:.0f} s with {result['workers']} workers."]
+    lines += [
+        "",
+        "Test runs: 10 minutes of the converged greedy policy; a contact that holds the "
+        "robot is backed away from as the control loop does (back-offs: count, and in "
+        "brackets runs the back-off could not free).",
+        "",
+        f"Wall clock {result['wall_s']:.0f} s with {result['workers']} workers.",
+    ]
     return "\n".join(lines) + "\n"
 
 
