@@ -252,10 +252,15 @@ def fit_command(args: argparse.Namespace) -> int:
     """``nomad-learn perception fit``."""
     t0 = time.perf_counter()
     if args.task == DOOR_TRAVERSAL:
-        scans = gather_door_scans(int(args.ticks), int(args.seed))
+        scans = gather_door_scans(int(args.ticks), int(args.seed), disturb=float(args.disturb))
     else:
-        scans, _ = gather_scans("training", int(args.ticks), int(args.seed))
-    model = fit_perception(scans, np.random.default_rng(args.seed), layers=int(args.layers))
+        scans, _ = gather_scans(
+            "training", int(args.ticks), int(args.seed), disturb=float(args.disturb)
+        )
+    n = int(args.l1_units)
+    model = fit_perception(
+        scans, np.random.default_rng(args.seed), layers=int(args.layers), l1_shape=(n, n)
+    )
     model.save(Path(args.out))
     out = {
         "out": str(args.out),

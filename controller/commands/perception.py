@@ -27,6 +27,20 @@ def register(subparsers: Any) -> None:
     fit.add_argument("--ticks", type=int, default=30000, metavar="N", help="scans to gather")
     fit.add_argument("--layers", type=int, choices=(1, 2), default=2, help="Kohonen layers")
     fit.add_argument(
+        "--disturb",
+        type=float,
+        default=0.25,
+        metavar="P",
+        help="chance a tick that the gathering driver holds a random turn for a while",
+    )
+    fit.add_argument(
+        "--l1-units",
+        type=int,
+        default=8,
+        metavar="N",
+        help="each layer-1 map is N x N units",
+    )
+    fit.add_argument(
         "--task",
         choices=("wall-following", "door-traversal"),
         default="wall-following",

@@ -45,3 +45,17 @@ def test_shipped_model_loads() -> None:
     p = default_perception()
     assert p.n_states == 220
     assert len(p.content_hash) == 16
+
+
+def test_fit_command_writes_the_model_it_is_asked_for(tmp_path: Path) -> None:
+    from controller.cli import main
+
+    out = tmp_path / "fit.msgpack"
+    argv = ["perception", "fit", "--out", str(out), "--ticks", "1500", "--seed", "3"]
+    assert main([*argv, "--l1-units", "5", "--disturb", "0.1"]) == 0
+    model = Perception.load(out)
+    assert model.n_states == 220
+    assert [(g["rows"], g["cols"]) for g in model.params["groups"]] == [(5, 5), (5, 5)]
+    again = tmp_path / "again.msgpack"
+    assert main([*argv[:3], str(again), *argv[4:], "--l1-units", "5", "--disturb", "0.1"]) == 0
+    assert Perception.load(again).content_hash == model.content_hash
