@@ -6,6 +6,20 @@ import argparse
 from typing import Any
 
 
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is not a probability in [0, 1]")
+    return value
+
+
+def _map_side(text: str) -> int:
+    value = int(text)
+    if not 2 <= value <= 32:
+        raise argparse.ArgumentTypeError(f"{text} units a side: expected 2 to 32")
+    return value
+
+
 def register(subparsers: Any) -> None:
     """Add ``perception`` and its subcommands."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
@@ -28,14 +42,14 @@ def register(subparsers: Any) -> None:
     fit.add_argument("--layers", type=int, choices=(1, 2), default=2, help="Kohonen layers")
     fit.add_argument(
         "--disturb",
-        type=float,
+        type=_probability,
         default=0.25,
         metavar="P",
         help="chance a tick that the gathering driver holds a random turn for a while",
     )
     fit.add_argument(
         "--l1-units",
-        type=int,
+        type=_map_side,
         default=8,
         metavar="N",
         help="each layer-1 map is N x N units",

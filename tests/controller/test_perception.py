@@ -50,12 +50,21 @@ def test_shipped_model_loads() -> None:
 def test_fit_command_writes_the_model_it_is_asked_for(tmp_path: Path) -> None:
     from controller.cli import main
 
-    out = tmp_path / "fit.msgpack"
-    argv = ["perception", "fit", "--out", str(out), "--ticks", "1500", "--seed", "3"]
-    assert main([*argv, "--l1-units", "5", "--disturb", "0.1"]) == 0
-    model = Perception.load(out)
+    def fit(out: Path) -> Perception:
+        argv = ["perception", "fit", "--out", str(out), "--ticks", "1500", "--seed", "3"]
+        assert main([*argv, "--l1-units", "5", "--disturb", "0.1"]) == 0
+        return Perception.load(out)
+
+    model = fit(tmp_path / "fit.msgpack")
     assert model.n_states == 220
     assert [(g["rows"], g["cols"]) for g in model.params["groups"]] == [(5, 5), (5, 5)]
-    again = tmp_path / "again.msgpack"
-    assert main([*argv[:3], str(again), *argv[4:], "--l1-units", "5", "--disturb", "0.1"]) == 0
-    assert Perception.load(again).content_hash == model.content_hash
+    assert fit(tmp_path / "again.msgpack").content_hash == model.content_hash
+
+
+@pytest.mark.parametrize("bad", [["--disturb", "1.5"], ["--l1-units", "1"]])
+def test_fit_command_refuses_bad_options(tmp_path: Path, bad: list[str]) -> None:
+    from controller.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["perception", "fit", "--out", str(tmp_path / "m.msgpack"), *bad])
+    assert exc.value.code == 2
