@@ -9,6 +9,7 @@ Runs that hit the robot-time cap count as not converged and stay in the table.
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import multiprocessing as mp
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.learner_api import METHODS
+from controller.perception import Perception, default_perception
 from controller.policy_file import save_bytes_atomic
 from controller.training import default_test_map, evaluate_policy, run_learning
 from sim.errors import NomadLearnError
@@ -37,13 +39,21 @@ class BenchError(NomadLearnError):
     """Bad benchmark arguments."""
 
 
-def _job(job: tuple[str, str, int, float]) -> dict[str, Any]:
-    task, method, seed, max_minutes = job
+@functools.cache
+def _perception(path: str) -> Perception:
+    return Perception.load(path)
+
+
+def _job(job: tuple[str, str, int, float, str | None]) -> dict[str, Any]:
+    task, method, seed, max_minutes, perception_path = job
     # One core per worker: numpy's own threads would fight the other worker.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from controller.learner_api import make_learner  # noqa: F401  (warm the import)
 
-    res = run_learning(task, method, seed, max_minutes=max_minutes, keep_policy=True)
+    perception = _perception(perception_path) if perception_path else None
+    res = run_learning(
+        task, method, seed, max_minutes=max_minutes, keep_policy=True, perception=perception
+    )
     pf = res.policy_file
     res.policy_file = None
     out = asdict(res)
@@ -132,7 +142,8 @@ def markdown(result: dict[str, Any]) -> str:
         "robot is backed away from as the control loop does (back-offs: count, and in "
         "brackets runs the back-off could not free).",
         "",
-        f"Wall clock {result['wall_s']:.0f} s with {result['workers']} workers.",
+        f"Wall clock {result['wall_s']:.0f} s with {result['workers']} workers; perception "
+        f"model {result.get('perception_hash', '-')}.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -195,7 +206,11 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     if args.seeds < 1 or args.workers < 1:
         raise BenchError("--seeds and --workers must be at least 1")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    jobs = [(args.task, m, s, float(args.max_minutes)) for m in methods for s in seeds]
+    # Loaded here first so that a bad file stops the bench before any worker starts.
+    perception = _perception(args.perception) if args.perception else default_perception(args.task)
+    jobs = [
+        (args.task, m, s, float(args.max_minutes), args.perception) for m in methods for s in seeds
+    ]
     # The slow method first, so the workers finish together.
     jobs.sort(key=lambda j: j[1] != "ttd")
     t0 = time.perf_counter()
@@ -231,6 +246,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         "wall_s": wall,
         "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
         f"Python {platform.python_version()}",
+        "perception_hash": perception.content_hash,
         "methods": {m: _stats(rs) for m, rs in by_method.items()},
     }
     r_mean = result["methods"].get("rlga", {}).get("mean_learning_time_s")

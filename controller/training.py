@@ -352,6 +352,19 @@ def train_command(args: argparse.Namespace) -> int:
     if out_dir is None:
         out_dir = f"runs/{args.task}-{args.method}-{args.seed}"
     seed = int(resume.provenance.get("seed", args.seed)) if resume else int(args.seed)
+    perception = None
+    if resume is not None:
+        # A checkpoint carries the model its state numbers belong to.
+        perception = Perception.from_params(resume.perception)
+        if args.perception and Perception.load(args.perception).content_hash != (
+            perception.content_hash
+        ):
+            raise PolicyFileError(
+                f"{args.perception} is not the perception model the checkpoint was learnt with "
+                f"({resume.perception_hash})"
+            )
+    elif args.perception:
+        perception = Perception.load(args.perception)
     result = run_learning(
         args.task,
         args.method,
@@ -360,6 +373,7 @@ def train_command(args: argparse.Namespace) -> int:
         max_minutes=float(args.max_minutes),
         out_dir=out_dir,
         resume=resume,
+        perception=perception,
         progress=None if args.quiet else _progress_line,
     )
     summary = asdict(result)

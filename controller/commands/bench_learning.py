@@ -31,6 +31,12 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--max-minutes", type=float, default=300.0, metavar="M", help="robot-time cap per run"
     )
+    parser.add_argument(
+        "--perception",
+        default=None,
+        metavar="FILE",
+        help="perception model for every run (default: the shipped one)",
+    )
     parser.add_argument("--json", default=None, metavar="FILE", help="write the JSON result")
     parser.add_argument("--markdown", default=None, metavar="FILE", help="write the table")
     parser.add_argument("--plot", default=None, metavar="PNG", help="learning-curve figure")

@@ -33,6 +33,12 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--resume", default=None, metavar="DIR", help="continue a killed run from DIR"
     )
+    parser.add_argument(
+        "--perception",
+        default=None,
+        metavar="FILE",
+        help="perception model (default: the shipped one; a resumed run keeps its own)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.set_defaults(func=handler)

@@ -162,3 +162,28 @@ def test_evaluate_backs_a_held_robot_off_as_the_loop_does(
     backed = evaluate_policy(pf, load_map("test"), minutes=2.0)
     assert alone.backoffs == 0 and alone.collisions == 1
     assert backed.backoffs > 0 and backed.collisions > 1
+
+
+def test_train_and_bench_take_a_perception_model(
+    tmp_path: Path, small_perception: Perception
+) -> None:
+    from controller.cli import main
+
+    model = tmp_path / "model.msgpack"
+    small_perception.save(model)
+    run = tmp_path / "run"
+    argv = ["train", "--perception", str(model), "--out", str(run), "--quiet", "--json"]
+    assert main([*argv, "--max-minutes", "1"]) == 0
+    assert load_policy(run / CHECKPOINT).perception_hash == small_perception.content_hash
+    # A resumed run keeps the model its checkpoint was learnt with, and refuses another.
+    assert main(["train", "--resume", str(run), "--max-minutes", "2", "--quiet"]) == 0
+    assert load_policy(run / CHECKPOINT).provenance["robot_time_s"] > 60.0
+    other = tmp_path / "other.msgpack"
+    Perception.from_params({**small_perception.params, "min_m": 0.2}).save(other)
+    assert main(["train", "--resume", str(run), "--perception", str(other), "--quiet"]) != 0
+    out = tmp_path / "bench.json"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
+    assert main([*bench, "--perception", str(model), "--json", str(out), "--quiet"]) == 0
+    result = json.loads(out.read_text())
+    assert result["perception_hash"] == small_perception.content_hash
+    assert result["methods"]["rlga"]["runs"] == 1
