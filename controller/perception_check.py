@@ -59,6 +59,27 @@ def nearest_action(turn_deg_s: float) -> int:
     return int(np.argmin([abs(a - turn_deg_s) for a in ACTIONS_DEG_S]))
 
 
+class _Disturbance:
+    """Now and then a random turn held for 2 to 7 ticks (``disturb`` / 4 a tick to start one),
+    so that the scans also show the robot too close, too far and askew."""
+
+    def __init__(self, rng: np.random.Generator, disturb: float) -> None:
+        self.rng = rng
+        self.disturb = disturb
+        self.hold = 0
+        self.held = 0.0
+
+    def turn(self) -> float | None:
+        """The held turn for this tick, or None when the driver steers itself."""
+        if self.hold == 0 and self.rng.random() < self.disturb / 4:
+            self.hold = int(self.rng.integers(2, 8))
+            self.held = float(self.rng.choice(ACTIONS_DEG_S))
+        if self.hold > 0:
+            self.hold -= 1
+            return self.held
+        return None
+
+
 def gather_scans(
     map_name: str, n: int, seed: int, *, disturb: float = 0.25
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
@@ -73,8 +94,7 @@ def gather_scans(
     mon = TaskMonitor(WALL_FOLLOWING)
     scans = np.zeros((n, 16))
     labels = np.zeros(n, dtype=np.int64)
-    hold = 0
-    held = 0.0
+    disturbance = _Disturbance(rng, disturb)
     for i in range(n):
         obs = drv.observe_sync()
         out = mon.step(obs)
@@ -85,14 +105,8 @@ def gather_scans(
             drv.place_sync(Pose.from_deg(x, y, h + float(rng.uniform(-20, 20))))
             mon.reset()
             continue
-        if hold == 0 and rng.random() < disturb / 4:
-            hold = int(rng.integers(2, 8))
-            held = float(rng.choice(ACTIONS_DEG_S))
-        if hold > 0:
-            hold -= 1
-            drv.command_sync(held)
-        else:
-            drv.command_sync(ACTIONS_DEG_S[labels[i]])
+        held = disturbance.turn()
+        drv.command_sync(ACTIONS_DEG_S[labels[i]] if held is None else held)
     return scans, labels
 
 
@@ -111,8 +125,7 @@ def gather_door_scans(n: int, seed: int, *, disturb: float = 0.25) -> npt.NDArra
     cx, cy = door.centre
     mon = TaskMonitor(DOOR_TRAVERSAL, door)
     scans = np.zeros((n, 16))
-    hold = 0
-    held = 0.0
+    disturbance = _Disturbance(rng, disturb)
 
     def restart() -> None:
         x, y, h = spec.starts[int(rng.integers(len(spec.starts)))]
@@ -132,11 +145,8 @@ def gather_door_scans(n: int, seed: int, *, disturb: float = 0.25) -> npt.NDArra
         if out.failed or out.succeeded:
             restart()
             continue
-        if hold == 0 and rng.random() < disturb / 4:
-            hold = int(rng.integers(2, 8))
-            held = float(rng.choice(ACTIONS_DEG_S))
-        if hold > 0:
-            hold -= 1
+        held = disturbance.turn()
+        if held is not None:
             drv.command_sync(held)
             continue
         p = obs.pose

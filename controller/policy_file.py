@@ -15,13 +15,16 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
 import numpy.typing as npt
 
 from sim.errors import NomadLearnError
+
+if TYPE_CHECKING:
+    from controller.perception import Perception
 
 FORMAT = "nomad-learn/policy"
 VERSION = 1
@@ -99,6 +102,35 @@ class PolicyFile:
     provenance: dict[str, Any] = field(default_factory=dict)
     learner_state: dict[str, Any] | None = None
     version: int = VERSION
+
+    @classmethod
+    def constant(
+        cls,
+        model: Perception,
+        task: str,
+        actions_deg_s: tuple[float, ...],
+        action: int,
+        provenance: dict[str, Any] | None = None,
+    ) -> PolicyFile:
+        """A policy that takes action ``action`` in every state of ``model``.
+
+        Deployment benchmarks and tests use it: its moves are known in advance (a full
+        turn circles on the spot, clear of every wall on open floor).
+        """
+        n, n_actions = model.n_states, len(actions_deg_s)
+        q = np.full((n, n_actions), -1.0)
+        q[:, action] = 0.0
+        return cls(
+            task=task,
+            actions_deg_s=actions_deg_s,
+            q=q,
+            greedy=np.full(n, action, dtype=np.int64),
+            active=np.ones(n, dtype=bool),
+            learnt=np.ones(n, dtype=bool),
+            perception=model.params,
+            perception_hash=model.content_hash,
+            provenance=dict(provenance or {}),
+        )
 
     @property
     def n_states(self) -> int:

@@ -135,21 +135,12 @@ def _default_policy() -> bytes:
     from controller.perception import default_perception
     from controller.policy_file import PolicyFile, policy_to_bytes
 
-    model = default_perception()
     actions = tuple(float(a) for a in ACTIONS_DEG_S)
-    n, a = model.n_states, len(actions)
-    best = int(np.argmax(actions))
-    q = np.full((n, a), -1.0)
-    q[:, best] = 0.0
-    pf = PolicyFile(
-        task="wall-following",
-        actions_deg_s=actions,
-        q=q,
-        greedy=np.full(n, best, dtype=np.int64),
-        active=np.ones(n, dtype=bool),
-        learnt=np.ones(n, dtype=bool),
-        perception=model.params,
-        perception_hash=model.content_hash,
+    pf = PolicyFile.constant(
+        default_perception(),
+        "wall-following",
+        actions,
+        int(np.argmax(actions)),
         provenance={"method": "bench-deploy"},
     )
     return policy_to_bytes(pf)

@@ -6,7 +6,40 @@ from collections.abc import Callable
 
 import numpy as np
 
+from controller.perception import Perception
+from controller.policy_file import PolicyFile, policy_to_bytes
 from drivers.base import LINEAR_SPEED_M_S, Capabilities, Driver, Observation, Pose
+
+# Turn rates of the small test policies: 60 deg/s circles on the spot without meeting a wall.
+TEST_ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
+
+
+def perception_model(n_states: int = 12, seed: int = 1) -> Perception:
+    """A small one-layer perception model (real parameters, real hash)."""
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(0.05, 1.0, size=(n_states, 4))
+    return Perception(
+        {
+            "layers": 1,
+            "sonars": [0, 14, 12, 10],
+            "states": {"dtype": "<f8", "shape": [n_states, 4], "data": w.tobytes()},
+            "min_m": 0.15,
+            "max_m": 3.0,
+        }
+    )
+
+
+def turning_policy(
+    model: Perception,
+    turn_deg_s: float,
+    actions: tuple[float, ...] = TEST_ACTIONS,
+    task: str = "wall-following",
+) -> bytes:
+    """A valid policy file that turns at ``turn_deg_s`` in every state."""
+    pf = PolicyFile.constant(
+        model, task, actions, actions.index(turn_deg_s), {"method": "test", "seed": 0}
+    )
+    return policy_to_bytes(pf)
 
 
 class RecordingDriver(Driver):

@@ -14,45 +14,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from controller.mqtt_link import MqttSettings
-from controller.perception import Perception
-from controller.policy_file import PolicyFile, policy_to_bytes
 from controller.signing import generate_keypair
 
-ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
+from .fakes import perception_model, turning_policy
 
 
 def policy_file(path: Path, turn_deg_s: float) -> Path:
     """Write a valid policy that turns at ``turn_deg_s`` everywhere (seeded perception)."""
-    rng = np.random.default_rng(1)
-    n = 12
-    w = rng.uniform(0.05, 1.0, size=(n, 4))
-    model = Perception(
-        {
-            "layers": 1,
-            "sonars": [0, 14, 12, 10],
-            "states": {"dtype": "<f8", "shape": [n, 4], "data": w.tobytes()},
-            "min_m": 0.15,
-            "max_m": 3.0,
-        }
-    )
-    a = ACTIONS.index(turn_deg_s)
-    q = np.full((n, len(ACTIONS)), -1.0)
-    q[:, a] = 0.0
-    pf = PolicyFile(
-        task="wall-following",
-        actions_deg_s=ACTIONS,
-        q=q,
-        greedy=np.full(n, a, dtype=np.int64),
-        active=np.ones(n, dtype=bool),
-        learnt=np.ones(n, dtype=bool),
-        perception=model.params,
-        perception_hash=model.content_hash,
-        provenance={"method": "test"},
-    )
-    path.write_bytes(policy_to_bytes(pf))
+    path.write_bytes(turning_policy(perception_model(), turn_deg_s))
     return path
 
 

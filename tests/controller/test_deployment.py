@@ -25,57 +25,17 @@ from controller.deployment import DeploymentManager, PolicyShape, load_deployed_
 from controller.loop import ControlLoop, TickRecord
 from controller.mqtt_link import MqttSettings, RobotLink
 from controller.perception import Perception
-from controller.policy_file import PolicyFile, policy_to_bytes
 from controller.policy_runtime import GreedyPolicy
 from controller.signing import generate_keypair, load_private_key, load_trusted_keys, sign_policy
 from drivers.base import Pose
 from drivers.sim import SimDriver
 
+from .fakes import perception_model, turning_policy
+
 PERIOD_S = 0.05
-ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
 # Open floor of the training map, facing the west wall 1 m away: driving straight bumps
 # it within about 20 ticks, circling on the spot (0.37 m swept radius) touches nothing.
 START = Pose(1.0, 3.0, math.pi)
-
-
-def perception(n_states: int, seed: int) -> Perception:
-    """A small one-layer perception model (real parameters, real hash)."""
-    rng = np.random.default_rng(seed)
-    w = rng.uniform(0.05, 1.0, size=(n_states, 4))
-    return Perception(
-        {
-            "layers": 1,
-            "sonars": [0, 14, 12, 10],
-            "states": {"dtype": "<f8", "shape": [n_states, 4], "data": w.tobytes()},
-            "min_m": 0.15,
-            "max_m": 3.0,
-        }
-    )
-
-
-def policy(
-    model: Perception,
-    turn_deg_s: float,
-    actions: tuple[float, ...] = ACTIONS,
-    task: str = "wall-following",
-) -> bytes:
-    """A policy file that turns at ``turn_deg_s`` in every state."""
-    n = model.n_states
-    a = actions.index(turn_deg_s)
-    q = np.full((n, len(actions)), -1.0)
-    q[:, a] = 0.0
-    pf = PolicyFile(
-        task=task,
-        actions_deg_s=actions,
-        q=q,
-        greedy=np.full(n, a, dtype=np.int64),
-        active=np.ones(n, dtype=bool),
-        learnt=np.ones(n, dtype=bool),
-        perception=model.params,
-        perception_hash=model.content_hash,
-        provenance={"method": "test", "seed": 0},
-    )
-    return policy_to_bytes(pf)
 
 
 @dataclass
@@ -111,7 +71,7 @@ class Robot:
 
 @pytest.fixture
 def model() -> Perception:
-    return perception(12, seed=1)
+    return perception_model(12, seed=1)
 
 
 @pytest.fixture
@@ -133,7 +93,7 @@ async def running_robot(
 ) -> AsyncIterator[Robot]:
     from controller.policy_file import policy_from_bytes
 
-    initial = policy_from_bytes(policy(model, 60.0))
+    initial = policy_from_bytes(turning_policy(model, 60.0))
     manager = DeploymentManager(
         "r1",
         load_trusted_keys([keys["public"]]),
@@ -173,9 +133,9 @@ async def test_each_bad_deployment_is_rejected_with_its_own_reason(
     mosquitto: Any, keys: dict[str, Path], model: Perception
 ) -> None:
     intruder = load_private_key(keys["intruder"])
-    good = policy(model, 0.0)
-    other_perception = policy(perception(12, seed=2), 0.0)
-    other_actions = policy(model, 0.0, actions=(-40.0, 0.0, 40.0))
+    good = turning_policy(model, 0.0)
+    other_perception = turning_policy(perception_model(12, seed=2), 0.0)
+    other_actions = turning_policy(model, 0.0, actions=(-40.0, 0.0, 40.0))
     async with running_robot(mosquitto.url, keys, model, current_version=10) as robot:
         brain = robot.loop.brain
         cases = {
@@ -185,7 +145,7 @@ async def test_each_bad_deployment_is_rejected_with_its_own_reason(
             "stale-version": robot.sign(good, 9),
             "invalid-policy": robot.sign(b"not a policy file", 11),
             "wrong-shape": robot.sign(other_perception, 11),
-            "wrong-task": robot.sign(policy(model, 0.0, task="door-traversal"), 11),
+            "wrong-task": robot.sign(turning_policy(model, 0.0, task="door-traversal"), 11),
         }
         reasons = {}
         for code, envelope in cases.items():
@@ -206,7 +166,7 @@ async def test_each_bad_deployment_is_rejected_with_its_own_reason(
 async def test_deployment_runs_within_two_ticks_and_commits(
     mosquitto: Any, keys: dict[str, Path], model: Perception, mqtt_recorder: Any
 ) -> None:
-    new = policy(model, -60.0)  # circling the other way: just as safe
+    new = turning_policy(model, -60.0)  # circling the other way: just as safe
     async with (
         running_robot(mosquitto.url, keys, model, health_ticks=15) as robot,
         mqtt_recorder(robot.operator, "nomad/r1/telemetry") as rec,
@@ -227,7 +187,7 @@ async def test_deployment_runs_within_two_ticks_and_commits(
 async def test_failing_deployment_is_rolled_back(
     mosquitto: Any, keys: dict[str, Path], model: Perception
 ) -> None:
-    straight = policy(model, 0.0)  # drives into the wall ahead
+    straight = turning_policy(model, 0.0)  # drives into the wall ahead
     async with running_robot(mosquitto.url, keys, model, health_ticks=200) as robot:
         before = robot.loop.brain
         answer = await robot.send(robot.sign(straight, 1), wait_commit=True)
@@ -237,7 +197,7 @@ async def test_failing_deployment_is_rolled_back(
         assert robot.loop.brain is before
         assert robot.manager.current_version == 0
         # The version that failed may be sent again once fixed; a newer one is accepted.
-        answer = await robot.send(robot.sign(policy(model, -60.0), 2))
+        answer = await robot.send(robot.sign(turning_policy(model, -60.0), 2))
         assert answer["status"] == "accepted", answer
 
 
@@ -245,10 +205,9 @@ async def test_rollback_to_an_older_version_only_when_asked(
     mosquitto: Any, keys: dict[str, Path], model: Perception
 ) -> None:
     async with running_robot(mosquitto.url, keys, model, health_ticks=3) as robot:
-        assert (await robot.send(robot.sign(policy(model, -60.0), 5), wait_commit=True))[
-            "status"
-        ] == "committed"
-        older = policy(model, 60.0)
+        newer = await robot.send(robot.sign(turning_policy(model, -60.0), 5), wait_commit=True)
+        assert newer["status"] == "committed"
+        older = turning_policy(model, 60.0)
         assert (await robot.send(robot.sign(older, 4)))["code"] == "stale-version"
         answer = await robot.send(robot.sign(older, 4, rollback=True), wait_commit=True)
         assert answer["status"] == "committed", answer
@@ -259,8 +218,9 @@ async def test_second_deployment_during_health_window_is_busy(
     mosquitto: Any, keys: dict[str, Path], model: Perception
 ) -> None:
     async with running_robot(mosquitto.url, keys, model, health_ticks=1000) as robot:
-        assert (await robot.send(robot.sign(policy(model, -60.0), 1)))["status"] == "accepted"
-        answer = await robot.send(robot.sign(policy(model, 30.0), 2))
+        first = await robot.send(robot.sign(turning_policy(model, -60.0), 1))
+        assert first["status"] == "accepted"
+        answer = await robot.send(robot.sign(turning_policy(model, 30.0), 2))
         assert answer["code"] == "busy" and "health window" in answer["reason"]
 
 
@@ -269,7 +229,10 @@ async def test_deploy_reports_a_robot_that_is_not_there(
 ) -> None:
     settings = MqttSettings(mosquitto.url)
     envelope = sign_policy(
-        load_private_key(keys["private"]), robot_id="ghost", version=1, policy=policy(model, 0.0)
+        load_private_key(keys["private"]),
+        robot_id="ghost",
+        version=1,
+        policy=turning_policy(model, 0.0),
     )
     with pytest.raises(DeployError, match="no answer"):
         await deploy(settings, "ghost", envelope, timeout_s=0.5, wait_commit=False)
@@ -284,8 +247,8 @@ async def test_committed_policy_survives_a_restart(
     mosquitto: Any, keys: dict[str, Path], model: Perception, tmp_path: Path
 ) -> None:
     path = tmp_path / "robot.policy"
-    path.write_bytes(policy(model, 60.0))
-    new = policy(model, -60.0)
+    path.write_bytes(turning_policy(model, 60.0))
+    new = turning_policy(model, -60.0)
     async with running_robot(
         mosquitto.url, keys, model, health_ticks=3, persist_path=path
     ) as robot:
@@ -298,7 +261,7 @@ async def test_committed_policy_survives_a_restart(
     async with running_robot(
         mosquitto.url, keys, model, current_version=load_deployed_version(path)
     ) as robot:
-        answer = await robot.send(robot.sign(policy(model, 30.0), 7))
+        answer = await robot.send(robot.sign(turning_policy(model, 30.0), 7))
         assert answer["code"] == "stale-version", answer
 
 
@@ -317,7 +280,7 @@ async def test_a_flood_of_garbage_leaves_the_loop_on_time_and_deployments_workin
         while robot.manager.counters.received != seen:
             seen = robot.manager.counters.received
             await asyncio.sleep(0.2)
-        answer = await robot.send(robot.sign(policy(model, -60.0), 1))
+        answer = await robot.send(robot.sign(turning_policy(model, -60.0), 1))
         assert answer["status"] == "accepted", answer
         assert robot.manager.counters.by_code.get("malformed", 0) > 0
         robot.healthy()
@@ -332,6 +295,6 @@ async def test_deployments_reach_the_robot_after_a_broker_restart(
             if robot.link.stats.connections == 2 and robot.link.connected:
                 break
             await asyncio.sleep(0.05)
-        answer = await robot.send(robot.sign(policy(model, -60.0), 1))
+        answer = await robot.send(robot.sign(turning_policy(model, -60.0), 1))
         assert answer["status"] == "accepted", answer
         robot.healthy()

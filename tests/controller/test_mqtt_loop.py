@@ -15,45 +15,20 @@ import numpy as np
 from controller.clock import RealClock
 from controller.loop import ControlLoop, LoopStats, TickRecord
 from controller.mqtt_link import MqttSettings, RobotLink
-from controller.perception import Perception
-from controller.policy_file import PolicyFile, policy_from_bytes, policy_to_bytes
+from controller.policy_file import policy_from_bytes
 from controller.policy_runtime import GreedyPolicy
 from drivers.base import Pose
 from drivers.sim import SimDriver
 
+from .fakes import perception_model, turning_policy
+
 PERIOD_S = 0.05
-ACTIONS = (-60.0, -30.0, 0.0, 30.0, 60.0)
 START = Pose(2.0, 3.0, math.pi)  # open floor of the training map
 
 
 def circling_policy(seed: int = 1) -> bytes:
     """A valid policy file that turns at 60 deg/s in every state (never meets a wall)."""
-    rng = np.random.default_rng(seed)
-    n = 12
-    w = rng.uniform(0.05, 1.0, size=(n, 4))
-    model = Perception(
-        {
-            "layers": 1,
-            "sonars": [0, 14, 12, 10],
-            "states": {"dtype": "<f8", "shape": [n, 4], "data": w.tobytes()},
-            "min_m": 0.15,
-            "max_m": 3.0,
-        }
-    )
-    q = np.full((n, len(ACTIONS)), -1.0)
-    q[:, -1] = 0.0
-    pf = PolicyFile(
-        task="wall-following",
-        actions_deg_s=ACTIONS,
-        q=q,
-        greedy=np.full(n, len(ACTIONS) - 1, dtype=np.int64),
-        active=np.ones(n, dtype=bool),
-        learnt=np.ones(n, dtype=bool),
-        perception=model.params,
-        perception_hash=model.content_hash,
-        provenance={"method": "test"},
-    )
-    return policy_to_bytes(pf)
+    return turning_policy(perception_model(seed=seed), 60.0)
 
 
 async def run_loop(
