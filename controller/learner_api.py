@@ -122,11 +122,6 @@ class CycleSettings:
             problem at once (None: only ``max_fitness`` ticks solve a problem).
         unpin_from_start: a local problem frees the pinned actions of the states met
             from its starting position on (else: of its last K ticks).
-        greedy_moves_on: the greedy chromosome too can solve a problem by ``progress_m``.
-        pin_learnt: a state labelled learnt keeps the action the greedy policy took
-            there during its proper run.
-        size_by_greedy_run: the first population of a local problem is sized by the
-            greedy policy's run before the failure (else by its ticks from the start).
         given_up_radius_m: a failure this close to one given up on before starts
             ``k_back`` ticks further back per earlier give-up.
         trial_every: TTD baseline: a greedy trial every this many learning ticks.
@@ -143,11 +138,8 @@ class CycleSettings:
     replays: int = 10
     max_generations: int = 3
     given_up_radius_m: float = 0.5
-    size_by_greedy_run: bool = False
-    pin_learnt: bool = False
     unpin_from_start: bool = True
     progress_m: float | None = 2.0
-    greedy_moves_on: bool = False
     trial_every: int = 200
     max_robot_s: float = 300.0 * 60.0
     imprint: bool = True

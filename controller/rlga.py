@@ -105,13 +105,6 @@ class RLGALearner(LearnerBase):
         head = set(self.ep_states[: max(0, m_proper - k)])
         for st in head:
             self.learnt[st] = True
-        if cyc.pin_learnt:
-            # A learnt state keeps the action that ran properly there: TTD goes on
-            # learning its Q, but argmax Q would leave it for an untried action, whose
-            # random initial value looks better than any real policy's.
-            cut = max(0, m_proper - k)
-            for st, a in zip(self.ep_states[:cut], self.ep_actions[:cut], strict=False):
-                self.pinned[st] = a
         for st in tail:
             self.learnt[st] = False
         # The new starting position: k_back ticks before the first negative tick, moved
@@ -142,13 +135,8 @@ class RLGALearner(LearnerBase):
         self.met_before = self.counts.counts.sum(axis=1) > 0
         self.focus = np.zeros(self.n_states, dtype=bool)
         self.focus[list(tail)] = True
-        # The first population is sized by the greedy policy's own run before it failed
-        # (the fitness it showed as a chromosome, capped): a policy that ran long is
-        # near a solution and needs few variants.
-        if cyc.size_by_greedy_run:
-            greedy_fitness = float(min(m_proper, self.settings.ga.max_fitness))
-        else:
-            greedy_fitness = float(n_obs - 1 - i)
+        # The first population is sized by the greedy policy's ticks from the start.
+        greedy_fitness = float(n_obs - 1 - i)
         self.problem_generations = 0
         self._new_generation_masks()
         size = ga.population_size(greedy_fitness, self.settings.ga)
@@ -197,13 +185,10 @@ class RLGALearner(LearnerBase):
 
     def _got_past_problem(self) -> bool:
         # A chromosome that fails well beyond the local problem's failure point has
-        # solved that problem and met the next one.
+        # solved that problem and met the next one (the greedy chromosome only drives
+        # again what the greedy stage just drove).
         d = self.settings.cycle.progress_m
-        if (
-            d is None
-            or self.fail_pose is None
-            or (self.chrom_index == 0 and not self.settings.cycle.greedy_moves_on)
-        ):
+        if d is None or self.fail_pose is None or self.chrom_index == 0:
             return False
         p = self.ep_poses[-1]
         far = (p.x - self.fail_pose.x) ** 2 + (p.y - self.fail_pose.y) ** 2 >= d * d
