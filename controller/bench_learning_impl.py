@@ -3,7 +3,10 @@
 Every run goes through :func:`controller.training.run_learning` (the code path of
 ``nomad-learn train``) and every converged policy through
 :func:`controller.training.evaluate_policy` in the task's test map for 10 minutes.
-Runs that hit the robot-time cap count as not converged and stay in the table.
+Runs that hit the robot-time cap count as not converged and stay in the table. Each
+converged policy is also driven again from where its convergence window began, with
+fresh sonar noise (:func:`controller.training.redrive_policy`): the share of those
+windows it passes says how much of a learning time is the policy and how much the draw.
 """
 
 from __future__ import annotations
@@ -22,10 +25,16 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from controller.learner_api import METHODS
+from controller.learner_api import METHODS, LearnerSettings
 from controller.perception import Perception, default_perception
 from controller.policy_file import save_bytes_atomic
-from controller.training import default_test_map, evaluate_policy, run_learning
+from controller.training import (
+    default_map,
+    default_test_map,
+    evaluate_policy,
+    redrive_policy,
+    run_learning,
+)
 from sim.errors import NomadLearnError
 from sim.maps import load_map
 
@@ -44,8 +53,8 @@ def _perception(path: str) -> Perception:
     return Perception.load(path)
 
 
-def _job(job: tuple[str, str, int, float, str | None]) -> dict[str, Any]:
-    task, method, seed, max_minutes, perception_path = job
+def _job(job: tuple[str, str, int, float, str | None, int]) -> dict[str, Any]:
+    task, method, seed, max_minutes, perception_path, redrives = job
     # One core per worker: numpy's own threads would fight the other worker.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from controller.learner_api import make_learner  # noqa: F401  (warm the import)
@@ -58,9 +67,20 @@ def _job(job: tuple[str, str, int, float, str | None]) -> dict[str, Any]:
     res.policy_file = None
     out = asdict(res)
     out["test"] = None
+    out["redrive"] = None
     if res.converged and pf is not None:
         ev = evaluate_policy(pf, load_map(default_test_map(task)), minutes=10.0, seed=seed)
         out["test"] = asdict(ev)
+        if redrives > 0 and res.window_start is not None:
+            rd = redrive_policy(
+                pf,
+                load_map(default_map(task)),
+                res.window_start,
+                windows=redrives,
+                ticks=LearnerSettings().cycle.converge_ticks,
+                seed=seed,
+            )
+            out["redrive"] = asdict(rd)
     return out
 
 
@@ -68,6 +88,8 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
     conv = [r for r in runs if r["converged"]]
     lts = [r["learning_time_s"] for r in conv]
     tests = [r["test"] for r in conv if r["test"] is not None]
+    redrives = [r["redrive"] for r in conv if r.get("redrive") is not None]
+    windows = sum(d["windows"] for d in redrives)
     return {
         "runs": len(runs),
         "converged": len(conv),
@@ -85,6 +107,9 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "test_runs_with_collision": sum(1 for t in tests if t["collisions"] > 0),
         "test_backoffs_total": sum(t.get("backoffs", 0) for t in tests) if tests else None,
         "test_runs_stuck": sum(1 for t in tests if t.get("stuck_ticks", 0) > 0),
+        "redrive_windows": windows,
+        "redrive_pass_fraction": sum(d["passed"] for d in redrives) / windows if windows else None,
+        "redrive_runs_passing_half": sum(1 for d in redrives if 2 * d["passed"] >= d["windows"]),
     }
 
 
@@ -113,8 +138,8 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "| method | runs | converged | mean learning time | median | min | max "
         "| test map: clean ticks (mean / min) | test collisions (runs with one) "
-        "| test back-offs | paper |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| test back-offs | re-drives passed (runs passing half) | paper |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     paper = PAPER.get(task, {})
     for name, st in result["methods"].items():
@@ -123,13 +148,19 @@ def markdown(result: dict[str, Any]) -> str:
         fo = st["test_fraction_ok_mean"]
         fm = st["test_fraction_ok_min"]
         clean = f"{100 * fo:.1f} % / {100 * fm:.1f} %" if fo is not None else "-"
+        rp = st.get("redrive_pass_fraction")
+        redrive = (
+            f"{100 * rp:.0f} % of {st['redrive_windows']} ({st['redrive_runs_passing_half']})"
+            if rp is not None
+            else "-"
+        )
         lines.append(
             f"| {name} | {st['runs']} | {st['converged']} | {_fmt_t(st['mean_learning_time_s'])}"
             f" | {_fmt_t(st['median_learning_time_s'])} | {_fmt_t(st['min_learning_time_s'])}"
             f" | {_fmt_t(st['max_learning_time_s'])} | {clean}"
             f" | {_count(st['test_collisions_total'], st['test_runs_with_collision'])}"
             f" | {_count(st.get('test_backoffs_total'), st.get('test_runs_stuck'), 'stuck')}"
-            f" | {ptxt} |"
+            f" | {redrive} | {ptxt} |"
         )
     if result.get("speedup_mean") is not None:
         lines += [
@@ -140,7 +171,10 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "Test runs: 10 minutes of the converged greedy policy; a contact that holds the "
         "robot is backed away from as the control loop does (back-offs: count, and in "
-        "brackets runs the back-off could not free).",
+        "brackets runs the back-off could not free). Re-drives: each converged policy "
+        "driven again from its convergence window's start with fresh sonar noise; the "
+        "share of those windows without a failure (in brackets, runs that pass half or "
+        "more).",
         "",
         f"Wall clock {result['wall_s']:.0f} s with {result['workers']} workers; perception "
         f"model {result.get('perception_hash', '-')}.",
@@ -205,11 +239,15 @@ def bench_learning_command(args: argparse.Namespace) -> int:
             raise BenchError(f"unknown method {m!r}; expected some of {', '.join(METHODS)}")
     if args.seeds < 1 or args.workers < 1:
         raise BenchError("--seeds and --workers must be at least 1")
+    if args.redrives < 0:
+        raise BenchError("--redrives must be 0 or more")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     # Loaded here first so that a bad file stops the bench before any worker starts.
     perception = _perception(args.perception) if args.perception else default_perception(args.task)
     jobs = [
-        (args.task, m, s, float(args.max_minutes), args.perception) for m in methods for s in seeds
+        (args.task, m, s, float(args.max_minutes), args.perception, args.redrives)
+        for m in methods
+        for s in seeds
     ]
     # The slow method first, so the workers finish together.
     jobs.sort(key=lambda j: j[1] != "ttd")
@@ -227,6 +265,9 @@ def bench_learning_command(args: argparse.Namespace) -> int:
                     if ok is not None
                     else ""
                 )
+                rd = out["redrive"]
+                if rd is not None:
+                    ttxt += f", re-drives {rd['passed']}/{rd['windows']}"
                 print(
                     f"[{len(done)}/{len(jobs)}] {out['method']} seed {out['seed']}: {lt}{ttxt}"
                     f" ({out['wall_s']:.1f} s)",
@@ -265,6 +306,8 @@ def bench_learning_command(args: argparse.Namespace) -> int:
                     "wall_s",
                     "failures",
                     "test",
+                    "window_start",
+                    "redrive",
                 )
             }
             for r in rs

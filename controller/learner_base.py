@@ -134,6 +134,10 @@ class LearnerBase:
         self.ep_actions: list[int] = []
         self.prev: tuple[int, int] | None = None
         self.pending_pose: Pose | None = None
+        #: Where the current greedy window began, and, once converged, where the
+        #: convergence window began (so the policy can be driven from there again).
+        self.window_pose: Pose | None = None
+        self.converged_from: Pose | None = None
         if resume is not None:
             self._restore(resume)
 
@@ -229,6 +233,7 @@ class LearnerBase:
         if not self.converged:
             self.converged = True
             self.learning_time_s = window_start_s
+            self.converged_from = self.window_pose
 
     def act(self, obs: Observation) -> Decision:  # pragma: no cover - overridden
         """Learn from ``obs`` and decide this tick."""

@@ -90,6 +90,7 @@ class RLGALearner(LearnerBase):
         self.population_n = 0
         self.clean_run = 0
         self.window_start_s = self.robot_time_s
+        self.window_pose = pose
         return self.relocate(pose, from_index)
 
     def _on_greedy_failure(self, greedy: bool = True) -> Decision:
@@ -313,7 +314,7 @@ class RLGALearner(LearnerBase):
         if self._first:
             self._first = False
             self.window_start_s = self.robot_time_s
-            self.pending_pose = obs.pose
+            self.pending_pose = self.window_pose = obs.pose
         s, out = self.perceive(obs)
         if self.stage == "greedy":
             if out.failed:

@@ -61,6 +61,7 @@ class RunResult:
         wall_s: wall-clock seconds.
         policy: path of the written policy file, if any.
         failures: (robot time, ticks of the episode) of each greedy-policy failure.
+        window_start: pose (x m, y m, heading deg) where the convergence window began.
     """
 
     task: str
@@ -78,6 +79,7 @@ class RunResult:
     solved_problems: int = 0
     failures: list[tuple[float, int]] = field(default_factory=list)
     policy_file: PolicyFile | None = None
+    window_start: tuple[float, float, float] | None = None
 
 
 def _twin_seed(seed: int) -> np.random.Generator:
@@ -186,6 +188,80 @@ def run_learning(
         solved_problems=int(getattr(learner, "solved_problems", 0)),
         failures=[(f.robot_time_s, f.run_ticks) for f in learner.failures if f.greedy],
         policy_file=learner.checkpoint() if keep_policy else None,
+        window_start=_pose_tuple(learner.converged_from) if learner.converged else None,
+    )
+
+
+def _pose_tuple(pose: Pose | None) -> tuple[float, float, float] | None:
+    if pose is None:
+        return None
+    return (pose.x, pose.y, float(np.degrees(pose.heading)))
+
+
+@dataclass
+class RedriveResult:
+    """A converged policy driven again from where its convergence window began.
+
+    Attributes:
+        windows: re-drives run, each with its own sonar-noise stream.
+        passed: re-drives that ran ``ticks`` ticks without a failure.
+        clean_ticks: ticks before the first failure of each re-drive (at most ``ticks``).
+    """
+
+    windows: int
+    passed: int
+    clean_ticks: list[int]
+
+
+def redrive_policy(
+    pf: PolicyFile,
+    map_spec: MapSpec,
+    start: tuple[float, float, float],
+    *,
+    windows: int = 10,
+    ticks: int = 2000,
+    seed: int = 0,
+) -> RedriveResult:
+    """Drive ``pf``'s greedy policy ``windows`` times from ``start`` with fresh noise.
+
+    The convergence criterion is one window of ``ticks`` failure-free greedy ticks, and
+    the only thing that differs between two drives of one policy from one pose is the
+    sonar noise (about 1 %). How often the converged policy passes that window again
+    tells a policy that holds from one whose window was a lucky draw. A crossed door
+    puts the robot at a start pose, as the learner does, and the window goes on.
+    """
+    policy = GreedyPolicy(pf)
+    door = None
+    if pf.task == DOOR_TRAVERSAL:
+        if map_spec.door is None:
+            raise PolicyFileError(f"map {map_spec.name!r} has no door for a door policy")
+        door = DoorGeometry(map_spec.door.a, map_spec.door.b)
+    clean: list[int] = []
+    for k in range(windows):
+        # A stream of its own, apart from the learning run's ([seed, 0x7E1]).
+        rng = np.random.default_rng([seed, k, 0x5EED])
+        pose = Pose.from_deg(*start)
+        drv = SimDriver(map_spec, start=pose, rng=rng)
+        mon = TaskMonitor(pf.task, door)
+        mon.reset(pose)
+        n = 0
+        while True:
+            # The learner's own test: the observation after the last tick of the
+            # window must not fail either.
+            obs = drv.observe_sync()
+            out = mon.step(obs)
+            if out.failed or n >= ticks:
+                break
+            if out.succeeded:
+                sx, sy, sh = map_spec.starts[int(rng.integers(len(map_spec.starts)))]
+                drv.place_sync(Pose.from_deg(sx, sy, sh))
+                mon.reset(Pose.from_deg(sx, sy, sh))
+                continue
+            n += 1
+            drv.command_sync(policy.decide(obs))
+        clean.append(n)
+    return RedriveResult(
+        windows=windows, passed=sum(1 for c in clean if c >= ticks), clean_ticks=clean
     )
 
 

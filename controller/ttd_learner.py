@@ -46,7 +46,8 @@ class TTDLearner(LearnerBase):
             self.stage = "trial"
             self.clean_run = 0
             self._trial_start_s = self.robot_time_s
-            return self.relocate(self.random_start())
+            self.window_pose = self.random_start()
+            return self.relocate(self.window_pose)
         self._learn_ticks += 1
         return self.command(s, self.ttd.boltzmann(s, self.rng))
 

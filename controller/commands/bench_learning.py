@@ -37,6 +37,14 @@ def register(subparsers: Any) -> None:
         metavar="FILE",
         help="perception model for every run (default: the shipped one)",
     )
+    parser.add_argument(
+        "--redrives",
+        type=int,
+        default=10,
+        metavar="N",
+        help="drive each converged policy N more times from its window's start, each with "
+        "fresh sonar noise, and count the windows it passes again (0: skip)",
+    )
     parser.add_argument("--json", default=None, metavar="FILE", help="write the JSON result")
     parser.add_argument("--markdown", default=None, metavar="FILE", help="write the table")
     parser.add_argument("--plot", default=None, metavar="PNG", help="learning-curve figure")

@@ -291,10 +291,11 @@ async def test_deployments_reach_the_robot_after_a_broker_restart(
 ) -> None:
     async with running_robot(mosquitto.url, keys, model) as robot:
         await asyncio.to_thread(mosquitto.restart)
-        for _ in range(100):  # the link reconnects with backoff and subscribes again
+        for _ in range(200):  # the link reconnects with backoff and subscribes again
             if robot.link.stats.connections == 2 and robot.link.connected:
                 break
             await asyncio.sleep(0.05)
+        assert robot.link.connected, robot.link.stats
         answer = await robot.send(robot.sign(turning_policy(model, -60.0), 1))
         assert answer["status"] == "accepted", answer
         robot.healthy()

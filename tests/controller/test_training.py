@@ -1,5 +1,6 @@
 """The learners through the synchronous runner: relocation, checkpoints, resume."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -10,11 +11,17 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.learner_api import LearnerSettings, OnlineLearner, Relocate, make_learner
+from controller.learner_api import (
+    ACTIONS_DEG_S,
+    LearnerSettings,
+    OnlineLearner,
+    Relocate,
+    make_learner,
+)
 from controller.learner_base import LearnerBase
 from controller.perception import Perception
-from controller.policy_file import load_policy
-from controller.training import CHECKPOINT, evaluate_policy, run_learning
+from controller.policy_file import PolicyFile, load_policy
+from controller.training import CHECKPOINT, evaluate_policy, redrive_policy, run_learning
 from drivers.base import Pose
 from drivers.sim import SimDriver
 from sim.maps import load_map
@@ -187,3 +194,51 @@ def test_train_and_bench_take_a_perception_model(
     result = json.loads(out.read_text())
     assert result["perception_hash"] == small_perception.content_hash
     assert result["methods"]["rlga"]["runs"] == 1
+    # A run that did not converge has no window to drive again.
+    assert result["methods"]["rlga"]["redrive_windows"] == 0
+    assert result["runs"]["rlga"][0]["redrive"] is None
+
+
+def test_redrive_counts_the_windows_a_policy_passes_again(
+    small_perception: Perception,
+) -> None:
+    spec = load_map("training")
+    straight = PolicyFile.constant(
+        small_perception, "wall-following", ACTIONS_DEG_S, ACTIONS_DEG_S.index(0.0)
+    )
+    # Beside the south wall at 0.55 m, heading east: 30 ticks straight on stay in the band.
+    along = redrive_policy(straight, spec, (2.0, 0.55, 0.0), windows=3, ticks=30, seed=1)
+    assert (along.windows, along.passed, along.clean_ticks) == (3, 3, [30, 30, 30])
+    # 1.5 m short of the east wall, the same policy drives into it in every window.
+    into = redrive_policy(straight, spec, (8.5, 0.55, 0.0), windows=3, ticks=60, seed=1)
+    assert into.passed == 0 and all(10 < c < 40 for c in into.clean_ticks)
+    again = redrive_policy(straight, spec, (8.5, 0.55, 0.0), windows=3, ticks=60, seed=1)
+    assert again == into
+
+
+def test_convergence_records_where_its_window_began(small_perception: Perception) -> None:
+    spec = load_map("training")
+    base = LearnerSettings()
+    settings = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, converge_ticks=40))
+    for method in ("rlga", "ttd"):
+        learner = make_learner(
+            "wall-following", method, 2, spec, settings, perception=small_perception
+        )
+        assert isinstance(learner, LearnerBase)
+        drv = SimDriver(spec, seed=2)
+        drv.place_sync(learner.random_start())
+        for _ in range(20_000):
+            d = learner.act(drv.observe_sync())
+            if learner.converged:
+                break
+            if isinstance(d, Relocate):
+                drv.place_sync(d.pose)
+            else:
+                drv.command_sync(d)
+        assert learner.converged, method
+        start = learner.converged_from
+        assert start is not None
+        # The window is the current greedy episode: it began where the robot was put.
+        first = learner.ep_poses[0]
+        assert (round(first.x, 6), round(first.y, 6)) == (round(start.x, 6), round(start.y, 6))
+        assert len(learner.ep_poses) == 41
