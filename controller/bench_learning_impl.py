@@ -53,15 +53,21 @@ def _perception(path: str) -> Perception:
     return Perception.load(path)
 
 
-def _job(job: tuple[str, str, int, float, str | None, int]) -> dict[str, Any]:
-    task, method, seed, max_minutes, perception_path, redrives = job
+def _job(job: tuple[str, str, int, float, str | None, int, str | None]) -> dict[str, Any]:
+    task, method, seed, max_minutes, perception_path, redrives, map_name = job
     # One core per worker: numpy's own threads would fight the other worker.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from controller.learner_api import make_learner  # noqa: F401  (warm the import)
 
     perception = _perception(perception_path) if perception_path else None
     res = run_learning(
-        task, method, seed, max_minutes=max_minutes, keep_policy=True, perception=perception
+        task,
+        method,
+        seed,
+        map_name=map_name,
+        max_minutes=max_minutes,
+        keep_policy=True,
+        perception=perception,
     )
     pf = res.policy_file
     res.policy_file = None
@@ -74,7 +80,7 @@ def _job(job: tuple[str, str, int, float, str | None, int]) -> dict[str, Any]:
         if redrives > 0 and res.window_start is not None:
             rd = redrive_policy(
                 pf,
-                load_map(default_map(task)),
+                load_map(map_name or default_map(task)),
                 res.window_start,
                 windows=redrives,
                 ticks=LearnerSettings().cycle.converge_ticks,
@@ -132,7 +138,8 @@ def markdown(result: dict[str, Any]) -> str:
     """The paper's table with our rows beside it."""
     task = result["task"]
     lines = [
-        f"Learning {task} on the twin ({result['seeds']} seeds per method, cap "
+        f"Learning {task} on the twin in map {result.get('map', '-')!r} "
+        f"({result['seeds']} seeds per method, cap "
         f"{result['max_minutes']:.0f} robot-minutes; learning time is robot time before the "
         "10-minute convergence window).",
         "",
@@ -243,9 +250,10 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         raise BenchError("--redrives must be 0 or more")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     # Loaded here first so that a bad file stops the bench before any worker starts.
+    train_map = load_map(args.map or default_map(args.task))
     perception = _perception(args.perception) if args.perception else default_perception(args.task)
     jobs = [
-        (args.task, m, s, float(args.max_minutes), args.perception, args.redrives)
+        (args.task, m, s, float(args.max_minutes), args.perception, args.redrives, args.map)
         for m in methods
         for s in seeds
     ]
@@ -280,6 +288,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     }
     result: dict[str, Any] = {
         "task": args.task,
+        "map": train_map.name,
         "seeds": args.seeds,
         "first_seed": args.first_seed,
         "max_minutes": float(args.max_minutes),

@@ -38,6 +38,13 @@ def register(subparsers: Any) -> None:
         help="perception model for every run (default: the shipped one)",
     )
     parser.add_argument(
+        "--map",
+        default=None,
+        metavar="M",
+        help="training map for every run, built-in name or file (default: the task's); "
+        "policies are still scored in the task's test map",
+    )
+    parser.add_argument(
         "--redrives",
         type=int,
         default=10,

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from controller.learner_api import (
     ACTIONS_DEG_S,
@@ -242,3 +243,19 @@ def test_convergence_records_where_its_window_began(small_perception: Perception
         first = learner.ep_poses[0]
         assert (round(first.x, 6), round(first.y, 6)) == (round(start.x, 6), round(start.y, 6))
         assert len(learner.ep_poses) == 41
+
+
+def test_bench_learns_in_the_map_it_is_given(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from controller.cli import main
+
+    out = tmp_path / "bench.json"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
+    assert main([*bench, "--map", "room", "--json", str(out), "--quiet"]) == 0
+    result = json.loads(out.read_text())
+    assert result["map"] == "room" and result["methods"]["rlga"]["runs"] == 1
+    assert "in map 'room'" in capsys.readouterr().out
+    # A bad map stops the bench before any run, with the map error's own message.
+    assert main([*bench, "--map", str(tmp_path / "nope.json"), "--quiet"]) == 2
+    assert "does not exist" in capsys.readouterr().err
