@@ -198,6 +198,15 @@ def _pose_tuple(pose: Pose | None) -> tuple[float, float, float] | None:
     return (pose.x, pose.y, float(np.degrees(pose.heading)))
 
 
+def _door_for(pf: PolicyFile, map_spec: MapSpec) -> DoorGeometry | None:
+    """The door a policy's task scores against in ``map_spec`` (None for wall following)."""
+    if pf.task != DOOR_TRAVERSAL:
+        return None
+    if map_spec.door is None:
+        raise PolicyFileError(f"map {map_spec.name!r} has no door for a door policy")
+    return DoorGeometry(map_spec.door.a, map_spec.door.b)
+
+
 @dataclass
 class RedriveResult:
     """A converged policy driven again from where its convergence window began.
@@ -231,11 +240,7 @@ def redrive_policy(
     puts the robot at a start pose, as the learner does, and the window goes on.
     """
     policy = GreedyPolicy(pf)
-    door = None
-    if pf.task == DOOR_TRAVERSAL:
-        if map_spec.door is None:
-            raise PolicyFileError(f"map {map_spec.name!r} has no door for a door policy")
-        door = DoorGeometry(map_spec.door.a, map_spec.door.b)
+    door = _door_for(pf, map_spec)
     clean: list[int] = []
     for k in range(windows):
         # A stream of its own, apart from the learning run's ([seed, 0x7E1]).
@@ -319,11 +324,7 @@ def evaluate_policy(
     policy = GreedyPolicy(pf)
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
     drv = SimDriver(map_spec, start=Pose.from_deg(x, y, h), rng=_twin_seed(10_000 + seed))
-    door = None
-    if pf.task == DOOR_TRAVERSAL:
-        if map_spec.door is None:
-            raise PolicyFileError(f"map {map_spec.name!r} has no door for a door policy")
-        door = DoorGeometry(map_spec.door.a, map_spec.door.b)
+    door = _door_for(pf, map_spec)
     mon = TaskMonitor(pf.task, door)
     mon.reset(Pose.from_deg(x, y, h))
     n = round(minutes * 60.0 / TICK_S)
