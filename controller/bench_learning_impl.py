@@ -25,7 +25,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from controller.learner_api import METHODS, LearnerSettings
+from controller.learner_api import METHODS, LearnerSettings, parse_actions
 from controller.perception import Perception, default_perception
 from controller.policy_file import save_bytes_atomic
 from controller.training import (
@@ -53,8 +53,11 @@ def _perception(path: str) -> Perception:
     return Perception.load(path)
 
 
-def _job(job: tuple[str, str, int, float, str | None, int, str | None]) -> dict[str, Any]:
-    task, method, seed, max_minutes, perception_path, redrives, map_name = job
+Job = tuple[str, str, int, float, str | None, int, str | None, tuple[float, ...] | None]
+
+
+def _job(job: Job) -> dict[str, Any]:
+    task, method, seed, max_minutes, perception_path, redrives, map_name, actions = job
     # One core per worker: numpy's own threads would fight the other worker.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from controller.learner_api import make_learner  # noqa: F401  (warm the import)
@@ -68,6 +71,7 @@ def _job(job: tuple[str, str, int, float, str | None, int, str | None]) -> dict[
         max_minutes=max_minutes,
         keep_policy=True,
         perception=perception,
+        settings=LearnerSettings(actions_deg_s=actions) if actions is not None else None,
     )
     pf = res.policy_file
     res.policy_file = None
@@ -134,6 +138,10 @@ def _count(total: int | None, runs: int | None, what: str = "") -> str:
     return f"{total} ({runs}{' ' + what if what else ''})"
 
 
+def _rates(actions: list[float] | None) -> str:
+    return ", ".join(f"{a:g}" for a in actions) if actions else "-"
+
+
 def markdown(result: dict[str, Any]) -> str:
     """The paper's table with our rows beside it."""
     task = result["task"]
@@ -141,7 +149,8 @@ def markdown(result: dict[str, Any]) -> str:
         f"Learning {task} on the twin in map {result.get('map', '-')!r} "
         f"({result['seeds']} seeds per method, cap "
         f"{result['max_minutes']:.0f} robot-minutes; learning time is robot time before the "
-        "10-minute convergence window).",
+        "10-minute convergence window; turn rates "
+        f"{_rates(result.get('actions_deg_s'))} deg/s).",
         "",
         "| method | runs | converged | mean learning time | median | min | max "
         "| test map: clean ticks (mean / min) | test collisions (runs with one) "
@@ -252,8 +261,10 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     # Loaded here first so that a bad file stops the bench before any worker starts.
     train_map = load_map(args.map or default_map(args.task))
     perception = _perception(args.perception) if args.perception else default_perception(args.task)
-    jobs = [
-        (args.task, m, s, float(args.max_minutes), args.perception, args.redrives, args.map)
+    actions = parse_actions(args.actions) if args.actions else None
+    cap = float(args.max_minutes)
+    jobs: list[Job] = [
+        (args.task, m, s, cap, args.perception, args.redrives, args.map, actions)
         for m in methods
         for s in seeds
     ]
@@ -297,6 +308,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
         f"Python {platform.python_version()}",
         "perception_hash": perception.content_hash,
+        "actions_deg_s": list(actions or LearnerSettings().actions_deg_s),
         "methods": {m: _stats(rs) for m, rs in by_method.items()},
     }
     r_mean = result["methods"].get("rlga", {}).get("mean_learning_time_s")

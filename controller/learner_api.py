@@ -10,6 +10,8 @@ training runner.
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
@@ -17,7 +19,8 @@ from controller.ga import GASettings
 from controller.markov import MarkovSettings
 from controller.tasks import TaskSettings
 from controller.ttd import TTDSettings
-from drivers.base import Observation, Pose
+from drivers.base import MAX_TURN_DEG_S, Observation, Pose
+from sim.errors import NomadLearnError
 
 if TYPE_CHECKING:
     from controller.perception import Perception
@@ -26,6 +29,30 @@ if TYPE_CHECKING:
 
 # 9 turn rates evenly spaced from -40 to +40 deg/s (positive = counter-clockwise).
 ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
+
+
+class ActionsError(NomadLearnError):
+    """A list of turn rates a learner cannot use."""
+
+
+def parse_actions(text: str) -> tuple[float, ...]:
+    """Turn rates from a comma list of deg/s (``"-40,-20,0,20,40"``), checked.
+
+    The rates must be at least two, finite, strictly increasing and within the robot's
+    steering limit (+-60 deg/s): a policy's action index is a position in this list.
+    """
+    try:
+        rates = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise ActionsError(f"turn rates {text!r}: expected a comma list of deg/s") from None
+    if len(rates) < 2:
+        raise ActionsError(f"turn rates {text!r}: a learner needs at least two")
+    if not all(math.isfinite(r) and abs(r) <= MAX_TURN_DEG_S for r in rates):
+        raise ActionsError(f"turn rates {text!r}: each must lie within +-{MAX_TURN_DEG_S:g} deg/s")
+    if any(b <= a for a, b in itertools.pairwise(rates)):
+        raise ActionsError(f"turn rates {text!r}: must be strictly increasing")
+    return rates
+
 
 METHODS = ("rlga", "ttd", "rlga-no-markov", "rlga-no-qbias", "rlga-no-ga")
 
@@ -159,6 +186,8 @@ class LearnerSettings:
         use_ga: run the GA exploration stage (False: greedy stage and TTD only).
         fill_unmet: a policy file gives states never met the action of the nearest
             met state instead of the argmax of their initial random Q-values.
+        actions_deg_s: the turn rates the learner chooses from (METHOD.md: nine, -40 to
+            +40 deg/s).
     """
 
     ttd: TTDSettings = field(default_factory=TTDSettings)
@@ -169,6 +198,7 @@ class LearnerSettings:
     use_markov: bool = True
     use_ga: bool = True
     fill_unmet: bool = True
+    actions_deg_s: tuple[float, ...] = ACTIONS_DEG_S
 
 
 def settings_for_method(method: str, base: LearnerSettings | None = None) -> LearnerSettings:

@@ -19,7 +19,6 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.learner_api import (
-    ACTIONS_DEG_S,
     Decision,
     LearnerSettings,
     LearnerStatus,
@@ -104,8 +103,8 @@ class LearnerBase:
         self.rng = np.random.default_rng(seed)
         self.perception = perception or default_perception(task)
         self.n_states = self.perception.n_states
-        self.actions = ACTIONS_DEG_S
-        self.n_actions = len(ACTIONS_DEG_S)
+        self.actions = tuple(float(a) for a in settings.actions_deg_s)
+        self.n_actions = len(self.actions)
         self.ttd = TTD(self.n_states, self.n_actions, settings.ttd, self.rng)
         self.counts = TransitionCounts(self.n_states)
         self.learnt = np.zeros(self.n_states, dtype=bool)
@@ -302,6 +301,11 @@ class LearnerBase:
             )
         if pf.task != self.task:
             raise PolicyFileError(f"checkpoint is for {pf.task!r}, not {self.task!r}")
+        if tuple(pf.actions_deg_s) != self.actions:
+            raise PolicyFileError(
+                f"checkpoint turn rates {list(pf.actions_deg_s)} differ from this run's "
+                f"{list(self.actions)}"
+            )
         if pf.q.shape != self.ttd.q.shape:
             raise PolicyFileError("checkpoint Q table has the wrong shape")
         st = pf.learner_state

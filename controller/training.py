@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.learner_api import LearnerSettings, Relocate, make_learner
+from controller.learner_api import LearnerSettings, Relocate, make_learner, parse_actions
 from controller.learner_base import LearnerBase
 from controller.perception import Perception
 from controller.policy_file import PolicyFile, PolicyFileError, load_policy, save_policy
@@ -442,12 +442,23 @@ def train_command(args: argparse.Namespace) -> int:
             )
     elif args.perception:
         perception = Perception.load(args.perception)
+    actions = parse_actions(args.actions) if args.actions else None
+    if resume is not None:
+        # A checkpoint's action indices belong to its own turn rates.
+        kept = tuple(float(a) for a in resume.actions_deg_s)
+        if actions is not None and actions != kept:
+            raise PolicyFileError(
+                f"--actions {args.actions} differ from the checkpoint's turn rates {list(kept)}"
+            )
+        actions = kept
+    settings = LearnerSettings(actions_deg_s=actions) if actions is not None else None
     result = run_learning(
         args.task,
         args.method,
         seed,
         map_name=args.map,
         max_minutes=float(args.max_minutes),
+        settings=settings,
         out_dir=out_dir,
         resume=resume,
         perception=perception,

@@ -45,6 +45,13 @@ def register(subparsers: Any) -> None:
         "policies are still scored in the task's test map",
     )
     parser.add_argument(
+        "--actions",
+        default=None,
+        metavar="LIST",
+        help="turn rates for every run, comma list of deg/s within +-60 "
+        "(default: nine from -40 to 40)",
+    )
+    parser.add_argument(
         "--redrives",
         type=int,
         default=10,

@@ -39,6 +39,13 @@ def register(subparsers: Any) -> None:
         metavar="FILE",
         help="perception model (default: the shipped one; a resumed run keeps its own)",
     )
+    parser.add_argument(
+        "--actions",
+        default=None,
+        metavar="LIST",
+        help="turn rates to choose from, comma list of deg/s within +-60 "
+        "(default: nine from -40 to 40; a resumed run keeps its own)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.set_defaults(func=handler)

@@ -259,3 +259,65 @@ def test_bench_learns_in_the_map_it_is_given(
     # A bad map stops the bench before any run, with the map error's own message.
     assert main([*bench, "--map", str(tmp_path / "nope.json"), "--quiet"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_parse_actions_checks_the_turn_rates() -> None:
+    from controller.learner_api import ActionsError, parse_actions
+
+    assert parse_actions("-40,-20,0,20,40") == (-40.0, -20.0, 0.0, 20.0, 40.0)
+    for bad, why in (
+        ("-40,x", "comma list"),
+        ("10", "at least two"),
+        ("-70,0,70", "within"),
+        ("0,nan", "within"),
+        ("10,0", "increasing"),
+        ("0,0", "increasing"),
+    ):
+        with pytest.raises(ActionsError, match=why):
+            parse_actions(bad)
+
+
+def test_a_learner_chooses_from_the_turn_rates_it_is_given(small_perception: Perception) -> None:
+    rates = (-60.0, -20.0, 0.0, 20.0, 60.0)
+    settings = LearnerSettings(actions_deg_s=rates)
+    spec = load_map("training")
+    learner = make_learner("wall-following", "rlga", 5, spec, settings, perception=small_perception)
+    drv = SimDriver(spec, seed=5)
+    seen: set[float] = set()
+    for _ in range(1500):
+        d = learner.act(drv.observe_sync())
+        if isinstance(d, Relocate):
+            drv.place_sync(d.pose)
+        else:
+            seen.add(d)
+            drv.command_sync(d)
+    assert seen <= set(rates) and len(seen) >= 3
+    pf = learner.checkpoint()
+    assert pf.actions_deg_s == rates and pf.q.shape == (220, 5)
+
+
+def test_train_and_bench_take_turn_rates(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from controller.cli import main
+
+    run = tmp_path / "run"
+    argv = ["train", "--out", str(run), "--quiet", "--max-minutes", "1"]
+    assert main([*argv, "--actions=-40,-20,0,20,40"]) == 0
+    assert load_policy(run / CHECKPOINT).actions_deg_s == (-40.0, -20.0, 0.0, 20.0, 40.0)
+    # A resumed run keeps its own turn rates, and refuses others.
+    assert main(["train", "--resume", str(run), "--max-minutes", "2", "--quiet"]) == 0
+    ckpt = load_policy(run / CHECKPOINT)
+    assert ckpt.actions_deg_s == (-40.0, -20.0, 0.0, 20.0, 40.0)
+    assert ckpt.provenance["robot_time_s"] > 60.0
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run), "--actions=-40,0,40", "--quiet"]) == 2
+    assert "differ from the checkpoint" in capsys.readouterr().err
+    out = tmp_path / "bench.json"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
+    assert main([*bench, "--actions=-30,0,30", "--json", str(out), "--quiet"]) == 0
+    result = json.loads(out.read_text())
+    assert result["actions_deg_s"] == [-30.0, 0.0, 30.0]
+    assert "turn rates -30, 0, 30 deg/s" in capsys.readouterr().out
+    assert main([*bench, "--actions=30,0", "--quiet"]) == 2
+    assert "strictly increasing" in capsys.readouterr().err
