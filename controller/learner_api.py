@@ -35,23 +35,27 @@ class ActionsError(NomadLearnError):
     """A list of turn rates a learner cannot use."""
 
 
-def parse_actions(text: str) -> tuple[float, ...]:
-    """Turn rates from a comma list of deg/s (``"-40,-20,0,20,40"``), checked.
-
-    The rates must be at least two, finite, strictly increasing and within the robot's
-    steering limit (+-60 deg/s): a policy's action index is a position in this list.
-    """
+def check_actions(rates: object, what: str = "turn rates") -> tuple[float, ...]:
+    """``rates`` as a tuple of deg/s, checked: at least two, finite, strictly increasing and
+    within the robot's steering limit (+-60 deg/s); a policy's action index is a position
+    in this list. Raises :class:`ActionsError` naming ``what``."""
     try:
-        rates = tuple(float(part) for part in text.split(","))
-    except ValueError:
-        raise ActionsError(f"turn rates {text!r}: expected a comma list of deg/s") from None
-    if len(rates) < 2:
-        raise ActionsError(f"turn rates {text!r}: a learner needs at least two")
-    if not all(math.isfinite(r) and abs(r) <= MAX_TURN_DEG_S for r in rates):
-        raise ActionsError(f"turn rates {text!r}: each must lie within +-{MAX_TURN_DEG_S:g} deg/s")
-    if any(b <= a for a, b in itertools.pairwise(rates)):
-        raise ActionsError(f"turn rates {text!r}: must be strictly increasing")
-    return rates
+        out = tuple(float(r) for r in rates)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        raise ActionsError(f"{what}: expected a list of turn rates in deg/s") from None
+    if len(out) < 2:
+        raise ActionsError(f"{what}: a learner needs at least two")
+    if not all(math.isfinite(r) and abs(r) <= MAX_TURN_DEG_S for r in out):
+        raise ActionsError(f"{what}: each must lie within +-{MAX_TURN_DEG_S:g} deg/s")
+    if any(b <= a for a, b in itertools.pairwise(out)):
+        raise ActionsError(f"{what}: must be strictly increasing")
+    return out
+
+
+def parse_actions(text: str) -> tuple[float, ...]:
+    """Turn rates from a comma list of deg/s (``"-40,-20,0,20,40"``), checked as
+    :func:`check_actions` does."""
+    return check_actions(text.split(","), f"turn rates {text!r}")
 
 
 METHODS = ("rlga", "ttd", "rlga-no-markov", "rlga-no-qbias", "rlga-no-ga")

@@ -23,6 +23,7 @@ from controller.learner_api import (
     LearnerSettings,
     LearnerStatus,
     Relocate,
+    check_actions,
 )
 from controller.markov import TransitionCounts
 from controller.perception import Perception, default_perception
@@ -103,7 +104,7 @@ class LearnerBase:
         self.rng = np.random.default_rng(seed)
         self.perception = perception or default_perception(task)
         self.n_states = self.perception.n_states
-        self.actions = tuple(float(a) for a in settings.actions_deg_s)
+        self.actions = check_actions(settings.actions_deg_s, "settings.actions_deg_s")
         self.n_actions = len(self.actions)
         self.ttd = TTD(self.n_states, self.n_actions, settings.ttd, self.rng)
         self.counts = TransitionCounts(self.n_states)

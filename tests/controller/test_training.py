@@ -266,7 +266,7 @@ def test_parse_actions_checks_the_turn_rates() -> None:
 
     assert parse_actions("-40,-20,0,20,40") == (-40.0, -20.0, 0.0, 20.0, 40.0)
     for bad, why in (
-        ("-40,x", "comma list"),
+        ("-40,x", "expected a list"),
         ("10", "at least two"),
         ("-70,0,70", "within"),
         ("0,nan", "within"),
@@ -275,6 +275,17 @@ def test_parse_actions_checks_the_turn_rates() -> None:
     ):
         with pytest.raises(ActionsError, match=why):
             parse_actions(bad)
+
+
+def test_a_learner_refuses_turn_rates_it_cannot_use(small_perception: Perception) -> None:
+    from controller.learner_api import ActionsError
+
+    spec = load_map("training")
+    # As a config file's [learn.settings] would give them: unchecked until the learner.
+    for rates in ((0.0,), ("left", "right"), (40.0, -40.0)):
+        settings = LearnerSettings(actions_deg_s=rates)  # type: ignore[arg-type]
+        with pytest.raises(ActionsError, match=r"settings\.actions_deg_s"):
+            make_learner("wall-following", "rlga", 0, spec, settings, perception=small_perception)
 
 
 def test_a_learner_chooses_from_the_turn_rates_it_is_given(small_perception: Perception) -> None:
