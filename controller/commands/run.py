@@ -406,9 +406,11 @@ def learner_settings(overrides: Mapping[str, Any]) -> Any:
 
     Example: ``[learn.settings.cycle] max_robot_s = 3600.0``.
     """
-    from controller.learner_api import LearnerSettings
+    from controller.learner_api import LearnerSettings, check_actions
 
-    return _override(LearnerSettings(), overrides, "[learn.settings]")
+    settings = _override(LearnerSettings(), overrides, "[learn.settings]")
+    check_actions(settings.actions_deg_s, "[learn.settings] actions_deg_s")
+    return settings
 
 
 def _override(obj: Any, overrides: Mapping[str, Any], where: str) -> Any:

@@ -148,3 +148,25 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     summary = json.loads(capsys.readouterr().out)
     assert summary["end_reason"] == "tick budget reached (2000 ticks)"
     assert summary["backoffs"] > 10 and summary["relocations"] == 0
+
+
+def test_learn_takes_turn_rates_from_the_config_and_refuses_bad_ones(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "robot.toml"
+    out = tmp_path / "out"
+    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
+    argv += ["--task", "wall-following"]
+    argv += ["--ticks", "300", "--out", str(out)]
+    config.write_text("[learn.settings]\nactions_deg_s = [-40.0, -20.0, 0.0, 20.0, 40.0]\n")
+    assert main(argv) == 0
+    pf = load_policy(out / "checkpoint.policy")
+    assert pf.actions_deg_s == (-40.0, -20.0, 0.0, 20.0, 40.0) and pf.q.shape[1] == 5
+    capsys.readouterr()
+    # Other rates cannot continue that checkpoint's action indices.
+    config.write_text("[learn.settings]\nactions_deg_s = [-40.0, 0.0, 40.0]\n")
+    assert main(argv) == 2
+    assert "differ from this run's" in capsys.readouterr().err
+    config.write_text('[learn.settings]\nactions_deg_s = ["left", 40.0]\n')
+    assert main([*argv, "--fresh"]) == 2
+    assert "[learn.settings] actions_deg_s" in capsys.readouterr().err
