@@ -32,6 +32,7 @@ from controller.training import (
     default_map,
     default_test_map,
     evaluate_policy,
+    learner_settings_from_flags,
     redrive_policy,
     run_learning,
 )
@@ -53,11 +54,11 @@ def _perception(path: str) -> Perception:
     return Perception.load(path)
 
 
-Job = tuple[str, str, int, float, str | None, int, str | None, tuple[float, ...] | None]
+Job = tuple[str, str, int, float, str | None, int, str | None, LearnerSettings | None]
 
 
 def _job(job: Job) -> dict[str, Any]:
-    task, method, seed, max_minutes, perception_path, redrives, map_name, actions = job
+    task, method, seed, max_minutes, perception_path, redrives, map_name, settings = job
     # One core per worker: numpy's own threads would fight the other worker.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from controller.learner_api import make_learner  # noqa: F401  (warm the import)
@@ -71,7 +72,7 @@ def _job(job: Job) -> dict[str, Any]:
         max_minutes=max_minutes,
         keep_policy=True,
         perception=perception,
-        settings=LearnerSettings(actions_deg_s=actions) if actions is not None else None,
+        settings=settings,
     )
     pf = res.policy_file
     res.policy_file = None
@@ -89,6 +90,7 @@ def _job(job: Job) -> dict[str, Any]:
                 windows=redrives,
                 ticks=LearnerSettings().cycle.converge_ticks,
                 seed=seed,
+                segment_ticks=(settings or LearnerSettings()).cycle.window_segment_ticks,
             )
             out["redrive"] = asdict(rd)
     return out
@@ -142,6 +144,11 @@ def _rates(actions: list[float] | None) -> str:
     return ", ".join(f"{a:g}" for a in actions) if actions else "-"
 
 
+def _segments(result: dict[str, Any]) -> str:
+    n = int(result.get("window_segment_ticks") or 0)
+    return f"; the window moved to a random start every {n} ticks" if n else ""
+
+
 def markdown(result: dict[str, Any]) -> str:
     """The paper's table with our rows beside it."""
     task = result["task"]
@@ -150,7 +157,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"({result['seeds']} seeds per method, cap "
         f"{result['max_minutes']:.0f} robot-minutes; learning time is robot time before the "
         "10-minute convergence window; turn rates "
-        f"{_rates(result.get('actions_deg_s'))} deg/s).",
+        f"{_rates(result.get('actions_deg_s'))} deg/s{_segments(result)}).",
         "",
         "| method | runs | converged | mean learning time | median | min | max "
         "| test map: clean ticks (mean / min) | test collisions (runs with one) "
@@ -262,9 +269,10 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     train_map = load_map(args.map or default_map(args.task))
     perception = _perception(args.perception) if args.perception else default_perception(args.task)
     actions = parse_actions(args.actions) if args.actions else None
+    settings = learner_settings_from_flags(actions, args.window_segment)
     cap = float(args.max_minutes)
     jobs: list[Job] = [
-        (args.task, m, s, cap, args.perception, args.redrives, args.map, actions)
+        (args.task, m, s, cap, args.perception, args.redrives, args.map, settings)
         for m in methods
         for s in seeds
     ]
@@ -309,6 +317,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         f"Python {platform.python_version()}",
         "perception_hash": perception.content_hash,
         "actions_deg_s": list(actions or LearnerSettings().actions_deg_s),
+        "window_segment_ticks": int(args.window_segment or 0),
         "methods": {m: _stats(rs) for m, rs in by_method.items()},
     }
     r_mean = result["methods"].get("rlga", {}).get("mean_learning_time_s")

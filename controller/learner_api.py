@@ -31,7 +31,11 @@ if TYPE_CHECKING:
 ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
 
 
-class ActionsError(NomadLearnError):
+class SettingsError(NomadLearnError):
+    """A learner setting that cannot be used."""
+
+
+class ActionsError(SettingsError):
     """A list of turn rates a learner cannot use."""
 
 
@@ -160,6 +164,11 @@ class CycleSettings:
         imprint: after a solved local problem, the greedy policy takes the solving
             chromosome's action in every state it met (until that state is part of a
             new local problem); without it the greedy policy is argmax Q alone.
+        window_segment_ticks: 0 (the paper's window: one stretch of greedy driving),
+            or put the robot at a random start of the map every this many clean ticks
+            of a greedy window, so that the window must hold in several places of the
+            map and not on one loop. Only a body that can be placed (the twin) moves; a
+            robot drives on from where it is.
     """
 
     converge_ticks: int = 2000
@@ -174,6 +183,7 @@ class CycleSettings:
     trial_every: int = 200
     max_robot_s: float = 300.0 * 60.0
     imprint: bool = True
+    window_segment_ticks: int = 0
 
 
 @dataclass(frozen=True)

@@ -138,6 +138,7 @@ class LearnerBase:
         #: convergence window began (so the policy can be driven from there again).
         self.window_pose: Pose | None = None
         self.converged_from: Pose | None = None
+        self._segment_moved_at = -1
         if resume is not None:
             self._restore(resume)
 
@@ -227,6 +228,19 @@ class LearnerBase:
     def end_cut(self, s: int) -> None:
         """Flush TTD for an episode cut short (time limit, relocation) in state ``s``."""
         self.ttd.end_episode("cut", s)
+
+    def window_moves_now(self, s: int) -> Relocate | None:
+        """Put the greedy window at a random start, every ``window_segment_ticks`` clean
+        ticks (see :class:`~controller.learner_api.CycleSettings`); None otherwise."""
+        n = self.settings.cycle.window_segment_ticks
+        if n <= 0 or self.converged or self.clean_run == 0 or self.clean_run % n:
+            return None
+        if self.clean_run == self._segment_moved_at:
+            return None  # the first tick after the move
+        self._segment_moved_at = self.clean_run
+        # The move is not a failure: the episode is cut and the window goes on.
+        self.end_cut(s)
+        return self.relocate(self.random_start())
 
     def mark_converged(self, window_start_s: float) -> None:
         """Record convergence: the clean window began at ``window_start_s``."""

@@ -324,6 +324,9 @@ class RLGALearner(LearnerBase):
                 return self.relocate(self.random_start())
             if not self.converged and self.clean_run >= self.settings.cycle.converge_ticks:
                 self.mark_converged(self.window_start_s)
+            moved = self.window_moves_now(s)
+            if moved is not None:
+                return moved
             self.clean_run += 1
             return self.command(s, self._greedy_action(s))
         # explore

@@ -9,6 +9,7 @@ synchronous driver methods replace the awaits, and a ``Relocate`` is a placement
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -19,7 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from controller.learner_api import LearnerSettings, Relocate, make_learner, parse_actions
+from controller.learner_api import (
+    LearnerSettings,
+    Relocate,
+    SettingsError,
+    make_learner,
+    parse_actions,
+)
 from controller.learner_base import LearnerBase
 from controller.perception import Perception
 from controller.policy_file import PolicyFile, PolicyFileError, load_policy, save_policy
@@ -222,6 +229,25 @@ class RedriveResult:
     clean_ticks: list[int]
 
 
+def learner_settings_from_flags(
+    actions: tuple[float, ...] | None, window_segment: int | None
+) -> LearnerSettings | None:
+    """The settings ``train`` and ``bench learning`` flags ask for (None: the defaults)."""
+    if actions is None and not window_segment:
+        return None
+    base = LearnerSettings()
+    if actions is not None:
+        base = dataclasses.replace(base, actions_deg_s=actions)
+    if window_segment:
+        if window_segment < 0:
+            raise SettingsError("--window-segment must be 0 (off) or a number of ticks")
+        base = dataclasses.replace(
+            base,
+            cycle=dataclasses.replace(base.cycle, window_segment_ticks=int(window_segment)),
+        )
+    return base
+
+
 def redrive_policy(
     pf: PolicyFile,
     map_spec: MapSpec,
@@ -230,6 +256,7 @@ def redrive_policy(
     windows: int = 10,
     ticks: int = 2000,
     seed: int = 0,
+    segment_ticks: int = 0,
 ) -> RedriveResult:
     """Drive ``pf``'s greedy policy ``windows`` times from ``start`` with fresh noise.
 
@@ -237,7 +264,9 @@ def redrive_policy(
     the only thing that differs between two drives of one policy from one pose is the
     sonar noise (about 1 %). How often the converged policy passes that window again
     tells a policy that holds from one whose window was a lucky draw. A crossed door
-    puts the robot at a start pose, as the learner does, and the window goes on.
+    puts the robot at a start pose, as the learner does, and the window goes on; with
+    ``segment_ticks`` the robot is put at a random start every that many ticks, as a
+    learner with ``window_segment_ticks`` does.
     """
     policy = GreedyPolicy(pf)
     door = _door_for(pf, map_spec)
@@ -250,6 +279,7 @@ def redrive_policy(
         mon = TaskMonitor(pf.task, door)
         mon.reset(pose)
         n = 0
+        moved = False
         while True:
             # The learner's own test: the observation after the last tick of the
             # window must not fail either.
@@ -257,11 +287,14 @@ def redrive_policy(
             out = mon.step(obs)
             if out.failed or n >= ticks:
                 break
-            if out.succeeded:
+            segment_ends = segment_ticks > 0 and n > 0 and n % segment_ticks == 0
+            if out.succeeded or (segment_ends and not moved):
                 sx, sy, sh = map_spec.starts[int(rng.integers(len(map_spec.starts)))]
                 drv.place_sync(Pose.from_deg(sx, sy, sh))
                 mon.reset(Pose.from_deg(sx, sy, sh))
+                moved = True
                 continue
+            moved = False
             n += 1
             drv.command_sync(policy.decide(obs))
         clean.append(n)
@@ -451,7 +484,7 @@ def train_command(args: argparse.Namespace) -> int:
                 f"--actions {args.actions} differ from the checkpoint's turn rates {list(kept)}"
             )
         actions = kept
-    settings = LearnerSettings(actions_deg_s=actions) if actions is not None else None
+    settings = learner_settings_from_flags(actions, args.window_segment)
     result = run_learning(
         args.task,
         args.method,

@@ -38,6 +38,9 @@ class TTDLearner(LearnerBase):
         if trial:
             if not self.converged and self.clean_run >= self.settings.cycle.converge_ticks:
                 self.mark_converged(self._trial_start_s)
+            moved = self.window_moves_now(s)
+            if moved is not None:
+                return moved
             self.clean_run += 1
             return self.command(s, self.ttd.greedy(s))
         if self._learn_ticks >= self.settings.cycle.trial_every:

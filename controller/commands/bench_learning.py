@@ -45,6 +45,15 @@ def register(subparsers: Any) -> None:
         "policies are still scored in the task's test map",
     )
     parser.add_argument(
+        "--window-segment",
+        type=int,
+        default=0,
+        metavar="N",
+        help="put the robot at a random start every N clean ticks of a greedy window, so "
+        "that the 2000-tick window must hold in several places (twin; default 0: one "
+        "stretch, the paper's)",
+    )
+    parser.add_argument(
         "--actions",
         default=None,
         metavar="LIST",

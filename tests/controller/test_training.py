@@ -332,3 +332,67 @@ def test_train_and_bench_take_turn_rates(
     assert "turn rates -30, 0, 30 deg/s" in capsys.readouterr().out
     assert main([*bench, "--actions=30,0", "--quiet"]) == 2
     assert "strictly increasing" in capsys.readouterr().err
+
+
+def test_a_segmented_window_moves_the_robot_and_goes_on(small_perception: Perception) -> None:
+    spec = load_map("training")
+    base = LearnerSettings()
+    cycle = dataclasses.replace(base.cycle, converge_ticks=80, window_segment_ticks=25)
+    settings = dataclasses.replace(base, cycle=cycle)
+    for method in ("rlga", "ttd"):
+        learner = make_learner(
+            "wall-following", method, 2, spec, settings, perception=small_perception
+        )
+        assert isinstance(learner, LearnerBase)
+        drv = SimDriver(spec, seed=2)
+        drv.place_sync(learner.random_start())
+        moves: list[int] = []
+        for _ in range(40_000):
+            failures, stage = len(learner.failures), learner.stage
+            d = learner.act(drv.observe_sync())
+            if learner.converged:
+                break
+            if isinstance(d, Relocate):
+                same = stage in ("greedy", "trial") and learner.stage == stage
+                if same and len(learner.failures) == failures and learner.clean_run > 0:
+                    moves.append(learner.clean_run)
+                drv.place_sync(d.pose)
+            else:
+                drv.command_sync(d)
+        assert learner.converged, method
+        # Every move comes after a whole segment, and the window counts on across it.
+        assert moves and all(m % 25 == 0 for m in moves), (method, moves)
+        assert 25 in moves and 50 in moves and 75 in moves
+
+
+def test_redrive_moves_the_robot_as_a_segmented_window_does(
+    small_perception: Perception,
+) -> None:
+    spec = load_map("training")
+    straight = PolicyFile.constant(
+        small_perception, "wall-following", ACTIONS_DEG_S, ACTIONS_DEG_S.index(0.0)
+    )
+    # Straight on beside the south wall lasts 90 ticks, in one stretch...
+    one = redrive_policy(straight, spec, (2.0, 0.55, 0.0), windows=6, ticks=90, seed=3)
+    assert one.passed == 6
+    # ... but not from every start of the map, where a segmented window puts it.
+    moved = redrive_policy(
+        straight, spec, (2.0, 0.55, 0.0), windows=6, ticks=90, seed=3, segment_ticks=30
+    )
+    assert moved.passed < 6 and all(c >= 30 for c in moved.clean_ticks)
+    again = redrive_policy(
+        straight, spec, (2.0, 0.55, 0.0), windows=6, ticks=90, seed=3, segment_ticks=30
+    )
+    assert again == moved
+
+
+def test_bench_takes_a_segmented_window(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from controller.cli import main
+
+    out = tmp_path / "bench.json"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
+    assert main([*bench, "--window-segment", "500", "--json", str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["window_segment_ticks"] == 500
+    assert "random start every 500 ticks" in capsys.readouterr().out
+    assert main([*bench, "--window-segment", "-1", "--quiet"]) == 2
+    assert "--window-segment" in capsys.readouterr().err
