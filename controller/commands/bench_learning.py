@@ -57,7 +57,8 @@ def register(subparsers: Any) -> None:
         "--actions",
         default=None,
         metavar="LIST",
-        help="turn rates for every run, comma list of deg/s within +-60 "
+        help="turn rates for every run, a comma list of deg/s within +-60 such as "
+        "--actions=-40,0,40 "
         "(default: nine from -40 to 40)",
     )
     parser.add_argument(

@@ -52,7 +52,8 @@ def register(subparsers: Any) -> None:
         "--actions",
         default=None,
         metavar="LIST",
-        help="turn rates to choose from, comma list of deg/s within +-60 "
+        help="turn rates to choose from, a comma list of deg/s within +-60 such as "
+        "--actions=-40,0,40 "
         "(default: nine from -40 to 40; a resumed run keeps its own)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
