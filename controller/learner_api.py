@@ -164,6 +164,10 @@ class CycleSettings:
         imprint: after a solved local problem, the greedy policy takes the solving
             chromosome's action in every state it met (until that state is part of a
             new local problem); without it the greedy policy is argmax Q alone.
+        extend_pins: the greedy policy gives a state no solution pinned the pinned action
+            of the nearest pinned state (by the perception's unit weights: a near unit
+            stands for a similar scan) instead of its argmax Q, which for a state met
+            little is its random initial values.
         window_segment_ticks: 0 (the paper's window: one stretch of greedy driving),
             or put the robot at a random start of the map every this many clean ticks
             of a greedy window, so that the window must hold in several places of the
@@ -183,6 +187,7 @@ class CycleSettings:
     trial_every: int = 200
     max_robot_s: float = 300.0 * 60.0
     imprint: bool = True
+    extend_pins: bool = False
     window_segment_ticks: int = 0
 
 

@@ -75,15 +75,33 @@ class RLGALearner(LearnerBase):
         self.local_problems = 0
         self.solved_problems = 0
         self._first = True
+        self._near_key = b""
+        self._near: IntArray = np.arange(self.n_states, dtype=np.int64)
 
     # ----- stage a: greedy ------------------------------------------------------------
+    def _nearest_pinned(self) -> IntArray | None:
+        """With ``extend_pins``, the nearest pinned state of every state (None: no pins)."""
+        if not self.settings.cycle.extend_pins or not (self.pinned >= 0).any():
+            return None
+        key = self.pinned.tobytes()
+        if self._near_key != key:
+            self._near_key = key
+            self._near = self.perception.nearest_within(self.pinned >= 0)
+        return self._near
+
     def _greedy_action(self, s: int) -> int:
         a = int(self.pinned[s])
-        return a if a >= 0 else int(np.argmax(self.ttd.q[s]))
+        if a >= 0:
+            return a
+        near = self._nearest_pinned()
+        return int(self.pinned[near[s]]) if near is not None else int(np.argmax(self.ttd.q[s]))
 
     def greedy_table(self) -> IntArray:
-        """The greedy policy: pinned actions where a solved problem left one, else argmax Q."""
-        return np.where(self.pinned >= 0, self.pinned, self.ttd.greedy_policy()).astype(np.int64)
+        """The greedy policy: pinned actions where a solved problem left one, else argmax Q
+        (with ``extend_pins``: the nearest pinned state's action)."""
+        near = self._nearest_pinned()
+        rest = self.ttd.greedy_policy() if near is None else self.pinned[near]
+        return np.where(self.pinned >= 0, self.pinned, rest).astype(np.int64)
 
     def _start_greedy(self, pose: Pose, from_index: int | None = None) -> Decision:
         self.stage = "greedy"

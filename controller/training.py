@@ -230,12 +230,14 @@ class RedriveResult:
 
 
 def learner_settings_from_flags(
-    actions: tuple[float, ...] | None, window_segment: int | None
+    actions: tuple[float, ...] | None, window_segment: int | None, extend_pins: bool = False
 ) -> LearnerSettings | None:
     """The settings ``train`` and ``bench learning`` flags ask for (None: the defaults)."""
-    if actions is None and not window_segment:
+    if actions is None and not window_segment and not extend_pins:
         return None
     base = LearnerSettings()
+    if extend_pins:
+        base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, extend_pins=True))
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     if window_segment:
@@ -484,7 +486,7 @@ def train_command(args: argparse.Namespace) -> int:
                 f"--actions {args.actions} differ from the checkpoint's turn rates {list(kept)}"
             )
         actions = kept
-    settings = learner_settings_from_flags(actions, args.window_segment)
+    settings = learner_settings_from_flags(actions, args.window_segment, args.extend_pins)
     result = run_learning(
         args.task,
         args.method,

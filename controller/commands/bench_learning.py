@@ -45,6 +45,12 @@ def register(subparsers: Any) -> None:
         "policies are still scored in the task's test map",
     )
     parser.add_argument(
+        "--extend-pins",
+        action="store_true",
+        help="RL+GA: a state no solution pinned takes the pinned action of the nearest "
+        "pinned state, not its argmax Q",
+    )
+    parser.add_argument(
         "--window-segment",
         type=int,
         default=0,

@@ -40,6 +40,12 @@ def register(subparsers: Any) -> None:
         help="perception model (default: the shipped one; a resumed run keeps its own)",
     )
     parser.add_argument(
+        "--extend-pins",
+        action="store_true",
+        help="RL+GA: a state no solution pinned takes the pinned action of the nearest "
+        "pinned state, not its argmax Q",
+    )
+    parser.add_argument(
         "--window-segment",
         type=int,
         default=0,

@@ -396,3 +396,45 @@ def test_bench_takes_a_segmented_window(tmp_path: Path, capsys: pytest.CaptureFi
     assert "random start every 500 ticks" in capsys.readouterr().out
     assert main([*bench, "--window-segment", "-1", "--quiet"]) == 2
     assert "--window-segment" in capsys.readouterr().err
+
+
+def test_extended_pins_give_unpinned_states_the_nearest_pinned_action(
+    small_perception: Perception,
+) -> None:
+    from controller.rlga import RLGALearner
+
+    spec = load_map("training")
+    base = LearnerSettings()
+    on = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, extend_pins=True))
+    plain = make_learner("wall-following", "rlga", 1, spec, base, perception=small_perception)
+    ext = make_learner("wall-following", "rlga", 1, spec, on, perception=small_perception)
+    assert isinstance(plain, RLGALearner) and isinstance(ext, RLGALearner)
+    argmax = plain.ttd.greedy_policy()
+    # No solution pinned yet: both are argmax Q.
+    assert np.array_equal(ext.greedy_table(), argmax)
+    pins = {3: 0, 100: 8, 200: 4}
+    for learner in (plain, ext):
+        for s, a in pins.items():
+            learner.pinned[s] = a
+    near = small_perception.nearest_within(plain.pinned >= 0)
+    table = ext.greedy_table()
+    for s in range(small_perception.n_states):
+        want = pins.get(s, pins[int(near[s])])
+        assert table[s] == want == ext._greedy_action(s)
+        assert plain._greedy_action(s) == pins.get(s, int(argmax[s]))
+    # A new pin moves the nearest pinned state of its neighbours.
+    ext.pinned[150] = 2
+    assert ext.greedy_table()[150] == 2
+    assert ext._greedy_action(int(np.flatnonzero(ext.greedy_table() == 2)[0])) == 2
+
+
+def test_train_takes_extended_pins(tmp_path: Path) -> None:
+    from controller.cli import main
+
+    out = tmp_path / "bench.json"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
+    assert main([*bench, "--extend-pins", "--json", str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["extend_pins"] is True
+    run = tmp_path / "run"
+    argv = ["train", "--extend-pins", "--out", str(run), "--quiet", "--max-minutes", "1"]
+    assert main(argv) == 0 and (run / CHECKPOINT).exists()
