@@ -272,7 +272,9 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     train_map = load_map(args.map or default_map(args.task))
     perception = _perception(args.perception) if args.perception else default_perception(args.task)
     actions = parse_actions(args.actions) if args.actions else None
-    settings = learner_settings_from_flags(actions, args.window_segment, args.extend_pins)
+    settings = learner_settings_from_flags(
+        args.task, actions, args.window_segment, args.extend_pins
+    )
     cap = float(args.max_minutes)
     jobs: list[Job] = [
         (args.task, m, s, cap, args.perception, args.redrives, args.map, settings)
@@ -321,7 +323,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         "perception_hash": perception.content_hash,
         "actions_deg_s": list(actions or LearnerSettings().actions_deg_s),
         "window_segment_ticks": int(args.window_segment or 0),
-        "extend_pins": bool(args.extend_pins),
+        "extend_pins": settings.cycle.extend_pins,
         "methods": {m: _stats(rs) for m, rs in by_method.items()},
     }
     r_mean = result["methods"].get("rlga", {}).get("mean_learning_time_s")

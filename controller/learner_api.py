@@ -167,7 +167,8 @@ class CycleSettings:
         extend_pins: the greedy policy gives a state no solution pinned the pinned action
             of the nearest pinned state (by the perception's unit weights: a near unit
             stands for a similar scan) instead of its argmax Q, which for a state met
-            little is its random initial values.
+            little is its random initial values. On by default for wall following only
+            (:func:`default_settings`).
         window_segment_ticks: 0 (the paper's window: one stretch of greedy driving),
             or put the robot at a random start of the map every this many clean ticks
             of a greedy window, so that the window must hold in several places of the
@@ -220,6 +221,18 @@ class LearnerSettings:
     actions_deg_s: tuple[float, ...] = ACTIONS_DEG_S
 
 
+def default_settings(task: str) -> LearnerSettings:
+    """A task's default settings: METHOD.md's, and for wall following extended pins
+    (``CycleSettings.extend_pins``), which door traversal does not take (both measured,
+    README)."""
+    s = LearnerSettings()
+    if task == "wall-following":
+        import dataclasses
+
+        s = dataclasses.replace(s, cycle=dataclasses.replace(s.cycle, extend_pins=True))
+    return s
+
+
 def settings_for_method(method: str, base: LearnerSettings | None = None) -> LearnerSettings:
     """The settings of a named method or ablation."""
     import dataclasses
@@ -253,7 +266,7 @@ def make_learner(
         method: one of :data:`METHODS`.
         seed: seeds the learner's generator (Q initial values, GA, exploration).
         map_spec: the training map (start poses, the door).
-        settings: named settings; defaults are METHOD.md's.
+        settings: named settings (default: :func:`default_settings` of the task).
         perception: the state model (default: the shipped one).
         resume: a checkpoint to continue from.
     """
@@ -266,7 +279,7 @@ def make_learner(
         method,
         seed,
         map_spec,
-        settings_for_method(method, settings),
+        settings_for_method(method, settings or default_settings(task)),
         perception=perception,
         resume=resume,
     )

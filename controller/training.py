@@ -24,6 +24,7 @@ from controller.learner_api import (
     LearnerSettings,
     Relocate,
     SettingsError,
+    default_settings,
     make_learner,
     parse_actions,
 )
@@ -133,7 +134,7 @@ def run_learning(
     import dataclasses
 
     spec = load_map(map_name or default_map(task))
-    base = settings or LearnerSettings()
+    base = settings or default_settings(task)
     base = dataclasses.replace(
         base, cycle=dataclasses.replace(base.cycle, max_robot_s=max_minutes * 60.0)
     )
@@ -230,14 +231,17 @@ class RedriveResult:
 
 
 def learner_settings_from_flags(
-    actions: tuple[float, ...] | None, window_segment: int | None, extend_pins: bool = False
-) -> LearnerSettings | None:
-    """The settings ``train`` and ``bench learning`` flags ask for (None: the defaults)."""
-    if actions is None and not window_segment and not extend_pins:
-        return None
-    base = LearnerSettings()
-    if extend_pins:
-        base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, extend_pins=True))
+    task: str,
+    actions: tuple[float, ...] | None,
+    window_segment: int | None,
+    extend_pins: bool | None = None,
+) -> LearnerSettings:
+    """The task's default settings with what ``train`` and ``bench learning`` flags ask."""
+    base = default_settings(task)
+    if extend_pins is not None:
+        base = dataclasses.replace(
+            base, cycle=dataclasses.replace(base.cycle, extend_pins=bool(extend_pins))
+        )
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     if window_segment:
@@ -486,7 +490,9 @@ def train_command(args: argparse.Namespace) -> int:
                 f"--actions {args.actions} differ from the checkpoint's turn rates {list(kept)}"
             )
         actions = kept
-    settings = learner_settings_from_flags(actions, args.window_segment, args.extend_pins)
+    settings = learner_settings_from_flags(
+        args.task, actions, args.window_segment, args.extend_pins
+    )
     result = run_learning(
         args.task,
         args.method,

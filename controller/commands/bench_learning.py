@@ -46,9 +46,11 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--extend-pins",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="RL+GA: a state no solution pinned takes the pinned action of the nearest "
-        "pinned state, not its argmax Q",
+        "pinned state, not its argmax Q (default: on for wall following, off for door "
+        "traversal)",
     )
     parser.add_argument(
         "--window-segment",

@@ -306,7 +306,7 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
             config.learn.method,
             seed,
             map_spec,
-            learner_settings(config.learn.settings),
+            learner_settings(config.learn.settings, task),
             resume=resume,
         )
         writer = CheckpointWriter(
@@ -401,14 +401,14 @@ def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:
     )
 
 
-def learner_settings(overrides: Mapping[str, Any]) -> Any:
-    """``[learn.settings]`` applied over the learner's defaults, every key checked.
+def learner_settings(overrides: Mapping[str, Any], task: str = "wall-following") -> Any:
+    """``[learn.settings]`` applied over the task's default settings, every key checked.
 
     Example: ``[learn.settings.cycle] max_robot_s = 3600.0``.
     """
-    from controller.learner_api import LearnerSettings, check_actions
+    from controller.learner_api import check_actions, default_settings
 
-    settings = _override(LearnerSettings(), overrides, "[learn.settings]")
+    settings = _override(default_settings(task), overrides, "[learn.settings]")
     check_actions(settings.actions_deg_s, "[learn.settings] actions_deg_s")
     return settings
 

@@ -428,13 +428,20 @@ def test_extended_pins_give_unpinned_states_the_nearest_pinned_action(
     assert ext._greedy_action(int(np.flatnonzero(ext.greedy_table() == 2)[0])) == 2
 
 
-def test_train_takes_extended_pins(tmp_path: Path) -> None:
+def test_extended_pins_are_the_wall_following_default_and_a_flag(tmp_path: Path) -> None:
     from controller.cli import main
+    from controller.learner_api import default_settings
 
+    assert default_settings("wall-following").cycle.extend_pins is True
+    assert default_settings("door-traversal").cycle.extend_pins is False
     out = tmp_path / "bench.json"
     bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
-    assert main([*bench, "--extend-pins", "--json", str(out), "--quiet"]) == 0
-    assert json.loads(out.read_text())["extend_pins"] is True
+    for flags, want in (([], True), (["--no-extend-pins"], False)):
+        assert main([*bench, *flags, "--json", str(out), "--quiet"]) == 0
+        assert json.loads(out.read_text())["extend_pins"] is want
+    door = [*bench, "--task", "door-traversal", "--json", str(out), "--quiet"]
+    assert main(door) == 0 and json.loads(out.read_text())["extend_pins"] is False
+    assert main([*door, "--extend-pins"]) == 0 and json.loads(out.read_text())["extend_pins"]
     run = tmp_path / "run"
     argv = ["train", "--extend-pins", "--out", str(run), "--quiet", "--max-minutes", "1"]
     assert main(argv) == 0 and (run / CHECKPOINT).exists()
