@@ -138,7 +138,6 @@ class LearnerBase:
         #: convergence window began (so the policy can be driven from there again).
         self.window_pose: Pose | None = None
         self.converged_from: Pose | None = None
-        self._segment_moved_at = -1
         if resume is not None:
             self._restore(resume)
 
@@ -235,9 +234,8 @@ class LearnerBase:
         n = self.settings.cycle.window_segment_ticks
         if n <= 0 or self.converged or self.clean_run == 0 or self.clean_run % n:
             return None
-        if self.clean_run == self._segment_moved_at:
-            return None  # the first tick after the move
-        self._segment_moved_at = self.clean_run
+        if not self.ep_actions:
+            return None  # the first tick after the move: the segment has not begun
         # The move is not a failure: the episode is cut and the window goes on.
         self.end_cut(s)
         return self.relocate(self.random_start())

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from controller.commands.learner_flags import add_learner_flags
+
 
 def register(subparsers: Any) -> None:
     """Add ``bench learning`` to the CLI."""
@@ -44,31 +46,7 @@ def register(subparsers: Any) -> None:
         help="training map for every run, built-in name or file (default: the task's); "
         "policies are still scored in the task's test map",
     )
-    parser.add_argument(
-        "--extend-pins",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="RL+GA: a state no solution pinned takes the pinned action of the nearest "
-        "pinned state, not its argmax Q (default: on for wall following, off for door "
-        "traversal)",
-    )
-    parser.add_argument(
-        "--window-segment",
-        type=int,
-        default=0,
-        metavar="N",
-        help="put the robot at a random start every N clean ticks of a greedy window, so "
-        "that the 2000-tick window must hold in several places (twin; default 0: one "
-        "stretch, the paper's)",
-    )
-    parser.add_argument(
-        "--actions",
-        default=None,
-        metavar="LIST",
-        help="turn rates for every run, a comma list of deg/s within +-60 such as "
-        "--actions=-40,0,40 "
-        "(default: nine from -40 to 40)",
-    )
+    add_learner_flags(parser)
     parser.add_argument(
         "--redrives",
         type=int,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from controller.commands.learner_flags import add_learner_flags
+
 TASKS = ("wall-following", "door-traversal")
 TRAIN_METHODS = ("rlga", "ttd", "rlga-no-markov", "rlga-no-qbias", "rlga-no-ga")
 
@@ -39,31 +41,7 @@ def register(subparsers: Any) -> None:
         metavar="FILE",
         help="perception model (default: the shipped one; a resumed run keeps its own)",
     )
-    parser.add_argument(
-        "--extend-pins",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="RL+GA: a state no solution pinned takes the pinned action of the nearest "
-        "pinned state, not its argmax Q (default: on for wall following, off for door "
-        "traversal)",
-    )
-    parser.add_argument(
-        "--window-segment",
-        type=int,
-        default=0,
-        metavar="N",
-        help="put the robot at a random start every N clean ticks of a greedy window, so "
-        "that the 2000-tick window must hold in several places (twin; default 0: one "
-        "stretch, the paper's)",
-    )
-    parser.add_argument(
-        "--actions",
-        default=None,
-        metavar="LIST",
-        help="turn rates to choose from, a comma list of deg/s within +-60 such as "
-        "--actions=-40,0,40 "
-        "(default: nine from -40 to 40; a resumed run keeps its own)",
-    )
+    add_learner_flags(parser, resumable=True)
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.set_defaults(func=handler)

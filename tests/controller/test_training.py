@@ -200,13 +200,18 @@ def test_train_and_bench_take_a_perception_model(
     assert result["runs"]["rlga"][0]["redrive"] is None
 
 
+def straight_on(perception: Perception) -> PolicyFile:
+    """A wall-following policy that drives straight on in every state."""
+    return PolicyFile.constant(
+        perception, "wall-following", ACTIONS_DEG_S, ACTIONS_DEG_S.index(0.0)
+    )
+
+
 def test_redrive_counts_the_windows_a_policy_passes_again(
     small_perception: Perception,
 ) -> None:
     spec = load_map("training")
-    straight = PolicyFile.constant(
-        small_perception, "wall-following", ACTIONS_DEG_S, ACTIONS_DEG_S.index(0.0)
-    )
+    straight = straight_on(small_perception)
     # Beside the south wall at 0.55 m, heading east: 30 ticks straight on stay in the band.
     along = redrive_policy(straight, spec, (2.0, 0.55, 0.0), windows=3, ticks=30, seed=1)
     assert (along.windows, along.passed, along.clean_ticks) == (3, 3, [30, 30, 30])
@@ -365,13 +370,33 @@ def test_a_segmented_window_moves_the_robot_and_goes_on(small_perception: Percep
         assert 25 in moves and 50 in moves and 75 in moves
 
 
+def test_every_window_moves_at_its_segment_ends(small_perception: Perception) -> None:
+    spec = load_map("training")
+    base = LearnerSettings()
+    cycle = dataclasses.replace(base.cycle, window_segment_ticks=25)
+    learner = make_learner(
+        "wall-following",
+        "rlga",
+        0,
+        spec,
+        dataclasses.replace(base, cycle=cycle),
+        perception=small_perception,
+    )
+    assert isinstance(learner, LearnerBase)
+    for _window in range(3):  # a failure, then a new window that gets as far again
+        learner.clean_run, learner.ep_actions = 25, [0]
+        assert isinstance(learner.window_moves_now(0), Relocate)
+        # The first tick after the move has driven nothing yet: no second move.
+        assert learner.ep_actions == [] and learner.window_moves_now(0) is None
+    learner.clean_run, learner.ep_actions = 26, [0]
+    assert learner.window_moves_now(0) is None
+
+
 def test_redrive_moves_the_robot_as_a_segmented_window_does(
     small_perception: Perception,
 ) -> None:
     spec = load_map("training")
-    straight = PolicyFile.constant(
-        small_perception, "wall-following", ACTIONS_DEG_S, ACTIONS_DEG_S.index(0.0)
-    )
+    straight = straight_on(small_perception)
     # Straight on beside the south wall lasts 90 ticks, in one stretch...
     one = redrive_policy(straight, spec, (2.0, 0.55, 0.0), windows=6, ticks=90, seed=3)
     assert one.passed == 6

@@ -1,0 +1,37 @@
+"""The learner settings ``train`` and ``bench learning`` both take as flags."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
+    """Add ``--extend-pins``, ``--window-segment`` and ``--actions`` to ``parser``.
+
+    With ``resumable``, the help says what a resumed run keeps.
+    """
+    parser.add_argument(
+        "--extend-pins",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="RL+GA: a state no solution pinned takes the pinned action of the nearest "
+        "pinned state, not its argmax Q (default: on for wall following, off for door "
+        "traversal)",
+    )
+    parser.add_argument(
+        "--window-segment",
+        type=int,
+        default=0,
+        metavar="N",
+        help="put the robot at a random start every N clean ticks of a greedy window, so "
+        "that the 2000-tick window must hold in several places (twin; default 0: one "
+        "stretch, the paper's)",
+    )
+    kept = "; a resumed run keeps its own" if resumable else ""
+    parser.add_argument(
+        "--actions",
+        default=None,
+        metavar="LIST",
+        help="turn rates, a comma list of deg/s within +-60 such as --actions=-40,0,40 "
+        f"(default: nine from -40 to 40{kept})",
+    )
