@@ -117,8 +117,10 @@ async def running_robot(
             period_s=PERIOD_S,
         )
         manager.attach(loop)
-        task = asyncio.create_task(loop.run())
+        # Connected before the first tick: at 50 ms ticks (the robot's are 300 ms) the
+        # link's start beside the loop's first ticks once cost tick 1 its deadline.
         assert await link.wait_connected(5)
+        task = asyncio.create_task(loop.run())
         robot = Robot(
             loop, link, manager, settings, load_private_key(keys["private"]), "r1", records
         )
