@@ -32,7 +32,9 @@ from drivers.sim import SimDriver
 
 from .fakes import perception_model, turning_policy
 
-PERIOD_S = 0.05
+# 100 ms ticks (the robot's are 300 ms): at 50 ms, full runs on this machine have cost
+# single ticks their deadline (104 and 134 ms late) beside the link's start and traffic.
+PERIOD_S = 0.1
 # Open floor of the training map, facing the west wall 1 m away: driving straight bumps
 # it within about 20 ticks, circling on the spot (0.37 m swept radius) touches nothing.
 START = Pose(1.0, 3.0, math.pi)
@@ -117,10 +119,8 @@ async def running_robot(
             period_s=PERIOD_S,
         )
         manager.attach(loop)
-        # Connected before the first tick: at 50 ms ticks (the robot's are 300 ms) the
-        # link's start beside the loop's first ticks once cost tick 1 its deadline.
-        assert await link.wait_connected(5)
         task = asyncio.create_task(loop.run())
+        assert await link.wait_connected(5)
         robot = Robot(
             loop, link, manager, settings, load_private_key(keys["private"]), "r1", records
         )
