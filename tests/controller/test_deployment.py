@@ -1,6 +1,6 @@
 """Signed deployments end to end: operator -> real Mosquitto -> RobotLink -> running loop.
 
-The robot is a real ControlLoop on the twin at a 50 ms period (the checks are counted in
+The robot is a real ControlLoop on the twin at a 100 ms period (the checks are counted in
 ticks, so a shorter period only makes them stricter), its MQTT link and deployment manager
 wired as ``nomad-learn run`` wires them.
 """
@@ -34,6 +34,9 @@ from .fakes import perception_model, turning_policy
 
 # 100 ms ticks (the robot's are 300 ms): at 50 ms, full runs on this machine have cost
 # single ticks their deadline (104 and 134 ms late) beside the link's start and traffic.
+# Prepared as `nomad-learn run` prepares the process (gc frozen, prompt GIL hand-over).
+pytestmark = pytest.mark.usefixtures("realtime_process")
+
 PERIOD_S = 0.1
 # Open floor of the training map, facing the west wall 1 m away: driving straight bumps
 # it within about 20 ticks, circling on the spot (0.37 m swept radius) touches nothing.
@@ -270,12 +273,17 @@ async def test_committed_policy_survives_a_restart(
 async def test_a_flood_of_garbage_leaves_the_loop_on_time_and_deployments_working(
     mosquitto: Any, keys: dict[str, Path], model: Perception
 ) -> None:
-    rng = np.random.default_rng(7)
-    async with running_robot(mosquitto.url, keys, model) as robot:
-        async with robot.operator.client() as op:
+    async def flood(operator: MqttSettings) -> None:
+        rng = np.random.default_rng(7)
+        async with operator.client() as op:
             for _ in range(300):
                 junk = rng.bytes(int(rng.integers(0, 4000)))
                 await op.publish("nomad/r1/deploy", junk, qos=0)
+
+    async with running_robot(mosquitto.url, keys, model) as robot:
+        # The flood comes from elsewhere (its own thread and event loop): what is measured
+        # is the robot's handling of it, not the cost of sending it on the robot's loop.
+        await asyncio.to_thread(asyncio.run, flood(robot.operator))
         # The robot rejects what it can take in and drops the rest unread (its incoming
         # queue is bounded); once the flood has passed, deployments work as before.
         seen = -1

@@ -11,6 +11,7 @@ import math
 from typing import Any
 
 import numpy as np
+import pytest
 
 from controller.clock import RealClock
 from controller.loop import ControlLoop, LoopStats, TickRecord
@@ -21,6 +22,9 @@ from drivers.base import Pose
 from drivers.sim import SimDriver
 
 from .fakes import perception_model, turning_policy
+
+# Prepared as `nomad-learn run` prepares the process (gc frozen, prompt GIL hand-over).
+pytestmark = pytest.mark.usefixtures("realtime_process")
 
 PERIOD_S = 0.05
 START = Pose(2.0, 3.0, math.pi)  # open floor of the training map
