@@ -326,6 +326,8 @@ class EvalResult:
         stuck_ticks: ticks left when the robot could not be backed free (boxed in, or
             several back-offs in a row left it held: the loop ends such a run); they
             count as negative.
+        contacts: where the robot's centre was, ``(x, y)`` in metres, at each tick a
+            bumper closed after a tick it was open: the places a policy meets walls.
     """
 
     map: str
@@ -338,6 +340,7 @@ class EvalResult:
     policy_id: str
     backoffs: int = 0
     stuck_ticks: int = 0
+    contacts: list[tuple[float, float]] = field(default_factory=list)
 
 
 def evaluate_policy(
@@ -373,8 +376,14 @@ def evaluate_policy(
     backing: BackOff | None = None
     attempts = backoffs = stuck = 0
     prev_bumped = False
+    # Kept apart from ``prev_bumped``, which a back-off that leaves the robot held sets.
+    was_bumped = False
+    contacts: list[tuple[float, float]] = []
     for i in range(n):
         obs = drv.observe_sync()
+        if obs.bumped and not was_bumped:
+            contacts.append((round(obs.pose.x, 3), round(obs.pose.y, 3)))
+        was_bumped = obs.bumped
         out = mon.step(obs)
         neg += out.reward < 0
         if record is not None:
@@ -437,6 +446,7 @@ def evaluate_policy(
         policy_id=pf.policy_id,
         backoffs=backoffs,
         stuck_ticks=stuck,
+        contacts=contacts,
     )
 
 
@@ -540,6 +550,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
             poses,
             hits[::3],
             args.plot,
+            contacts=res.contacts,
             title=f"{pf.task} policy {pf.policy_id} in {spec.name}: "
             f"{100 * res.fraction_ok:.1f} % clean, {res.collisions} collisions",
         )
@@ -551,6 +562,10 @@ def evaluate_command(args: argparse.Namespace) -> int:
             f"{res.failures} failures, {res.collisions} collisions, "
             f"longest run {res.longest_run}"
         )
+        if res.contacts:
+            shown = ", ".join(f"({x:.2f}, {y:.2f})" for x, y in res.contacts[:10])
+            more = f" and {len(res.contacts) - 10} more" if len(res.contacts) > 10 else ""
+            print(f"contacts at (x, y) m: {shown}{more}")
     return 0
 
 

@@ -37,6 +37,7 @@ def plot_run(
     path: str | Path = "run.png",
     title: str | None = None,
     *,
+    contacts: Sequence[tuple[float, float]] = (),
     dpi: int = 120,
 ) -> Path:
     """Write a PNG of a run.
@@ -49,6 +50,7 @@ def plot_run(
             :meth:`sim.twin.Twin.last_sonar_hits`); NaN rows are skipped.
         path: the PNG to write (parent folders are created).
         title: the figure's title; default the map's name and the run's length.
+        contacts: ``(x, y)`` of the robot's centre at each bumper contact, marked.
         dpi: resolution.
 
     Returns:
@@ -89,6 +91,9 @@ def plot_run(
                 color="tab:red",
                 lw=1.2,
             )
+        if len(contacts):
+            cxy = np.asarray(contacts, dtype=float).reshape(-1, 2)
+            ax.plot(cxy[:, 0], cxy[:, 1], "x", color="tab:red", ms=6, mew=1.5, label="contacts")
         ax.set_aspect("equal")
         margin = 0.3
         ax.set_xlim(xmin - margin, xmax + margin)

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -21,11 +22,11 @@ from controller.learner_api import (
 )
 from controller.learner_base import LearnerBase
 from controller.perception import Perception
-from controller.policy_file import PolicyFile, load_policy
+from controller.policy_file import PolicyFile, load_policy, policy_to_bytes
 from controller.training import CHECKPOINT, evaluate_policy, redrive_policy, run_learning
 from drivers.base import Pose
 from drivers.sim import SimDriver
-from sim.maps import load_map
+from sim.maps import ROBOT_RADIUS_M, MapSpec, load_map
 
 
 def test_learner_is_push_style_and_relocates(small_perception: Perception) -> None:
@@ -170,6 +171,44 @@ def test_evaluate_backs_a_held_robot_off_as_the_loop_does(
     backed = evaluate_policy(pf, load_map("test"), minutes=2.0)
     assert alone.backoffs == 0 and alone.collisions == 1
     assert backed.backoffs > 0 and backed.collisions > 1
+
+
+def _wall_distance(spec: MapSpec, x: float, y: float) -> float:
+    best = math.inf
+    for x1, y1, x2, y2 in spec.walls:
+        dx, dy = x2 - x1, y2 - y1
+        t = min(1.0, max(0.0, ((x - x1) * dx + (y - y1) * dy) / (dx * dx + dy * dy)))
+        best = min(best, math.hypot(x - x1 - t * dx, y - y1 - t * dy))
+    return best
+
+
+def test_evaluate_says_where_the_robot_met_walls(
+    tmp_path: Path, small_perception: Perception, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from controller.cli import main
+
+    learner = make_learner(
+        "wall-following", "rlga", 0, load_map("training"), perception=small_perception
+    )
+    pf = learner.checkpoint()
+    pf.greedy = np.full_like(pf.greedy, len(pf.actions_deg_s) // 2)  # straight on
+    test_map = load_map("test")
+    ev = evaluate_policy(pf, test_map, minutes=2.0)
+    # One place per contact onset, each with the robot's body against a wall.
+    assert len(ev.contacts) == ev.collisions > 1
+    for x, y in ev.contacts:
+        assert _wall_distance(test_map, x, y) <= ROBOT_RADIUS_M + 0.05, (x, y)
+    clear = evaluate_policy(pf, test_map, minutes=2.0, backoff=False)
+    assert len(clear.contacts) == 1  # pressed against one wall: a single onset
+
+    policy = tmp_path / "straight.msgpack"
+    policy.write_bytes(policy_to_bytes(pf))
+    png = tmp_path / "run.png"
+    args = ["evaluate", "--policy", str(policy), "--minutes", "2", "--json", "--plot", str(png)]
+    assert main(args) == 0
+    assert png.stat().st_size > 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [tuple(c) for c in printed["contacts"]] == ev.contacts  # same seed, same run
 
 
 def test_train_and_bench_take_a_perception_model(
