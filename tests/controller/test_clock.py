@@ -40,6 +40,7 @@ async def test_a_tick_later_than_one_period_skips_its_slot() -> None:
     assert ticker.missed_total == 1
 
 
+@pytest.mark.usefixtures("realtime_process")  # no full collection of the session's heap
 async def test_real_clock_waits_for_absolute_deadlines() -> None:
     clock = RealClock()
     ticker = Ticker(clock, 0.02)
