@@ -149,6 +149,11 @@ def _segments(result: dict[str, Any]) -> str:
     text = f"; the window moved to a random start every {n} ticks" if n else ""
     if result.get("extend_pins"):
         text += "; unpinned states take the nearest pinned state's action"
+    if result.get("adopt_at_progress") and result.get("progress_m"):
+        text += (
+            f"; a chromosome {result['progress_m']:g} m past its problem becomes the greedy"
+            " policy there"
+        )
     return text
 
 
@@ -273,7 +278,12 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     perception = _perception(args.perception) if args.perception else default_perception(args.task)
     actions = parse_actions(args.actions) if args.actions else None
     settings = learner_settings_from_flags(
-        args.task, actions, args.window_segment, args.extend_pins
+        args.task,
+        actions,
+        args.window_segment,
+        args.extend_pins,
+        args.adopt_at_progress,
+        args.progress,
     )
     cap = float(args.max_minutes)
     jobs: list[Job] = [
@@ -324,6 +334,8 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         "actions_deg_s": list(actions or LearnerSettings().actions_deg_s),
         "window_segment_ticks": int(args.window_segment or 0),
         "extend_pins": settings.cycle.extend_pins,
+        "adopt_at_progress": settings.cycle.adopt_at_progress,
+        "progress_m": settings.cycle.progress_m,
         "methods": {m: _stats(rs) for m, rs in by_method.items()},
     }
     r_mean = result["methods"].get("rlga", {}).get("mean_learning_time_s")

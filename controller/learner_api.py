@@ -154,7 +154,8 @@ class CycleSettings:
             70.6 min counting the capped run at 150).
         progress_m: a chromosome failing at least this far from the local problem's
             failure point (and later) has solved it: its failure becomes the next local
-            problem at once (None: only ``max_fitness`` ticks solve a problem).
+            problem at once (None: only ``max_fitness`` ticks solve a problem). 0.5 m
+            for wall following (:func:`default_settings`), with ``adopt_at_progress``.
         unpin_from_start: a local problem frees the pinned actions of the states met
             from its starting position on (else: of its last K ticks).
         given_up_radius_m: a failure this close to one given up on before starts
@@ -174,6 +175,14 @@ class CycleSettings:
             of a greedy window, so that the window must hold in several places of the
             map and not on one loop. Only a body that can be placed (the twin) moves; a
             robot drives on from where it is.
+        adopt_at_progress: a chromosome that has got ``progress_m`` past the local
+            problem's failure point (and driven longer than the greedy policy did) has
+            solved it at once: it becomes the greedy policy, and the greedy stage and its
+            window start there, with no relocation. Without it the chromosome drives on
+            until it fails (its failure is the next local problem) or reaches
+            ``max_fitness`` ticks, after which the greedy policy drives again from the
+            problem's start. On by default for wall following only
+            (:func:`default_settings`).
     """
 
     converge_ticks: int = 2000
@@ -190,6 +199,7 @@ class CycleSettings:
     imprint: bool = True
     extend_pins: bool = False
     window_segment_ticks: int = 0
+    adopt_at_progress: bool = False
 
 
 @dataclass(frozen=True)
@@ -223,13 +233,17 @@ class LearnerSettings:
 
 def default_settings(task: str) -> LearnerSettings:
     """A task's default settings: METHOD.md's, and for wall following extended pins
-    (``CycleSettings.extend_pins``), which door traversal does not take (both measured,
-    README)."""
+    (``CycleSettings.extend_pins``) and a solution adopted 0.5 m past its problem
+    (``adopt_at_progress``, ``progress_m``), which door traversal does not take (all
+    measured, README)."""
     s = LearnerSettings()
     if task == "wall-following":
         import dataclasses
 
-        s = dataclasses.replace(s, cycle=dataclasses.replace(s.cycle, extend_pins=True))
+        cycle = dataclasses.replace(
+            s.cycle, extend_pins=True, adopt_at_progress=True, progress_m=0.5
+        )
+        s = dataclasses.replace(s, cycle=cycle)
     return s
 
 

@@ -233,6 +233,28 @@ class RLGALearner(LearnerBase):
             self.ttd.replay(states, actions, rewards, "failure", None)
         return decision
 
+    def _adopt_here(self, s: int, pose: Pose) -> Decision:
+        # The chromosome is past the problem: it becomes the greedy policy, which drives
+        # on from here, its window starting now. Letting the chromosome run on to its
+        # failure or to max_fitness, and then driving the greedy policy again from the
+        # problem's start, spends robot time on ground the greedy stage covers anyway
+        # (and on a robot, a retrace back to the start).
+        self.generation += 1
+        self.solved_problems += 1
+        states = list(self.ep_states)
+        actions = list(self.ep_actions)
+        rewards = list(self.ep_rewards[1:])
+        if self.settings.cycle.imprint:
+            self._imprint(states[: len(actions)], actions)
+        for _ in range(self.settings.cycle.replays):
+            self.ttd.replay(states[: len(actions)], actions, rewards, "cut", s)
+        self.stage = "greedy"
+        self.population_n = 0
+        self.window_start_s = self.robot_time_s
+        self.window_pose = pose
+        self.clean_run = 1  # this tick is the window's first
+        return self.command(s, self._greedy_action(s))
+
     def _focus_on_failure(self) -> None:
         # Where a chromosome fails is part of the local problem too: the states of its
         # last K ticks become genes, learnt or not (one state stands for many places),
@@ -359,6 +381,8 @@ class RLGALearner(LearnerBase):
         if out.succeeded:
             self.end_success()
             return self._end_chromosome(float(self.settings.ga.max_fitness), "success", None)
+        if self.settings.cycle.adopt_at_progress and self._got_past_problem():
+            return self._adopt_here(s, obs.pose)
         if len(self.ep_actions) >= self.settings.ga.max_fitness:
             self.end_cut(s)
             return self._end_chromosome(float(len(self.ep_actions)), "cut", s)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -235,12 +236,25 @@ def learner_settings_from_flags(
     actions: tuple[float, ...] | None,
     window_segment: int | None,
     extend_pins: bool | None = None,
+    adopt_at_progress: bool | None = None,
+    progress_m: float | None = None,
 ) -> LearnerSettings:
     """The task's default settings with what ``train`` and ``bench learning`` flags ask."""
     base = default_settings(task)
     if extend_pins is not None:
         base = dataclasses.replace(
             base, cycle=dataclasses.replace(base.cycle, extend_pins=bool(extend_pins))
+        )
+    if adopt_at_progress is not None:
+        base = dataclasses.replace(
+            base,
+            cycle=dataclasses.replace(base.cycle, adopt_at_progress=bool(adopt_at_progress)),
+        )
+    if progress_m is not None:
+        if not math.isfinite(progress_m) or progress_m <= 0:
+            raise SettingsError("--progress must be a distance in metres above 0")
+        base = dataclasses.replace(
+            base, cycle=dataclasses.replace(base.cycle, progress_m=float(progress_m))
         )
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
@@ -501,7 +515,12 @@ def train_command(args: argparse.Namespace) -> int:
             )
         actions = kept
     settings = learner_settings_from_flags(
-        args.task, actions, args.window_segment, args.extend_pins
+        args.task,
+        actions,
+        args.window_segment,
+        args.extend_pins,
+        args.adopt_at_progress,
+        args.progress,
     )
     result = run_learning(
         args.task,

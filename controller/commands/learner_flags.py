@@ -6,7 +6,8 @@ import argparse
 
 
 def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
-    """Add ``--extend-pins``, ``--window-segment`` and ``--actions`` to ``parser``.
+    """Add ``--extend-pins``, ``--adopt-at-progress``, ``--progress``,
+    ``--window-segment`` and ``--actions`` to ``parser``.
 
     With ``resumable``, the help says what a resumed run keeps.
     """
@@ -17,6 +18,22 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         help="RL+GA: a state no solution pinned takes the pinned action of the nearest "
         "pinned state, not its argmax Q (default: on for wall following, off for door "
         "traversal)",
+    )
+    parser.add_argument(
+        "--adopt-at-progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="RL+GA: a chromosome that gets --progress metres past its local problem "
+        "becomes the greedy policy there and then, not after running on (default: on for "
+        "wall following, off for door traversal)",
+    )
+    parser.add_argument(
+        "--progress",
+        type=float,
+        default=None,
+        metavar="M",
+        help="RL+GA: metres past a local problem's failure point that solve it (default: "
+        "0.5 for wall following, 2.0 for door traversal)",
     )
     parser.add_argument(
         "--window-segment",
