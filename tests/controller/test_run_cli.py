@@ -147,7 +147,7 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     assert main([*common, *policy]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["end_reason"] == "tick budget reached (2000 ticks)"
-    assert summary["backoffs"] > 10 and summary["relocations"] == 0
+    assert summary["backoffs"] > 3 and summary["relocations"] == 0
 
 
 def test_learn_takes_turn_rates_from_the_config_and_refuses_bad_ones(

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -509,3 +510,116 @@ def test_extended_pins_are_the_wall_following_default_and_a_flag(tmp_path: Path)
     run = tmp_path / "run"
     argv = ["train", "--extend-pins", "--out", str(run), "--quiet", "--max-minutes", "1"]
     assert main(argv) == 0 and (run / CHECKPOINT).exists()
+
+
+def _drive_until(learner: OnlineLearner, drv: SimDriver, ticks: int, stop: Any) -> bool:
+    """Drive ``learner`` on ``drv`` until ``stop(before_stage, decision)`` says so."""
+    for _ in range(ticks):
+        obs = drv.observe_sync()
+        before = learner.stage  # type: ignore[attr-defined]
+        d = learner.act(obs)
+        if stop(before, d, obs):
+            return True
+        if isinstance(d, Relocate):
+            drv.place_sync(d.pose)
+        else:
+            drv.command_sync(d)
+    return False
+
+
+def test_a_chromosome_past_its_problem_becomes_the_greedy_policy_there(
+    small_perception: Perception,
+) -> None:
+    from controller.rlga import RLGALearner
+
+    spec = load_map("training")
+    base = LearnerSettings()
+    cycle = dataclasses.replace(base.cycle, adopt_at_progress=True, progress_m=0.5)
+    learner = make_learner(
+        "wall-following",
+        "rlga",
+        2,
+        spec,
+        dataclasses.replace(base, cycle=cycle),
+        perception=small_perception,
+    )
+    assert isinstance(learner, RLGALearner)
+    seen: dict[str, Any] = {}
+
+    def adopted(before: str, d: Any, obs: Any) -> bool:
+        if before == "explore" and learner.stage == "explore":
+            # What the chromosome has driven so far, and where its problem failed.
+            seen.update(
+                states=list(learner.ep_states),
+                actions=list(learner.ep_actions),
+                fail=learner.fail_pose,
+                solved=learner.solved_problems,
+            )
+        return before == "explore" and learner.stage == "greedy" and not isinstance(d, Relocate)
+
+    drv = SimDriver(spec, seed=2)
+    assert _drive_until(learner, drv, 30_000, adopted)
+    pose = drv.observe_sync().pose
+    # The greedy stage and its window begin where the chromosome got past the problem,
+    # at least 0.5 m from its failure point; the solution is pinned and counted.
+    assert learner.window_pose is not None
+    assert (
+        math.hypot(learner.window_pose.x - seen["fail"].x, learner.window_pose.y - seen["fail"].y)
+        >= 0.5
+    )
+    assert math.hypot(learner.window_pose.x - pose.x, learner.window_pose.y - pose.y) < 0.1
+    assert learner.clean_run == 1 and learner.solved_problems == seen["solved"] + 1
+    states, actions = seen["states"], seen["actions"]
+    last = {s: a for s, a in zip(states[: len(actions)], actions, strict=True)}
+    later = set(states[len(actions) :])  # met on the adopting tick: may be re-pinned
+    assert all(learner.pinned[s] == a for s, a in last.items() if s not in later)
+
+
+def test_without_adoption_a_solution_drives_again_from_its_start(
+    small_perception: Perception,
+) -> None:
+    spec = load_map("training")
+    learner = make_learner(
+        "wall-following", "rlga", 2, spec, LearnerSettings(), perception=small_perception
+    )
+    assert not LearnerSettings().cycle.adopt_at_progress
+    switches: list[bool] = []
+
+    def watch(before: str, d: Any, obs: Any) -> bool:
+        if before == "explore" and learner.stage == "greedy":  # type: ignore[attr-defined]
+            switches.append(isinstance(d, Relocate))
+        return len(switches) >= 3
+
+    assert _drive_until(learner, SimDriver(spec, seed=2), 60_000, watch)
+    assert all(switches)  # every greedy stage after exploring starts with a relocation
+
+
+def test_adoption_and_progress_are_wall_following_defaults_and_flags(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from controller.cli import main
+    from controller.learner_api import default_settings
+
+    wall, door = default_settings("wall-following").cycle, default_settings("door-traversal").cycle
+    assert (wall.adopt_at_progress, wall.progress_m) == (True, 0.5)
+    assert (door.adopt_at_progress, door.progress_m) == (False, 2.0)
+    out = tmp_path / "bench.json"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
+    cases = (
+        ([], True, 0.5),
+        (["--no-adopt-at-progress"], False, 0.5),
+        (["--progress", "1.5"], True, 1.5),
+        (["--task", "door-traversal"], False, 2.0),
+        (["--task", "door-traversal", "--adopt-at-progress", "--progress", "1"], True, 1.0),
+    )
+    for flags, adopt, progress in cases:
+        assert main([*bench, *flags, "--json", str(out), "--quiet"]) == 0
+        got = json.loads(out.read_text())
+        assert (got["adopt_at_progress"], got["progress_m"]) == (adopt, progress), flags
+    capsys.readouterr()
+    for bad in ("0", "-1", "nan"):
+        assert main([*bench, "--progress", bad, "--quiet"]) == 2
+        assert "--progress" in capsys.readouterr().err
+    run = tmp_path / "run"
+    argv = ["train", "--no-adopt-at-progress", "--progress", "1", "--out", str(run)]
+    assert main([*argv, "--quiet", "--max-minutes", "1"]) == 0 and (run / CHECKPOINT).exists()
