@@ -416,7 +416,8 @@ def evaluate_policy(
             sx, sy, sh = map_spec.starts[(failures + run) % len(map_spec.starts)]
             drv.place_sync(Pose.from_deg(sx, sy, sh))
             mon.reset(Pose.from_deg(sx, sy, sh))
-            prev_bumped, backing = False, None
+            prev_bumped = was_bumped = False
+            backing = None
             continue
         held = obs.bumped and prev_bumped
         prev_bumped = obs.bumped
