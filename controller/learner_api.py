@@ -56,6 +56,18 @@ def check_actions(rates: object, what: str = "turn rates") -> tuple[float, ...]:
     return out
 
 
+def check_progress(value: object, what: str = "progress_m") -> float | None:
+    """A progress distance: None (off) or metres above 0. Raises :class:`SettingsError`
+    naming ``what``."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SettingsError(f"{what}: expected a distance in metres, got {value!r}")
+    if not math.isfinite(value) or value <= 0:
+        raise SettingsError(f"{what}: must be a distance in metres above 0, got {value!r}")
+    return float(value)
+
+
 def parse_actions(text: str) -> tuple[float, ...]:
     """Turn rates from a comma list of deg/s (``"-40,-20,0,20,40"``), checked as
     :func:`check_actions` does."""

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -25,6 +24,7 @@ from controller.learner_api import (
     LearnerSettings,
     Relocate,
     SettingsError,
+    check_progress,
     default_settings,
     make_learner,
     parse_actions,
@@ -251,11 +251,8 @@ def learner_settings_from_flags(
             cycle=dataclasses.replace(base.cycle, adopt_at_progress=bool(adopt_at_progress)),
         )
     if progress_m is not None:
-        if not math.isfinite(progress_m) or progress_m <= 0:
-            raise SettingsError("--progress must be a distance in metres above 0")
-        base = dataclasses.replace(
-            base, cycle=dataclasses.replace(base.cycle, progress_m=float(progress_m))
-        )
+        progress = check_progress(progress_m, "--progress")
+        base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, progress_m=progress))
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     if window_segment:

@@ -406,10 +406,11 @@ def learner_settings(overrides: Mapping[str, Any], task: str = "wall-following")
 
     Example: ``[learn.settings.cycle] max_robot_s = 3600.0``.
     """
-    from controller.learner_api import check_actions, default_settings
+    from controller.learner_api import check_actions, check_progress, default_settings
 
     settings = _override(default_settings(task), overrides, "[learn.settings]")
     check_actions(settings.actions_deg_s, "[learn.settings] actions_deg_s")
+    check_progress(settings.cycle.progress_m, "[learn.settings.cycle] progress_m")
     return settings
 
 

@@ -170,3 +170,18 @@ def test_learn_takes_turn_rates_from_the_config_and_refuses_bad_ones(
     config.write_text('[learn.settings]\nactions_deg_s = ["left", 40.0]\n')
     assert main([*argv, "--fresh"]) == 2
     assert "[learn.settings] actions_deg_s" in capsys.readouterr().err
+
+
+def test_learn_takes_the_cycle_from_the_config_and_refuses_a_bad_progress(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "robot.toml"
+    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
+    argv += ["--task", "wall-following", "--ticks", "300", "--out", str(tmp_path / "out")]
+    config.write_text("[learn.settings.cycle]\nadopt_at_progress = false\nprogress_m = 1\n")
+    assert main(argv) == 0
+    capsys.readouterr()
+    for bad in ("0", "-1.5"):
+        config.write_text(f"[learn.settings.cycle]\nprogress_m = {bad}\n")
+        assert main([*argv, "--fresh"]) == 2
+        assert "[learn.settings.cycle] progress_m" in capsys.readouterr().err
