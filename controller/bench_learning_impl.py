@@ -277,14 +277,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     train_map = load_map(args.map or default_map(args.task))
     perception = _perception(args.perception) if args.perception else default_perception(args.task)
     actions = parse_actions(args.actions) if args.actions else None
-    settings = learner_settings_from_flags(
-        args.task,
-        actions,
-        args.window_segment,
-        args.extend_pins,
-        args.adopt_at_progress,
-        args.progress,
-    )
+    settings = learner_settings_from_flags(args, actions)
     cap = float(args.max_minutes)
     jobs: list[Job] = [
         (args.task, m, s, cap, args.perception, args.redrives, args.map, settings)

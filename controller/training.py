@@ -232,36 +232,27 @@ class RedriveResult:
 
 
 def learner_settings_from_flags(
-    task: str,
-    actions: tuple[float, ...] | None,
-    window_segment: int | None,
-    extend_pins: bool | None = None,
-    adopt_at_progress: bool | None = None,
-    progress_m: float | None = None,
+    args: argparse.Namespace, actions: tuple[float, ...] | None
 ) -> LearnerSettings:
-    """The task's default settings with what ``train`` and ``bench learning`` flags ask."""
-    base = default_settings(task)
-    if extend_pins is not None:
-        base = dataclasses.replace(
-            base, cycle=dataclasses.replace(base.cycle, extend_pins=bool(extend_pins))
-        )
-    if adopt_at_progress is not None:
-        base = dataclasses.replace(
-            base,
-            cycle=dataclasses.replace(base.cycle, adopt_at_progress=bool(adopt_at_progress)),
-        )
-    if progress_m is not None:
-        progress = check_progress(progress_m, "--progress")
-        base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, progress_m=progress))
+    """The task's default settings with what the flags ``train`` and ``bench learning``
+    share (:func:`controller.commands.learner_flags.add_learner_flags`) ask; ``actions``
+    are the turn rates already parsed (or a checkpoint's)."""
+    base = default_settings(args.task)
+    cycle: dict[str, Any] = {}
+    if args.extend_pins is not None:
+        cycle["extend_pins"] = bool(args.extend_pins)
+    if args.adopt_at_progress is not None:
+        cycle["adopt_at_progress"] = bool(args.adopt_at_progress)
+    if args.progress is not None:
+        cycle["progress_m"] = check_progress(args.progress, "--progress")
+    if args.window_segment:
+        if args.window_segment < 0:
+            raise SettingsError("--window-segment must be 0 (off) or a number of ticks")
+        cycle["window_segment_ticks"] = int(args.window_segment)
+    if cycle:
+        base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **cycle))
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
-    if window_segment:
-        if window_segment < 0:
-            raise SettingsError("--window-segment must be 0 (off) or a number of ticks")
-        base = dataclasses.replace(
-            base,
-            cycle=dataclasses.replace(base.cycle, window_segment_ticks=int(window_segment)),
-        )
     return base
 
 
@@ -512,14 +503,7 @@ def train_command(args: argparse.Namespace) -> int:
                 f"--actions {args.actions} differ from the checkpoint's turn rates {list(kept)}"
             )
         actions = kept
-    settings = learner_settings_from_flags(
-        args.task,
-        actions,
-        args.window_segment,
-        args.extend_pins,
-        args.adopt_at_progress,
-        args.progress,
-    )
+    settings = learner_settings_from_flags(args, actions)
     result = run_learning(
         args.task,
         args.method,

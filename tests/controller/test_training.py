@@ -30,6 +30,12 @@ from drivers.sim import SimDriver
 from sim.maps import ROBOT_RADIUS_M, MapSpec, load_map
 
 
+def with_cycle(**changes: Any) -> LearnerSettings:
+    """METHOD.md's settings with some cycle settings changed."""
+    base = LearnerSettings()
+    return dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **changes))
+
+
 def test_learner_is_push_style_and_relocates(small_perception: Perception) -> None:
     spec = load_map("training")
     learner = make_learner("wall-following", "rlga", 3, spec, perception=small_perception)
@@ -264,8 +270,7 @@ def test_redrive_counts_the_windows_a_policy_passes_again(
 
 def test_convergence_records_where_its_window_began(small_perception: Perception) -> None:
     spec = load_map("training")
-    base = LearnerSettings()
-    settings = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, converge_ticks=40))
+    settings = with_cycle(converge_ticks=40)
     for method in ("rlga", "ttd"):
         learner = make_learner(
             "wall-following", method, 2, spec, settings, perception=small_perception
@@ -381,9 +386,7 @@ def test_train_and_bench_take_turn_rates(
 
 def test_a_segmented_window_moves_the_robot_and_goes_on(small_perception: Perception) -> None:
     spec = load_map("training")
-    base = LearnerSettings()
-    cycle = dataclasses.replace(base.cycle, converge_ticks=80, window_segment_ticks=25)
-    settings = dataclasses.replace(base, cycle=cycle)
+    settings = with_cycle(converge_ticks=80, window_segment_ticks=25)
     for method in ("rlga", "ttd"):
         learner = make_learner(
             "wall-following", method, 2, spec, settings, perception=small_perception
@@ -412,16 +415,8 @@ def test_a_segmented_window_moves_the_robot_and_goes_on(small_perception: Percep
 
 def test_every_window_moves_at_its_segment_ends(small_perception: Perception) -> None:
     spec = load_map("training")
-    base = LearnerSettings()
-    cycle = dataclasses.replace(base.cycle, window_segment_ticks=25)
-    learner = make_learner(
-        "wall-following",
-        "rlga",
-        0,
-        spec,
-        dataclasses.replace(base, cycle=cycle),
-        perception=small_perception,
-    )
+    settings = with_cycle(window_segment_ticks=25)
+    learner = make_learner("wall-following", "rlga", 0, spec, settings, perception=small_perception)
     assert isinstance(learner, LearnerBase)
     for _window in range(3):  # a failure, then a new window that gets as far again
         learner.clean_run, learner.ep_actions = 25, [0]
@@ -470,7 +465,7 @@ def test_extended_pins_give_unpinned_states_the_nearest_pinned_action(
 
     spec = load_map("training")
     base = LearnerSettings()
-    on = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, extend_pins=True))
+    on = with_cycle(extend_pins=True)
     plain = make_learner("wall-following", "rlga", 1, spec, base, perception=small_perception)
     ext = make_learner("wall-following", "rlga", 1, spec, on, perception=small_perception)
     assert isinstance(plain, RLGALearner) and isinstance(ext, RLGALearner)
@@ -533,16 +528,8 @@ def test_a_chromosome_past_its_problem_becomes_the_greedy_policy_there(
     from controller.rlga import RLGALearner
 
     spec = load_map("training")
-    base = LearnerSettings()
-    cycle = dataclasses.replace(base.cycle, adopt_at_progress=True, progress_m=0.5)
-    learner = make_learner(
-        "wall-following",
-        "rlga",
-        2,
-        spec,
-        dataclasses.replace(base, cycle=cycle),
-        perception=small_perception,
-    )
+    settings = with_cycle(adopt_at_progress=True, progress_m=0.5)
+    learner = make_learner("wall-following", "rlga", 2, spec, settings, perception=small_perception)
     assert isinstance(learner, RLGALearner)
     seen: dict[str, Any] = {}
 
