@@ -37,6 +37,7 @@ from controller.tasks import (
 )
 from drivers.base import Pose
 from drivers.sim import SimDriver
+from sim.maps import MapError, MapSpec, load_map
 
 FOLLOW_GAIN = 3.5  # rad/s per metre of distance error
 ALIGN_GAIN = 2.0  # rad/s per metre of back-right minus front-right range
@@ -81,7 +82,7 @@ class _Disturbance:
 
 
 def gather_scans(
-    map_name: str, n: int, seed: int, *, disturb: float = 0.25
+    map_name: str | MapSpec, n: int, seed: int, *, disturb: float = 0.25
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
     """Scans of a wandering robot and the follower's action for each.
 
@@ -262,11 +263,18 @@ def fit_command(args: argparse.Namespace) -> int:
     """``nomad-learn perception fit``."""
     t0 = time.perf_counter()
     if args.task == DOOR_TRAVERSAL:
+        if args.map is not None:
+            # The door scans come from the door scenario's own start poses, not from a map.
+            print("nomad-learn: --map is for wall following only", file=sys.stderr)
+            return 2
         scans = gather_door_scans(int(args.ticks), int(args.seed), disturb=float(args.disturb))
     else:
-        scans, _ = gather_scans(
-            "training", int(args.ticks), int(args.seed), disturb=float(args.disturb)
-        )
+        try:
+            spec = load_map(args.map or "training")
+        except MapError as exc:
+            print(f"nomad-learn: {exc}", file=sys.stderr)
+            return 2
+        scans, _ = gather_scans(spec, int(args.ticks), int(args.seed), disturb=float(args.disturb))
     n = int(args.l1_units)
     model = fit_perception(
         scans, np.random.default_rng(args.seed), layers=int(args.layers), l1_shape=(n, n)
@@ -277,6 +285,7 @@ def fit_command(args: argparse.Namespace) -> int:
         "perception_hash": model.content_hash,
         "layers": model.layers,
         "scans": len(scans),
+        "map": "door" if args.task == DOOR_TRAVERSAL else (args.map or "training"),
         "wall_s": time.perf_counter() - t0,
     }
     if args.json:

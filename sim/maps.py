@@ -26,7 +26,7 @@ import numpy.typing as npt
 
 from sim.errors import NomadLearnError
 
-BUILTIN_MAPS = ("training", "test", "corridor", "door", "room")
+BUILTIN_MAPS = ("training", "test", "corridor", "door", "room", "training-joined")
 
 ROBOT_RADIUS_M = 0.225  # Nomad 200 base: 18 in diameter
 # A start closer than this to a wall would overlap the body (radius plus a hair, so a

@@ -35,7 +35,7 @@ def register(subparsers: Any) -> None:
     check.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
     check.add_argument("--json", action="store_true", help="print one JSON object")
     check.set_defaults(func=check_handler)
-    fit = sub.add_parser("fit", help="gather scans in the training map and fit the maps")
+    fit = sub.add_parser("fit", help="gather scans in the training map (or --map) and fit the maps")
     fit.add_argument("--out", required=True, metavar="FILE", help="model file to write")
     fit.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
     fit.add_argument("--ticks", type=int, default=30000, metavar="N", help="scans to gather")
@@ -59,6 +59,13 @@ def register(subparsers: Any) -> None:
         choices=("wall-following", "door-traversal"),
         default="wall-following",
         help="whose training map the scans come from",
+    )
+    fit.add_argument(
+        "--map",
+        default=None,
+        metavar="M",
+        help="wall following: gather the scans in this map (built-in name or file) "
+        "instead of the task's training map",
     )
     fit.add_argument("--json", action="store_true", help="print one JSON object")
     fit.set_defaults(func=fit_handler)

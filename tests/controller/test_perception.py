@@ -68,3 +68,41 @@ def test_fit_command_refuses_bad_options(tmp_path: Path, bad: list[str]) -> None
     with pytest.raises(SystemExit) as exc:
         main(["perception", "fit", "--out", str(tmp_path / "m.msgpack"), *bad])
     assert exc.value.code == 2
+
+
+def test_fit_command_gathers_its_scans_in_the_map_it_is_given(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from controller.cli import main
+
+    def fit(*extra: str) -> dict[str, object]:
+        out = tmp_path / f"m{len(list(tmp_path.iterdir()))}.msgpack"
+        argv = ["perception", "fit", "--out", str(out), "--ticks", "1500", "--json", *extra]
+        assert main(argv) == 0
+        return dict(json.loads(capsys.readouterr().out))
+
+    default, joined = fit(), fit("--map", "training-joined")
+    assert default["map"] == "training" and joined["map"] == "training-joined"
+    # Other walls, other scans, another model.
+    assert joined["perception_hash"] != default["perception_hash"]
+    assert fit("--map", "training")["perception_hash"] == default["perception_hash"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--map", "nowhere"], "unknown map 'nowhere'"),
+        (["--task", "door-traversal", "--map", "test"], "for wall following only"),
+    ],
+)
+def test_fit_command_refuses_a_map_it_cannot_use(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
+    from controller.cli import main
+
+    out = tmp_path / "m.msgpack"
+    assert main(["perception", "fit", "--out", str(out), "--ticks", "1500", *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()

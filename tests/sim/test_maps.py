@@ -39,6 +39,40 @@ def test_door_map_has_a_door_and_others_do_not() -> None:
     assert load_map("training").door is None
 
 
+def _wall_groups(walls: Any) -> int:
+    """How many separate pieces the walls make (segments touch where an end lies on another)."""
+    n = len(walls)
+    parent = list(range(n))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    def touches(p: tuple[float, float], w: Any) -> bool:
+        x1, y1, x2, y2 = (float(v) for v in w)
+        cross = (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1)
+        inside = min(x1, x2) - 1e-9 <= p[0] <= max(x1, x2) + 1e-9
+        return abs(cross) < 1e-9 and inside and min(y1, y2) - 1e-9 <= p[1] <= max(y1, y2) + 1e-9
+
+    for i, a in enumerate(walls):
+        for j, b in enumerate(walls):
+            ends = ((float(a[0]), float(a[1])), (float(a[2]), float(a[3])))
+            if i != j and any(touches(p, b) for p in ends):
+                parent[root(i)] = root(j)
+    return len({root(i) for i in range(n)})
+
+
+def test_training_joined_is_the_training_room_with_its_box_on_the_outline() -> None:
+    # The box stands free in `training`, so a right-wall follower can circle it for
+    # ever; joined to the south wall it is one more stretch of the single outline.
+    box_room, joined = load_map("training"), load_map("training-joined")
+    assert _wall_groups(box_room.walls) == 2
+    assert _wall_groups(joined.walls) == 1
+    assert {tuple(w) for w in box_room.walls} < {tuple(w) for w in joined.walls}
+    assert len(joined.walls) == len(box_room.walls) + 1
+
+
 def test_load_by_path_matches_builtin(tmp_path: Path) -> None:
     spec = load_map("test")
     path = tmp_path / "mine.json"
@@ -142,3 +176,15 @@ def test_any_json_value_is_a_map_or_a_map_error(data: Any) -> None:
         parse_map(data, "fuzz.json")
     except MapError as exc:
         assert str(exc).startswith("fuzz.json: ")
+
+
+DOC_MAPS = sorted((Path(__file__).parents[2] / "docs" / "maps").glob("*.json"))
+
+
+@pytest.mark.parametrize("path", DOC_MAPS, ids=[p.stem for p in DOC_MAPS])
+def test_the_measured_training_map_variants_load(path: Path) -> None:
+    # The README's figures for these maps come from `bench learning --map docs/maps/...`.
+    spec = load_map(path)
+    assert spec.name == path.stem
+    for x, y, _ in spec.starts:
+        assert nearest_wall(spec.walls, x, y)[0] > ROBOT_RADIUS_M
