@@ -82,7 +82,7 @@ class _Disturbance:
 
 
 def gather_scans(
-    map_name: str | MapSpec, n: int, seed: int, *, disturb: float = 0.25
+    map_spec: str | MapSpec, n: int, seed: int, *, disturb: float = 0.25
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
     """Scans of a wandering robot and the follower's action for each.
 
@@ -90,7 +90,7 @@ def gather_scans(
     for a few ticks, so the robot also sees itself too close, too far and askew.
     """
     rng = np.random.default_rng(seed)
-    drv = SimDriver(map_name, rng=np.random.default_rng(seed + 1))
+    drv = SimDriver(map_spec, rng=np.random.default_rng(seed + 1))
     spec = drv.map_spec
     mon = TaskMonitor(WALL_FOLLOWING)
     scans = np.zeros((n, 16))

@@ -50,10 +50,12 @@ def _wall_groups(walls: Any) -> int:
         return i
 
     def touches(p: tuple[float, float], w: Any) -> bool:
+        # p lies on segment w: on its line, and within its bounding box.
         x1, y1, x2, y2 = (float(v) for v in w)
-        cross = (x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1)
-        inside = min(x1, x2) - 1e-9 <= p[0] <= max(x1, x2) + 1e-9
-        return abs(cross) < 1e-9 and inside and min(y1, y2) - 1e-9 <= p[1] <= max(y1, y2) + 1e-9
+        on_line = abs((x2 - x1) * (p[1] - y1) - (y2 - y1) * (p[0] - x1)) < 1e-9
+        in_x = min(x1, x2) - 1e-9 <= p[0] <= max(x1, x2) + 1e-9
+        in_y = min(y1, y2) - 1e-9 <= p[1] <= max(y1, y2) + 1e-9
+        return on_line and in_x and in_y
 
     for i, a in enumerate(walls):
         for j, b in enumerate(walls):
@@ -179,6 +181,11 @@ def test_any_json_value_is_a_map_or_a_map_error(data: Any) -> None:
 
 
 DOC_MAPS = sorted((Path(__file__).parents[2] / "docs" / "maps").glob("*.json"))
+
+
+def test_the_measured_training_map_variants_are_there() -> None:
+    # An empty glob would leave the test below with nothing to check.
+    assert len(DOC_MAPS) >= 8
 
 
 @pytest.mark.parametrize("path", DOC_MAPS, ids=[p.stem for p in DOC_MAPS])
