@@ -144,7 +144,7 @@ def _rates(actions: list[float] | None) -> str:
     return ", ".join(f"{a:g}" for a in actions) if actions else "-"
 
 
-def _segments(result: dict[str, Any]) -> str:
+def _cycle_notes(result: dict[str, Any]) -> str:
     n = int(result.get("window_segment_ticks") or 0)
     text = f"; the window moved to a random start every {n} ticks" if n else ""
     if result.get("extend_pins"):
@@ -165,7 +165,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"({result['seeds']} seeds per method, cap "
         f"{result['max_minutes']:.0f} robot-minutes; learning time is robot time before the "
         "10-minute convergence window; turn rates "
-        f"{_rates(result.get('actions_deg_s'))} deg/s{_segments(result)}).",
+        f"{_rates(result.get('actions_deg_s'))} deg/s{_cycle_notes(result)}).",
         "",
         "| method | runs | converged | mean learning time | median | min | max "
         "| test map: clean ticks (mean / min) | test collisions (runs with one) "

@@ -262,6 +262,7 @@ def check_command(args: argparse.Namespace) -> int:
 def fit_command(args: argparse.Namespace) -> int:
     """``nomad-learn perception fit``."""
     t0 = time.perf_counter()
+    map_name = "door" if args.task == DOOR_TRAVERSAL else (args.map or "training")
     if args.task == DOOR_TRAVERSAL:
         if args.map is not None:
             # The door scans come from the door scenario's own start poses, not from a map.
@@ -270,7 +271,7 @@ def fit_command(args: argparse.Namespace) -> int:
         scans = gather_door_scans(int(args.ticks), int(args.seed), disturb=float(args.disturb))
     else:
         try:
-            spec = load_map(args.map or "training")
+            spec = load_map(map_name)
         except MapError as exc:
             print(f"nomad-learn: {exc}", file=sys.stderr)
             return 2
@@ -285,7 +286,7 @@ def fit_command(args: argparse.Namespace) -> int:
         "perception_hash": model.content_hash,
         "layers": model.layers,
         "scans": len(scans),
-        "map": "door" if args.task == DOOR_TRAVERSAL else (args.map or "training"),
+        "map": map_name,
         "wall_s": time.perf_counter() - t0,
     }
     if args.json:
