@@ -25,6 +25,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from controller.guard import GuardSettings
 from controller.learner_api import METHODS, LearnerSettings, parse_actions
 from controller.perception import Perception, default_perception
 from controller.policy_file import save_bytes_atomic
@@ -78,10 +79,16 @@ def _job(job: Job) -> dict[str, Any]:
     res.policy_file = None
     out = asdict(res)
     out["test"] = None
+    out["test_guarded"] = None
     out["redrive"] = None
     if res.converged and pf is not None:
-        ev = evaluate_policy(pf, load_map(default_test_map(task)), minutes=10.0, seed=seed)
+        test_map = load_map(default_test_map(task))
+        ev = evaluate_policy(pf, test_map, minutes=10.0, seed=seed)
         out["test"] = asdict(ev)
+        # The same drive with the collision guard a deployed robot runs: the policy
+        # alone stays the figure the paper's method is judged by.
+        guarded = evaluate_policy(pf, test_map, minutes=10.0, seed=seed, guard=GuardSettings())
+        out["test_guarded"] = asdict(guarded)
         if redrives > 0 and res.window_start is not None:
             rd = redrive_policy(
                 pf,
@@ -100,6 +107,7 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
     conv = [r for r in runs if r["converged"]]
     lts = [r["learning_time_s"] for r in conv]
     tests = [r["test"] for r in conv if r["test"] is not None]
+    guarded = [r["test_guarded"] for r in conv if r.get("test_guarded") is not None]
     redrives = [r["redrive"] for r in conv if r.get("redrive") is not None]
     windows = sum(d["windows"] for d in redrives)
     return {
@@ -119,6 +127,12 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "test_runs_with_collision": sum(1 for t in tests if t["collisions"] > 0),
         "test_backoffs_total": sum(t.get("backoffs", 0) for t in tests) if tests else None,
         "test_runs_stuck": sum(1 for t in tests if t.get("stuck_ticks", 0) > 0),
+        "guarded_test_fraction_ok_mean": statistics.mean(t["fraction_ok"] for t in guarded)
+        if guarded
+        else None,
+        "guarded_test_fraction_ok_min": min(t["fraction_ok"] for t in guarded) if guarded else None,
+        "guarded_test_collisions_total": sum(t["collisions"] for t in guarded) if guarded else None,
+        "guarded_test_runs_with_collision": sum(1 for t in guarded if t["collisions"] > 0),
         "redrive_windows": windows,
         "redrive_pass_fraction": sum(d["passed"] for d in redrives) / windows if windows else None,
         "redrive_runs_passing_half": sum(1 for d in redrives if 2 * d["passed"] >= d["windows"]),
@@ -169,8 +183,9 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "| method | runs | converged | mean learning time | median | min | max "
         "| test map: clean ticks (mean / min) | test collisions (runs with one) "
-        "| test back-offs | re-drives passed (runs passing half) | paper |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| test back-offs | with the guard: clean ticks (mean / min), collisions (runs) "
+        "| re-drives passed (runs passing half) | paper |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     paper = PAPER.get(task, {})
     for name, st in result["methods"].items():
@@ -179,6 +194,14 @@ def markdown(result: dict[str, Any]) -> str:
         fo = st["test_fraction_ok_mean"]
         fm = st["test_fraction_ok_min"]
         clean = f"{100 * fo:.1f} % / {100 * fm:.1f} %" if fo is not None else "-"
+        go = st.get("guarded_test_fraction_ok_mean")
+        gm = st.get("guarded_test_fraction_ok_min")
+        guard = (
+            f"{100 * go:.1f} % / {100 * gm:.1f} %, "
+            f"{_count(st['guarded_test_collisions_total'], st['guarded_test_runs_with_collision'])}"
+            if go is not None and gm is not None
+            else "-"
+        )
         rp = st.get("redrive_pass_fraction")
         redrive = (
             f"{100 * rp:.0f} % of {st['redrive_windows']} ({st['redrive_runs_passing_half']})"
@@ -191,7 +214,7 @@ def markdown(result: dict[str, Any]) -> str:
             f" | {_fmt_t(st['max_learning_time_s'])} | {clean}"
             f" | {_count(st['test_collisions_total'], st['test_runs_with_collision'])}"
             f" | {_count(st.get('test_backoffs_total'), st.get('test_runs_stuck'), 'stuck')}"
-            f" | {redrive} | {ptxt} |"
+            f" | {guard} | {redrive} | {ptxt} |"
         )
     if result.get("speedup_mean") is not None:
         lines += [
@@ -202,7 +225,10 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "Test runs: 10 minutes of the converged greedy policy; a contact that holds the "
         "robot is backed away from as the control loop does (back-offs: count, and in "
-        "brackets runs the back-off could not free). Re-drives: each converged policy "
+        "brackets runs the back-off could not free). With the guard: the same drive with "
+        "every turn checked by the sonar collision guard a deployed robot runs "
+        "(controller.guard), which bends a turn or stops and turns in place before a "
+        "contact it can see. Re-drives: each converged policy "
         "driven again from its convergence window's start with fresh sonar noise; the "
         "share of those windows without a failure (in brackets, runs that pass half or "
         "more).",
@@ -347,6 +373,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
                     "wall_s",
                     "failures",
                     "test",
+                    "test_guarded",
                     "window_start",
                     "redrive",
                 )

@@ -78,6 +78,8 @@ class RobotConfig:
 
     id: str = "nomad"
     policy: Path | None = None
+    #: A policy's turns pass the sonar collision guard (:mod:`controller.guard`).
+    guard: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -245,7 +247,7 @@ _SECTIONS: dict[str, tuple[type[Any], dict[str, Check]]] = {
         SimConfig,
         {"map": _str, "seed": _int(0, 2**63 - 1), "noise": _bool, "place": _bool},
     ),
-    "robot": (RobotConfig, {"id": _str, "policy": _path}),
+    "robot": (RobotConfig, {"id": _str, "policy": _path, "guard": _bool}),
     "mqtt": (
         MqttConfig,
         {
@@ -336,7 +338,7 @@ def apply_flags(config: Config, flags: Mapping[str, Any]) -> Config:
     """Override the config with command-line flags (a None flag leaves the value alone).
 
     Recognised flags: driver, port, baud, map, seed, no_place, robot_id, policy, task,
-    method, out, mqtt, trust. There is deliberately no password flag.
+    method, out, mqtt, trust, no_guard. There is deliberately no password flag.
     """
     base = Path.cwd()
     cli = "command line"
@@ -363,6 +365,8 @@ def apply_flags(config: Config, flags: Mapping[str, Any]) -> Config:
         robot = replace(robot, id=_str(given("robot_id"), "--robot-id", base))
     if given("policy") is not None:
         robot = replace(robot, policy=_path(given("policy"), "--policy", base))
+    if given("no_guard"):
+        robot = replace(robot, guard=False)
     learn = config.learn
     if given("task") is not None:
         learn = replace(learn, task=_choice(TASKS)(given("task"), "--task", base))

@@ -44,6 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.clock import Clock, FastClock, Ticker
+from controller.guard import CollisionGuard
 from controller.recovery import BackOff, BackOffSettings, Outcome
 from controller.retrace import Retracer, RetraceSettings
 from drivers.base import (
@@ -136,6 +137,8 @@ class LoopStats:
     overruns: int = 0
     missed_ticks: int = 0
     bumper_stops: int = 0
+    guard_turns: int = 0
+    guard_stops: int = 0
     relocations: int = 0
     retrace_ticks: int = 0
     backoffs: int = 0
@@ -173,6 +176,9 @@ class ControlLoop:
             robot pressed against something in front cannot free itself.
         backoff: how a robot held by a contact is backed away (None: it is not; it
             stays stopped while the contact lasts).
+        guard: the sonar collision guard every turn a policy brain chooses passes
+            (:mod:`controller.guard`; None: the policy's turn is commanded as chosen).
+            A learner's own turns are never guarded: learning stays the paper's.
     """
 
     def __init__(
@@ -191,6 +197,7 @@ class ControlLoop:
         link_timeout_s: float | None = 30.0,
         stuck_after_ticks: int | None = 20,
         backoff: BackOffSettings | None = DEFAULT_BACKOFF,
+        guard: CollisionGuard | None = None,
     ) -> None:
         if max_ticks is not None and max_ticks < 0:
             raise ValueError("max_ticks must be >= 0")
@@ -207,6 +214,7 @@ class ControlLoop:
         self.link_timeout_s = link_timeout_s
         self.stuck_after_ticks = stuck_after_ticks
         self.backoff_settings = backoff
+        self.guard = guard
         self._backoff: BackOff | None = None
         self._backoff_attempts = 0
         self._prev_bumped = False
@@ -427,7 +435,9 @@ class ControlLoop:
             stage = "run"
 
         if isinstance(decision, (int, float)):
-            if bumped or self._bumper_latched:
+            if self.guard is not None and not kind[1] and not (bumped or self._bumper_latched):
+                action = await self._command_guarded(float(decision), obs, events)
+            elif bumped or self._bumper_latched:
                 action = await self._command_safely(float(decision), bumped, tick, events)
             else:
                 # The common case, inline: a coroutine call is a measurable share of
@@ -456,6 +466,21 @@ class ControlLoop:
             self._policy_id(),
             lateness,
         )
+
+    async def _command_guarded(self, decision: float, obs: Observation, events: list[str]) -> float:
+        """Command the guard's answer to the policy's turn; returns the turn commanded."""
+        assert self.guard is not None
+        if decision != decision:  # NaN
+            raise ValueError(f"the brain chose a turn rate of {decision!r} deg/s")
+        turn, speed = self.guard.check(obs, clip_turn(decision))
+        if speed == 0.0:
+            events.append("guard_stop")
+            self.stats.guard_stops += 1
+        elif turn != clip_turn(decision):
+            events.append("guard_turn")
+            self.stats.guard_turns += 1
+        await self.driver.command(turn, speed_m_s=speed)
+        return turn
 
     async def _command_safely(
         self, turn_deg_s: float, bumped: bool, tick: int, events: list[str]

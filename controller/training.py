@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.guard import CollisionGuard, GuardSettings
 from controller.learner_api import (
     LearnerSettings,
     Relocate,
@@ -330,6 +331,9 @@ class EvalResult:
             count as negative.
         contacts: where the robot's centre was, ``(x, y)`` in metres, at each tick a
             bumper closed after a tick it was open: the places a policy meets walls.
+        guarded: the collision guard (:mod:`controller.guard`) checked every turn.
+        guard_bent: ticks the guard replaced the policy's turn by the nearest clear one.
+        guard_spun: ticks the guard stopped the robot and turned it in place.
     """
 
     map: str
@@ -343,6 +347,9 @@ class EvalResult:
     backoffs: int = 0
     stuck_ticks: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
+    guarded: bool = False
+    guard_bent: int = 0
+    guard_spun: int = 0
 
 
 def evaluate_policy(
@@ -354,6 +361,7 @@ def evaluate_policy(
     record: list[tuple[float, float, float]] | None = None,
     hits: list[Any] | None = None,
     backoff: bool = True,
+    guard: GuardSettings | None = None,
 ) -> EvalResult:
     """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
 
@@ -363,9 +371,12 @@ def evaluate_policy(
     as the control loop does (:mod:`controller.recovery`): the task drives forward
     only, so without it a robot against a wall would stay there for the rest of the
     run, which no deployed robot does. Back-off ticks are scored like any other;
-    ``backoff=False`` leaves a held robot where it is (the policy alone).
+    ``backoff=False`` leaves a held robot where it is (the policy alone). With
+    ``guard``, every turn the policy chooses passes the collision guard first, as it
+    does in a control loop configured with one.
     """
     policy = GreedyPolicy(pf)
+    guarding = CollisionGuard(pf.actions_deg_s, guard) if guard is not None else None
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
     drv = SimDriver(map_spec, start=Pose.from_deg(x, y, h), rng=_twin_seed(10_000 + seed))
     door = _door_for(pf, map_spec)
@@ -404,6 +415,8 @@ def evaluate_policy(
             sx, sy, sh = map_spec.starts[(failures + run) % len(map_spec.starts)]
             drv.place_sync(Pose.from_deg(sx, sy, sh))
             mon.reset(Pose.from_deg(sx, sy, sh))
+            if guarding is not None:
+                guarding.reset()
             prev_bumped = was_bumped = False
             backing = None
             continue
@@ -435,7 +448,11 @@ def evaluate_policy(
             # The loop's safety rule: a closed bumper stops the robot in the same tick.
             drv.stop_sync()
             continue
-        drv.command_sync(policy.decide(obs))
+        if guarding is None:
+            drv.command_sync(policy.decide(obs))
+        else:
+            turn, speed = guarding.check(obs, policy.decide(obs))
+            drv.command_sync(turn, speed_m_s=speed)
     longest = max(longest, run)
     neg += stuck
     return EvalResult(
@@ -450,6 +467,9 @@ def evaluate_policy(
         backoffs=backoffs,
         stuck_ticks=stuck,
         contacts=contacts,
+        guarded=guarding is not None,
+        guard_bent=0 if guarding is None else guarding.bent,
+        guard_spun=0 if guarding is None else guarding.spun,
     )
 
 
@@ -542,6 +562,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
         seed=int(args.seed),
         record=poses if args.plot else None,
         hits=hits if args.plot else None,
+        guard=GuardSettings() if args.guard else None,
     )
     if args.plot:
         from sim.plot import plot_run
@@ -562,6 +583,12 @@ def evaluate_command(args: argparse.Namespace) -> int:
             f"{spec.name}: {res.ticks} ticks, {100 * res.fraction_ok:.1f} % clean, "
             f"{res.failures} failures, {res.collisions} collisions, "
             f"longest run {res.longest_run}"
+            + (
+                f"; the guard bent {res.guard_bent} turns and turned in place on "
+                f"{res.guard_spun} ticks"
+                if res.guarded
+                else ""
+            )
         )
         if res.contacts:
             shown = ", ".join(f"({x:.2f}, {y:.2f})" for x, y in res.contacts[:10])

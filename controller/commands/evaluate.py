@@ -16,6 +16,12 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--minutes", type=float, default=10.0, metavar="M", help="robot time")
     parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
     parser.add_argument("--plot", default=None, metavar="PNG", help="draw the trajectory")
+    parser.add_argument(
+        "--guard",
+        action="store_true",
+        help="pass every turn through the sonar collision guard, as a robot running a "
+        "policy does (default: the policy alone)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
 

@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any
 
 from controller.clock import Clock, FastClock, RealClock
 from controller.config import Config, ConfigError, describe, resolve
+from controller.guard import CollisionGuard
+from controller.learner_api import ACTIONS_DEG_S
 
 if TYPE_CHECKING:
     from controller.loop import ControlLoop, LoopStats, TickRecord
@@ -72,6 +74,13 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="twin: it cannot be teleported, like a real robot ([sim] place = false); "
         "relocations are driven back by odometry",
+    )
+    parser.add_argument(
+        "--no-guard",
+        dest="no_guard",
+        action="store_true",
+        help="command a policy's turns as chosen, without the sonar collision guard "
+        "([robot] guard = false)",
     )
     parser.add_argument("--mqtt", metavar="URL", help="broker, e.g. mqtts://host:8883")
     parser.add_argument("--robot-id", metavar="ID", help="robot id used in MQTT topics")
@@ -124,6 +133,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
             "mqtt",
             "trust",
             "no_place",
+            "no_guard",
         )
     }
     return resolve(args.config, flags)
@@ -228,6 +238,7 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 reward_fn=reward_fn,
                 stop_when=stop_when,
                 link_timeout_s=config.driver.link_timeout_s,
+                guard=CollisionGuard(ACTIONS_DEG_S) if config.robot.guard else None,
             )
             if deployment is not None:
                 deployment.attach(loop)
@@ -511,6 +522,8 @@ def _summary(
         "overruns": stats.overruns,
         "missed_ticks": stats.missed_ticks,
         "bumper_stops": stats.bumper_stops,
+        "guard_turns": stats.guard_turns,
+        "guard_stops": stats.guard_stops,
         "relocations": stats.relocations,
         "retrace_ticks": stats.retrace_ticks,
         "backoffs": stats.backoffs,

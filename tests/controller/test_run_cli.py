@@ -142,12 +142,20 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     assert summary["end_reason"] == "tick budget reached (1000 ticks)"
     assert summary["backoffs"] > 3 and summary["relocations"] > 3
     assert summary["retrace_ticks"] > 0
-    # A barely learnt policy hits walls often: each time it backs off and carries on.
+    # A barely learnt policy without the guard hits walls often: each time it backs off
+    # and carries on.
     policy = ["--policy", str(out / "checkpoint.policy"), "--ticks", "2000"]
+    assert main([*common, *policy, "--no-guard"]) == 0
+    unguarded = json.loads(capsys.readouterr().out)
+    assert unguarded["end_reason"] == "tick budget reached (2000 ticks)"
+    assert unguarded["backoffs"] > 3 and unguarded["relocations"] == 0
+    assert unguarded["guard_turns"] == unguarded["guard_stops"] == 0
+    # With it (the default) the same policy is steered or stopped before most contacts.
     assert main([*common, *policy]) == 0
-    summary = json.loads(capsys.readouterr().out)
-    assert summary["end_reason"] == "tick budget reached (2000 ticks)"
-    assert summary["backoffs"] > 3 and summary["relocations"] == 0
+    guarded = json.loads(capsys.readouterr().out)
+    assert guarded["end_reason"] == "tick budget reached (2000 ticks)"
+    assert guarded["guard_turns"] + guarded["guard_stops"] > 0
+    assert guarded["bumper_stops"] < unguarded["bumper_stops"]
 
 
 def test_learn_takes_turn_rates_from_the_config_and_refuses_bad_ones(

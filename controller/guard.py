@@ -1,0 +1,202 @@
+"""A sonar collision guard for a deployed policy: steer or stop before a contact.
+
+A learnt table meets places in an unseen room that its training never had, and the
+task's own answer to a contact comes after it (the bumper stop and the back-off of
+:mod:`controller.loop`). The guard acts before: every tick it checks the arc the chosen
+turn would drive over the next ``horizon_ticks`` against the echoes the sonars report,
+and when the body would come within ``margin_m`` of one it
+
+1. takes the turn rate nearest the chosen one whose arc stays clear (never within the
+   margin, or never nearer than the robot already is; the policy's
+   choice bent as little as will do), or, when no forward arc is clear,
+2. stops and turns in place, away from the nearer echoes, until one is (a synchro
+   drive turns in place without sweeping anything: the body is round).
+
+An echo is a range along a cone, not a point, so each reading stands for points
+across its cone at that range (the cone's edges and axis), the way a reading is
+drawn on an occupancy grid. Echoes are kept for ``memory_ticks`` ticks, carried by
+odometry: the Polaroid module hears nothing within 0.15 m, so an edge the robot is
+about to touch reads as far away in the tick it matters, after reading near a moment
+before.
+
+It is not part of learning, which stays the paper's: the guard runs where a policy is
+driven (``evaluate --guard``, the control loop with ``guard`` in its config), and the
+policy alone is always measured beside it. Written here because it is twenty lines of
+geometry over this robot's own sonar layout; no kept library does this for a ring of
+16 transducers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.base import LINEAR_SPEED_M_S, TICK_S, Observation
+
+FloatArray = npt.NDArray[np.float64]
+
+N_SONARS = 16
+BODY_RADIUS_M = 0.225  # Nomad 200: 18 in diameter; the sonars sit on the rim
+_SONAR_BEARINGS = np.radians(np.arange(N_SONARS) * 22.5)
+_CONE_OFFSETS = np.radians(np.array([-12.5, -6.25, 0.0, 6.25, 12.5]))
+_SUBSTEPS = 3  # positions checked per tick of arc: 5 cm apart at 15.24 cm/s
+
+
+@dataclass(frozen=True, slots=True)
+class GuardSettings:
+    """How the guard checks a turn.
+
+    Attributes:
+        margin_m: clearance kept between the body and any echo.
+        horizon_ticks: ticks of the chosen arc checked ahead (one to act on, one of
+            slack for the tick the next decision needs).
+        memory_ticks: earlier ticks whose echoes are kept (odometry-carried).
+        max_range_m: readings beyond this are not obstacles for the guard.
+        turn_deg_s: turn rate of a turn in place.
+    """
+
+    margin_m: float = 0.08
+    horizon_ticks: int = 2
+    memory_ticks: int = 4
+    max_range_m: float = 1.5
+    turn_deg_s: float = 40.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.margin_m <= 0.5:
+            raise ValueError(f"guard margin {self.margin_m} m: expected 0..0.5")
+        if not 1 <= self.horizon_ticks <= 20:
+            raise ValueError(f"guard horizon {self.horizon_ticks} ticks: expected 1..20")
+        if not 0 <= self.memory_ticks <= 50:
+            raise ValueError(f"guard memory {self.memory_ticks} ticks: expected 0..50")
+        if not 0.2 <= self.max_range_m <= 6.5:
+            raise ValueError(f"guard range {self.max_range_m} m: expected 0.2..6.5")
+        if not 0.0 < self.turn_deg_s <= 60.0:
+            raise ValueError(f"guard turn {self.turn_deg_s} deg/s: expected (0, 60]")
+
+
+def echo_points(sonar_m: npt.ArrayLike, max_range_m: float) -> FloatArray:
+    """Points, in the robot frame, that the readings below ``max_range_m`` stand for.
+
+    Args:
+        sonar_m: 16 ranges from the transducers on the rim, sonar 0 at the front.
+        max_range_m: the farthest reading kept.
+
+    Returns:
+        ``(n, 2)`` points, five across each kept cone.
+    """
+    r = np.asarray(sonar_m, dtype=np.float64)
+    near = r < max_range_m
+    bearing = _SONAR_BEARINGS[near]
+    ang = bearing[:, None] + _CONE_OFFSETS[None, :]
+    mx = BODY_RADIUS_M * np.cos(bearing)[:, None]
+    my = BODY_RADIUS_M * np.sin(bearing)[:, None]
+    px = mx + r[near, None] * np.cos(ang)
+    py = my + r[near, None] * np.sin(ang)
+    return np.stack([px.ravel(), py.ravel()], axis=1)
+
+
+def arc_positions(turns_deg_s: FloatArray, ticks: int, speed_m_s: float) -> FloatArray:
+    """Centre positions along the arc of each turn rate, robot frame.
+
+    Returns:
+        ``(len(turns), ticks * substeps, 2)``.
+    """
+    t = np.arange(1, ticks * _SUBSTEPS + 1) * (TICK_S / _SUBSTEPS)
+    w = np.radians(np.asarray(turns_deg_s, dtype=np.float64))[:, None]
+    straight = np.abs(w) < 1e-9
+    ws = np.where(straight, 1.0, w)
+    x = np.where(straight, speed_m_s * t, speed_m_s / ws * np.sin(ws * t))
+    y = np.where(straight, 0.0, speed_m_s / ws * (1.0 - np.cos(ws * t)))
+    return np.stack([x, y], axis=2)
+
+
+class CollisionGuard:
+    """Checks each chosen turn against the sonars and bends or overrides it.
+
+    Args:
+        turns_deg_s: the turn rates the policy may choose (the guard picks among them).
+        settings: margins and horizon.
+        speed_m_s: the task's forward speed.
+    """
+
+    def __init__(
+        self,
+        turns_deg_s: npt.ArrayLike,
+        settings: GuardSettings | None = None,
+        *,
+        speed_m_s: float = LINEAR_SPEED_M_S,
+    ) -> None:
+        self.settings = settings or GuardSettings()
+        self.turns = np.asarray(turns_deg_s, dtype=np.float64)
+        self.speed_m_s = speed_m_s
+        self._arcs = arc_positions(self.turns, self.settings.horizon_ticks, speed_m_s)
+        self._memory: deque[FloatArray] = deque(maxlen=self.settings.memory_ticks + 1)
+        self._spin = 0.0
+        #: Ticks on which the guard bent the chosen turn, and ticks it turned in place.
+        self.bent = 0
+        self.spun = 0
+
+    def reset(self) -> None:
+        """Forget the echoes (after a relocation: odometry no longer joins them)."""
+        self._memory.clear()
+        self._spin = 0.0
+
+    def _points(self, obs: Observation) -> FloatArray:
+        """This tick's echoes and the remembered ones, in the current robot frame."""
+        here = echo_points(obs.sonar_m, self.settings.max_range_m)
+        x, y, h = obs.pose.x, obs.pose.y, obs.pose.heading
+        c, s = math.cos(h), math.sin(h)
+        world = np.empty_like(here)
+        world[:, 0] = x + c * here[:, 0] - s * here[:, 1]
+        world[:, 1] = y + s * here[:, 0] + c * here[:, 1]
+        self._memory.append(world)
+        allp = np.concatenate(tuple(self._memory)) if len(self._memory) > 1 else world
+        dx = allp[:, 0] - x
+        dy = allp[:, 1] - y
+        return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
+
+    def clearances(self, points: FloatArray) -> FloatArray:
+        """Least gap between the body and any point along each turn's arc, metres."""
+        if len(points) == 0:
+            return np.full(len(self.turns), np.inf)
+        d = self._arcs[:, :, None, :] - points[None, None, :, :]
+        gap = np.sqrt((d * d).sum(axis=3)).min(axis=(1, 2)) - BODY_RADIUS_M
+        return np.asarray(gap, dtype=np.float64)
+
+    def check(self, obs: Observation, turn_deg_s: float) -> tuple[float, float]:
+        """The turn and speed to command for the policy's choice ``turn_deg_s``.
+
+        Returns:
+            ``(turn_deg_s, speed_m_s)``: the choice at the task's speed when its arc
+            is clear; else the nearest clear turn; else a turn in place (speed 0).
+        """
+        points = self._points(obs)
+        gaps = self.clearances(points)
+        # Clear: never within the margin, or, for a robot already inside it, never
+        # nearer than it is now (a turn that leads away is not blocked by what it
+        # leaves behind).
+        now = (
+            np.sqrt((points * points).sum(axis=1)).min() - BODY_RADIUS_M if len(points) else np.inf
+        )
+        clear = (gaps > self.settings.margin_m) | (gaps >= now)
+        i = int(np.argmin(np.abs(self.turns - turn_deg_s)))
+        if clear[i]:
+            self._spin = 0.0
+            return float(turn_deg_s), self.speed_m_s
+        if clear.any():
+            self._spin = 0.0
+            self.bent += 1
+            ok = np.flatnonzero(clear)
+            j = int(ok[np.argmin(np.abs(self.turns[ok] - turn_deg_s))])
+            return float(self.turns[j]), self.speed_m_s
+        self.spun += 1
+        if self._spin == 0.0:
+            # Away from the nearest echo; kept until a forward arc clears, so the
+            # robot does not rock between two sides.
+            nearest = points[int(np.argmin((points * points).sum(axis=1)))]
+            self._spin = -self.settings.turn_deg_s if nearest[1] > 0 else self.settings.turn_deg_s
+        return self._spin, 0.0

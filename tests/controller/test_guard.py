@@ -1,0 +1,161 @@
+"""The sonar collision guard: geometry, its choices, and the twin kept off a wall."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.clock import FastClock
+from controller.config import apply_flags, parse_config
+from controller.guard import (
+    BODY_RADIUS_M,
+    CollisionGuard,
+    GuardSettings,
+    arc_positions,
+    echo_points,
+)
+from controller.learner_api import ACTIONS_DEG_S
+from controller.loop import ControlLoop, TickRecord
+from drivers.base import LINEAR_SPEED_M_S, TICK_S, Observation, Pose
+from drivers.sim import SimDriver
+
+from .fakes import ConstantPolicy
+
+FAR_M = 6.48
+
+
+ORIGIN = Pose(0.0, 0.0, 0.0)
+
+
+def _obs(sonar: dict[int, float], pose: Pose = ORIGIN) -> Observation:
+    ranges = np.full(16, FAR_M)
+    for i, r in sonar.items():
+        ranges[i] = r
+    return Observation(ranges, np.zeros(20, dtype=bool), pose, 0.0)
+
+
+def test_a_reading_stands_for_points_across_its_cone_at_its_range() -> None:
+    pts = echo_points(_obs({0: 1.0, 4: 0.5, 8: 2.0}).sonar_m, max_range_m=1.5)
+    assert pts.shape == (10, 2)  # two readings kept (2.0 m is beyond range), five each
+    front = pts[:5]
+    # From the transducer on the rim, 1 m out, across +-12.5 deg of the axis.
+    mount = np.array([BODY_RADIUS_M, 0.0])
+    assert np.allclose(np.hypot(*(front - mount).T), 1.0)
+    assert np.allclose(front[2], [BODY_RADIUS_M + 1.0, 0.0])
+    angles = np.degrees(np.arctan2(*(front - mount).T[::-1]))
+    assert angles.min() == pytest.approx(-12.5) and angles.max() == pytest.approx(12.5)
+    left = pts[5:]
+    assert np.allclose(left[2], [0.0, BODY_RADIUS_M + 0.5], atol=1e-12)
+
+
+def test_arcs_follow_the_unicycle_at_the_task_speed() -> None:
+    arcs = arc_positions(np.array([0.0, 40.0]), ticks=2, speed_m_s=LINEAR_SPEED_M_S)
+    straight, left = arcs
+    assert np.allclose(straight[-1], [2 * TICK_S * LINEAR_SPEED_M_S, 0.0])
+    # Turning left at 40 deg/s: on the circle of radius v / w to the left of the start.
+    rho = LINEAR_SPEED_M_S / math.radians(40.0)
+    assert np.allclose(np.hypot(left[:, 0], left[:, 1] - rho), rho)
+    assert (left[:, 1] > 0).all()
+
+
+def test_a_clear_turn_is_commanded_as_chosen() -> None:
+    guard = CollisionGuard(ACTIONS_DEG_S)
+    # A wall on the right at wall-following distance does not touch any forward arc.
+    assert guard.check(_obs({12: 0.35, 11: 0.4, 13: 0.4}), -10.0) == (-10.0, LINEAR_SPEED_M_S)
+    assert guard.bent == guard.spun == 0
+
+
+def test_an_edge_close_on_the_right_bends_the_turn_to_the_nearest_clear_one() -> None:
+    guard = CollisionGuard(ACTIONS_DEG_S)
+    # An edge ahead and to the right, at the blanking distance: the hardest right turn
+    # would come within the margin, a gentler one does not; the guard takes the clear
+    # rate nearest the chosen one, not the hardest left.
+    obs = _obs({14: 0.15})
+    gaps = guard.clearances(echo_points(obs.sonar_m, 1.5))
+    margin = guard.settings.margin_m
+    assert gaps[0] < margin < gaps[-1]
+    turn, speed = guard.check(obs, -40.0)
+    assert speed == LINEAR_SPEED_M_S and -40.0 < turn < 40.0
+    clear = [a for a, g in zip(ACTIONS_DEG_S, gaps, strict=True) if g > margin]
+    assert turn == min(clear, key=lambda a: abs(a + 40.0))
+    assert guard.bent == 1
+
+
+def test_no_clear_arc_stops_and_turns_in_place_away_from_the_nearer_side() -> None:
+    guard = CollisionGuard(ACTIONS_DEG_S)
+    # A wall across the front, nearer on the left: turn in place to the right.
+    turn, speed = guard.check(_obs({15: 0.2, 0: 0.16, 1: 0.15, 2: 0.15}), 20.0)
+    assert speed == 0.0 and turn < 0.0
+    # The turn is kept while no arc clears, even if the nearer side swaps.
+    turn2, speed2 = guard.check(_obs({15: 0.15, 14: 0.15, 0: 0.16, 1: 0.2}), 20.0)
+    assert (turn2, speed2) == (turn, 0.0)
+    assert guard.spun == 2
+
+
+def test_an_edge_lost_inside_the_blanking_distance_is_remembered() -> None:
+    # Tick 1: an edge 0.4 m ahead of the rim. Tick 2: the robot has come 0.3 m closer
+    # and the edge is inside the transducer's blanking distance: it reads far away.
+    near = Pose(0.3, 0.0, 0.0)
+    remembering = CollisionGuard(ACTIONS_DEG_S)
+    remembering.check(_obs({0: 0.4}), 0.0)
+    turn, speed = remembering.check(_obs({}, near), 0.0)
+    assert (turn, speed) != (0.0, LINEAR_SPEED_M_S)
+    forgetful = CollisionGuard(ACTIONS_DEG_S, GuardSettings(memory_ticks=0))
+    forgetful.check(_obs({0: 0.4}), 0.0)
+    assert forgetful.check(_obs({}, near), 0.0) == (0.0, LINEAR_SPEED_M_S)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"margin_m": -0.1}, {"horizon_ticks": 0}, {"memory_ticks": 99}, {"turn_deg_s": 90.0}],
+)
+def test_settings_out_of_range_are_refused(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError, match="guard"):
+        GuardSettings(**bad)  # type: ignore[arg-type]
+
+
+async def test_the_guard_keeps_the_twin_off_a_wall_it_drives_straight_at() -> None:
+    # 1 m from the training room's east wall, facing it, a policy that never turns.
+    driver = SimDriver("training", seed=3, start=Pose(9.0, 3.0, 0.0))
+    twin = driver.twin
+    trace: list[TickRecord] = []
+    loop = ControlLoop(
+        driver,
+        FastClock(),
+        ConstantPolicy(0.0),
+        sinks=[trace.append],
+        max_ticks=120,
+        guard=CollisionGuard(ACTIONS_DEG_S),
+    )
+    async with driver:
+        stats = await loop.run()
+    assert twin.collisions == 0 and stats.bumper_stops == 0
+    assert stats.guard_stops + stats.guard_turns > 0
+    assert any("guard_stop" in r.events or "guard_turn" in r.events for r in trace)
+    # It did not just stop for good: it turned away and drove on.
+    assert twin.pose[0] < 9.0 and any(r.action_deg_s == 0.0 for r in trace[-10:])
+
+
+async def test_a_learner_is_never_guarded() -> None:
+    class Learner:
+        status = None
+
+        def act(self, obs: Observation) -> float:
+            return 0.0
+
+    driver = SimDriver("training", seed=3, start=Pose(9.0, 3.0, 0.0))
+    loop = ControlLoop(
+        driver, FastClock(), Learner(), max_ticks=60, guard=CollisionGuard(ACTIONS_DEG_S)
+    )
+    async with driver:
+        stats = await loop.run()
+    assert stats.guard_stops == stats.guard_turns == 0
+    assert driver.twin.collisions >= 1
+
+
+def test_the_robot_config_guards_by_default_and_can_be_told_not_to() -> None:
+    assert parse_config("", source="x").robot.guard is True
+    assert parse_config("[robot]\nguard = false\n", source="x").robot.guard is False
+    assert apply_flags(parse_config("", source="x"), {"no_guard": True}).robot.guard is False
