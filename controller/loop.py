@@ -14,6 +14,9 @@ the brain:
   run (:class:`RobotStuckError`). With backing
   off disabled the robot stays stopped and a contact that lasts ``stuck_after_ticks``
   ends the run;
+- with a ``guard``, a policy's turn is checked against the sonars before it is commanded
+  (:mod:`controller.guard`): bent to the nearest clear turn, or replaced by a stop and a
+  turn in place, when its arc would come too close to an echo; a learner's never is;
 - a body that reports its link down (``link_up`` False) is not acted on: stop once, wait,
   and end the run with a :class:`~drivers.base.DriverError` after ``link_timeout_s``;
 - a tick whose work is not done by the next tick's deadline (an overrun of more than one
