@@ -13,17 +13,17 @@ and when the body would come within ``margin_m`` of one it
    drive turns in place without sweeping anything: the body is round).
 
 An echo is a range along a cone, not a point, so each reading stands for points
-across its cone at that range (the cone's edges and axis), the way a reading is
+across its cone at that range (five, edge to edge), the way a reading is
 drawn on an occupancy grid. Echoes are kept for ``memory_ticks`` ticks, carried by
 odometry: the Polaroid module hears nothing within 0.15 m, so an edge the robot is
 about to touch reads as far away in the tick it matters, after reading near a moment
 before.
 
 It is not part of learning, which stays the paper's: the guard runs where a policy is
-driven (``evaluate --guard``, the control loop with ``guard`` in its config), and the
-policy alone is always measured beside it. Written here because it is twenty lines of
-geometry over this robot's own sonar layout; no kept library does this for a ring of
-16 transducers.
+driven (``evaluate --guard``; ``run``'s control loop, where ``[robot] guard`` is on by
+default), and the policy alone is always measured beside it. Written here because it is
+a few dozen lines of geometry over this robot's own sonar layout; no kept library does
+this for a ring of 16 transducers.
 """
 
 from __future__ import annotations
