@@ -103,6 +103,18 @@ def _job(job: Job) -> dict[str, Any]:
     return out
 
 
+def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
+    """Clean ticks and collisions over the 10-minute drives of the converged policies."""
+    return {
+        f"{prefix}_fraction_ok_mean": statistics.mean(t["fraction_ok"] for t in drives)
+        if drives
+        else None,
+        f"{prefix}_fraction_ok_min": min(t["fraction_ok"] for t in drives) if drives else None,
+        f"{prefix}_collisions_total": sum(t["collisions"] for t in drives) if drives else None,
+        f"{prefix}_runs_with_collision": sum(1 for t in drives if t["collisions"] > 0),
+    }
+
+
 def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
     conv = [r for r in runs if r["converged"]]
     lts = [r["learning_time_s"] for r in conv]
@@ -119,20 +131,10 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "max_learning_time_s": max(lts) if lts else None,
         "mean_wall_s": statistics.mean(r["wall_s"] for r in runs) if runs else None,
         "mean_generations": statistics.mean(r["generations"] for r in runs) if runs else None,
-        "test_fraction_ok_mean": statistics.mean(t["fraction_ok"] for t in tests)
-        if tests
-        else None,
-        "test_fraction_ok_min": min(t["fraction_ok"] for t in tests) if tests else None,
-        "test_collisions_total": sum(t["collisions"] for t in tests) if tests else None,
-        "test_runs_with_collision": sum(1 for t in tests if t["collisions"] > 0),
+        **_drive_stats("test", tests),
         "test_backoffs_total": sum(t.get("backoffs", 0) for t in tests) if tests else None,
         "test_runs_stuck": sum(1 for t in tests if t.get("stuck_ticks", 0) > 0),
-        "guarded_test_fraction_ok_mean": statistics.mean(t["fraction_ok"] for t in guarded)
-        if guarded
-        else None,
-        "guarded_test_fraction_ok_min": min(t["fraction_ok"] for t in guarded) if guarded else None,
-        "guarded_test_collisions_total": sum(t["collisions"] for t in guarded) if guarded else None,
-        "guarded_test_runs_with_collision": sum(1 for t in guarded if t["collisions"] > 0),
+        **_drive_stats("guarded_test", guarded),
         "redrive_windows": windows,
         "redrive_pass_fraction": sum(d["passed"] for d in redrives) / windows if windows else None,
         "redrive_runs_passing_half": sum(1 for d in redrives if 2 * d["passed"] >= d["windows"]),

@@ -35,13 +35,14 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from drivers.base import LINEAR_SPEED_M_S, TICK_S, Observation
+from controller.tasks import SONAR_RING_RADIUS_M
+from drivers.base import LINEAR_SPEED_M_S, N_SONARS, SONAR_SPACING_DEG, TICK_S, Observation
 
 FloatArray = npt.NDArray[np.float64]
 
-N_SONARS = 16
-BODY_RADIUS_M = 0.225  # Nomad 200: 18 in diameter; the sonars sit on the rim
-_SONAR_BEARINGS = np.radians(np.arange(N_SONARS) * 22.5)
+# The transducers sit on the rim of the round body: its radius is the ring's.
+BODY_RADIUS_M = SONAR_RING_RADIUS_M
+_SONAR_BEARINGS = np.radians(np.arange(N_SONARS) * SONAR_SPACING_DEG)
 _CONE_OFFSETS = np.radians(np.array([-12.5, -6.25, 0.0, 6.25, 12.5]))
 _SUBSTEPS = 3  # positions checked per tick of arc: 5 cm apart at 15.24 cm/s
 

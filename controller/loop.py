@@ -475,11 +475,12 @@ class ControlLoop:
         assert self.guard is not None
         if decision != decision:  # NaN
             raise ValueError(f"the brain chose a turn rate of {decision!r} deg/s")
-        turn, speed = self.guard.check(obs, clip_turn(decision))
+        chosen = clip_turn(decision)
+        turn, speed = self.guard.check(obs, chosen)
         if speed == 0.0:
             events.append("guard_stop")
             self.stats.guard_stops += 1
-        elif turn != clip_turn(decision):
+        elif turn != chosen:
             events.append("guard_turn")
             self.stats.guard_turns += 1
         await self.driver.command(turn, speed_m_s=speed)
