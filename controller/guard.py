@@ -14,10 +14,14 @@ and when the body would come within ``margin_m`` of one it
 
 An echo is a range along a cone, not a point, so each reading stands for points
 across its cone at that range (five, edge to edge), the way a reading is
-drawn on an occupancy grid. Echoes are kept for ``memory_ticks`` ticks, carried by
-odometry: the Polaroid module hears nothing within 0.15 m, so an edge the robot is
-about to touch reads as far away in the tick it matters, after reading near a moment
-before.
+drawn on an occupancy grid. A reading at the module's least range says only that
+something is within the blanking distance, so its points are put on the rim: a wall
+the robot is sliding along at 2 cm reads the same as one at 15 cm. Echoes are kept,
+carried by odometry, until the robot has driven ``memory_m`` past them (at most
+``memory_ticks`` ticks): near the body the cones leave gaps between them, so an edge
+the robot is about to touch reads as far away in the tick it matters, after reading
+near a little way back. Distance, not time, decides, so a turn in place forgets
+nothing it has not driven past.
 
 It is not part of learning, which stays the paper's: the guard runs where a policy is
 driven (``evaluate --guard``; ``run``'s control loop, where ``[robot] guard`` is on by
@@ -36,7 +40,14 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.tasks import SONAR_RING_RADIUS_M
-from drivers.base import LINEAR_SPEED_M_S, N_SONARS, SONAR_SPACING_DEG, TICK_S, Observation
+from drivers.base import (
+    LINEAR_SPEED_M_S,
+    N_SONARS,
+    SONAR_MIN_M,
+    SONAR_SPACING_DEG,
+    TICK_S,
+    Observation,
+)
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -45,6 +56,8 @@ BODY_RADIUS_M = SONAR_RING_RADIUS_M
 _SONAR_BEARINGS = np.radians(np.arange(N_SONARS) * SONAR_SPACING_DEG)
 _CONE_OFFSETS = np.radians(np.array([-12.5, -6.25, 0.0, 6.25, 12.5]))
 _SUBSTEPS = 3  # positions checked per tick of arc: 5 cm apart at 15.24 cm/s
+# Readings up to here are the module's least (6 in, whole inches) and stand for "nearer".
+_FLOOR_M = SONAR_MIN_M + 0.0254 / 2
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,14 +68,17 @@ class GuardSettings:
         margin_m: clearance kept between the body and any echo.
         horizon_ticks: ticks of the chosen arc checked ahead (one to act on, one of
             slack for the tick the next decision needs).
-        memory_ticks: earlier ticks whose echoes are kept (odometry-carried).
+        memory_m: echoes are kept (odometry-carried) until the robot has driven this
+            far since they were heard.
+        memory_ticks: and for at most this many earlier ticks (odometry drifts).
         max_range_m: readings beyond this are not obstacles for the guard.
         turn_deg_s: turn rate of a turn in place.
     """
 
     margin_m: float = 0.08
     horizon_ticks: int = 2
-    memory_ticks: int = 4
+    memory_m: float = 0.3
+    memory_ticks: int = 20
     max_range_m: float = 1.5
     turn_deg_s: float = 40.0
 
@@ -71,6 +87,8 @@ class GuardSettings:
             raise ValueError(f"guard margin {self.margin_m} m: expected 0..0.5")
         if not 1 <= self.horizon_ticks <= 20:
             raise ValueError(f"guard horizon {self.horizon_ticks} ticks: expected 1..20")
+        if not 0.0 <= self.memory_m <= 2.0:
+            raise ValueError(f"guard memory {self.memory_m} m: expected 0..2")
         if not 0 <= self.memory_ticks <= 50:
             raise ValueError(f"guard memory {self.memory_ticks} ticks: expected 0..50")
         if not 0.2 <= self.max_range_m <= 6.5:
@@ -82,6 +100,8 @@ class GuardSettings:
 def echo_points(sonar_m: npt.ArrayLike, max_range_m: float) -> FloatArray:
     """Points, in the robot frame, that the readings below ``max_range_m`` stand for.
 
+    A reading at the module's least range stands for points on the rim.
+
     Args:
         sonar_m: 16 ranges from the transducers on the rim, sonar 0 at the front.
         max_range_m: the farthest reading kept.
@@ -91,6 +111,8 @@ def echo_points(sonar_m: npt.ArrayLike, max_range_m: float) -> FloatArray:
     """
     r = np.asarray(sonar_m, dtype=np.float64)
     near = r < max_range_m
+    # "Within the blanking distance": as near as the rim itself, for all the guard knows.
+    r = np.where(r <= _FLOOR_M, 0.0, r)
     bearing = _SONAR_BEARINGS[near]
     ang = bearing[:, None] + _CONE_OFFSETS[None, :]
     mx = BODY_RADIUS_M * np.cos(bearing)[:, None]
@@ -135,7 +157,14 @@ class CollisionGuard:
         self.turns = np.asarray(turns_deg_s, dtype=np.float64)
         self.speed_m_s = speed_m_s
         self._arcs = arc_positions(self.turns, self.settings.horizon_ticks, speed_m_s)
-        self._memory: deque[FloatArray] = deque(maxlen=self.settings.memory_ticks + 1)
+        # Echoes farther than this from the centre are clear of every arc by more than
+        # the margin: dropped before the arc distances, which they cannot change.
+        reach = float(np.sqrt((self._arcs * self._arcs).sum(axis=2)).max())
+        self._near_m = reach + BODY_RADIUS_M + self.settings.margin_m
+        # (odometer reading when heard, world points), newest last.
+        self._memory: deque[tuple[float, FloatArray]] = deque(maxlen=self.settings.memory_ticks + 1)
+        self._odometer_m = 0.0
+        self._last_xy: tuple[float, float] | None = None
         self._spin = 0.0
         #: Ticks on which the guard bent the chosen turn, and ticks it turned in place.
         self.bent = 0
@@ -144,18 +173,24 @@ class CollisionGuard:
     def reset(self) -> None:
         """Forget the echoes (after a relocation: odometry no longer joins them)."""
         self._memory.clear()
+        self._last_xy = None
         self._spin = 0.0
 
     def _points(self, obs: Observation) -> FloatArray:
         """This tick's echoes and the remembered ones, in the current robot frame."""
         here = echo_points(obs.sonar_m, self.settings.max_range_m)
         x, y, h = obs.pose.x, obs.pose.y, obs.pose.heading
+        if self._last_xy is not None:
+            self._odometer_m += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
+        self._last_xy = (x, y)
         c, s = math.cos(h), math.sin(h)
         world = np.empty_like(here)
         world[:, 0] = x + c * here[:, 0] - s * here[:, 1]
         world[:, 1] = y + s * here[:, 0] + c * here[:, 1]
-        self._memory.append(world)
-        allp = np.concatenate(tuple(self._memory)) if len(self._memory) > 1 else world
+        self._memory.append((self._odometer_m, world))
+        since = self._odometer_m - self.settings.memory_m
+        kept = [w for heard, w in self._memory if heard >= since]
+        allp = np.concatenate(kept) if len(kept) > 1 else world
         dx = allp[:, 0] - x
         dy = allp[:, 1] - y
         return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
@@ -176,6 +211,7 @@ class CollisionGuard:
             is clear; else the nearest clear turn; else a turn in place (speed 0).
         """
         points = self._points(obs)
+        points = points[(points * points).sum(axis=1) <= self._near_m**2]
         gaps = self.clearances(points)
         # Clear: never within the margin, or, for a robot already inside it, never
         # nearer than it is now (a turn that leads away is not blocked by what it

@@ -25,6 +25,9 @@ from sim.errors import NomadLearnError
 N_SONARS = 16
 N_BUMPERS = 20
 SONAR_SPACING_DEG = 22.5
+# The Polaroid module's blanking distance: no reading is nearer, so a reading at it (6 in,
+# the least the range byte carries) says only that something is within it.
+SONAR_MIN_M = 0.15
 BUMPER_SPACING_DEG = 360.0 / N_BUMPERS  # switch k at k x 18 degrees CCW from the front
 # Switches wholly behind the robot's centre line (|bearing| > 90 deg): what a backwards
 # motion can press into. The two at +-90 deg lie beside it, slid along either way.

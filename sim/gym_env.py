@@ -26,9 +26,10 @@ import numpy as np
 import numpy.typing as npt
 from gymnasium import spaces
 
+from drivers.base import SONAR_MIN_M
 from sim.maps import MapSpec, load_map
 from sim.sensing import right_wall_distance_from_sonar
-from sim.sonar import N_SONARS, SONAR_MIN_M
+from sim.sonar import N_SONARS
 from sim.twin import Twin
 
 ACTIONS_DEG_S = np.linspace(-40.0, 40.0, 9)

@@ -35,6 +35,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from drivers.base import SONAR_MIN_M
 from sim import _kernels
 
 N_SONARS = 16
@@ -43,7 +44,6 @@ SONAR_MOUNT_M = 0.225  # transducers sit on the body's rim
 SONAR_CONE_DEG = 25.0
 RAYS_PER_CONE = 5
 SPECULAR_LIMIT_DEG = 22.5
-SONAR_MIN_M = 0.15  # the Polaroid module's blanking distance
 SONAR_MAX_M = 6.48  # 255 in: the range byte's limit
 INCH_M = 0.0254
 NOISE_FRACTION = 0.01  # one standard deviation, relative to the range

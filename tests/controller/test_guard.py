@@ -27,6 +27,9 @@ FAR_M = 6.48
 
 
 ORIGIN = Pose(0.0, 0.0, 0.0)
+# A margin wide enough that echoes a little beyond the module's floor (which stands for
+# the rim) already block the sharper arcs, so the choices are seen at whole-inch ranges.
+WIDE = GuardSettings(margin_m=0.12)
 
 
 def _obs(sonar: dict[int, float], pose: Pose = ORIGIN) -> Observation:
@@ -68,11 +71,11 @@ def test_a_clear_turn_is_commanded_as_chosen() -> None:
 
 
 def test_an_edge_close_on_the_right_bends_the_turn_to_the_nearest_clear_one() -> None:
-    guard = CollisionGuard(ACTIONS_DEG_S)
-    # An edge ahead and to the right, at the blanking distance: the hardest right turn
-    # would come within the margin, a gentler one does not; the guard takes the clear
-    # rate nearest the chosen one, not the hardest left.
-    obs = _obs({14: 0.15})
+    guard = CollisionGuard(ACTIONS_DEG_S, WIDE)
+    # An edge ahead and to the right, 20 cm off: the hardest right turn would come
+    # within the margin, a gentler one does not; the guard takes the clear rate
+    # nearest the chosen one, not the hardest left.
+    obs = _obs({14: 0.2})
     gaps = guard.clearances(echo_points(obs.sonar_m, 1.5))
     margin = guard.settings.margin_m
     assert gaps[0] < margin < gaps[-1]
@@ -84,12 +87,12 @@ def test_an_edge_close_on_the_right_bends_the_turn_to_the_nearest_clear_one() ->
 
 
 def test_no_clear_arc_stops_and_turns_in_place_away_from_the_nearer_side() -> None:
-    guard = CollisionGuard(ACTIONS_DEG_S)
+    guard = CollisionGuard(ACTIONS_DEG_S, WIDE)
     # A wall across the front, nearer on the left: turn in place to the right.
-    turn, speed = guard.check(_obs({15: 0.2, 0: 0.16, 1: 0.15, 2: 0.15}), 20.0)
+    turn, speed = guard.check(_obs({15: 0.25, 0: 0.22, 1: 0.18, 2: 0.18}), 20.0)
     assert speed == 0.0 and turn < 0.0
     # The turn is kept while no arc clears, even if the nearer side swaps.
-    turn2, speed2 = guard.check(_obs({15: 0.15, 14: 0.15, 0: 0.16, 1: 0.2}), 20.0)
+    turn2, speed2 = guard.check(_obs({15: 0.18, 14: 0.18, 0: 0.22, 1: 0.25}), 20.0)
     assert (turn2, speed2) == (turn, 0.0)
     assert guard.spun == 2
 
@@ -102,14 +105,49 @@ def test_an_edge_lost_inside_the_blanking_distance_is_remembered() -> None:
     remembering.check(_obs({0: 0.4}), 0.0)
     turn, speed = remembering.check(_obs({}, near), 0.0)
     assert (turn, speed) != (0.0, LINEAR_SPEED_M_S)
-    forgetful = CollisionGuard(ACTIONS_DEG_S, GuardSettings(memory_ticks=0))
-    forgetful.check(_obs({0: 0.4}), 0.0)
-    assert forgetful.check(_obs({}, near), 0.0) == (0.0, LINEAR_SPEED_M_S)
+    for settings in (GuardSettings(memory_ticks=0), GuardSettings(memory_m=0.0)):
+        forgetful = CollisionGuard(ACTIONS_DEG_S, settings)
+        forgetful.check(_obs({0: 0.4}), 0.0)
+        assert forgetful.check(_obs({}, near), 0.0) == (0.0, LINEAR_SPEED_M_S)
+
+
+def test_echoes_are_forgotten_by_distance_driven_not_by_ticks_turning_in_place() -> None:
+    # An edge 0.3 m ahead of the rim, then ten ticks turning in place (no distance
+    # driven, more ticks than a time-based memory would keep): still there.
+    guard = CollisionGuard(ACTIONS_DEG_S, GuardSettings(memory_m=0.3, memory_ticks=20))
+    guard.check(_obs({0: 0.3}), 0.0)
+    for _ in range(10):
+        guard.check(_obs({}), 0.0)
+    kept = guard._points(_obs({}))
+    assert len(kept) == 5 and np.allclose(kept[2], [BODY_RADIUS_M + 0.3, 0.0])
+    # Driven 0.35 m on (past memory_m), the old echo is dropped.
+    guard.check(_obs({}, Pose(0.2, 0.0, 0.0)), 0.0)
+    assert len(guard._points(_obs({}, Pose(0.35, 0.0, 0.0)))) == 0
+
+
+def test_a_reading_at_the_module_floor_stands_for_points_on_the_rim() -> None:
+    # 6 in, the least reading: the wall may be anywhere nearer, so the guard puts it
+    # on the body; one inch more is a range like any other.
+    on_rim = echo_points(_obs({12: 6 * 0.0254}).sonar_m, max_range_m=1.5)
+    assert np.allclose(np.hypot(*on_rim.T), BODY_RADIUS_M)
+    beyond = echo_points(_obs({12: 7 * 0.0254}).sonar_m, max_range_m=1.5)
+    assert np.allclose(beyond[2], [0.0, -(BODY_RADIUS_M + 7 * 0.0254)], atol=1e-12)
+    # Sliding along such a wall on the right, the guard leaves it rather than drive on
+    # or turn into it.
+    guard = CollisionGuard(ACTIONS_DEG_S)
+    turn, speed = guard.check(_obs({11: 0.1524, 12: 0.1524, 13: 0.1524}), -10.0)
+    assert turn > 0.0 or speed == 0.0
 
 
 @pytest.mark.parametrize(
     "bad",
-    [{"margin_m": -0.1}, {"horizon_ticks": 0}, {"memory_ticks": 99}, {"turn_deg_s": 90.0}],
+    [
+        {"margin_m": -0.1},
+        {"horizon_ticks": 0},
+        {"memory_m": -0.1},
+        {"memory_ticks": 99},
+        {"turn_deg_s": 90.0},
+    ],
 )
 def test_settings_out_of_range_are_refused(bad: dict[str, float]) -> None:
     with pytest.raises(ValueError, match="guard"):
@@ -120,12 +158,12 @@ async def test_the_guard_keeps_the_twin_off_a_wall_it_drives_straight_at() -> No
     # 1 m from the training room's east wall, facing it, a policy that never turns.
     driver = SimDriver("training", seed=3, start=Pose(9.0, 3.0, 0.0))
     twin = driver.twin
-    trace: list[TickRecord] = []
+    trace: list[tuple[TickRecord, tuple[float, float]]] = []
     loop = ControlLoop(
         driver,
         FastClock(),
         ConstantPolicy(0.0),
-        sinks=[trace.append],
+        sinks=[lambda r: trace.append((r, (twin.pose[0], twin.pose[1])))],
         max_ticks=120,
         guard=CollisionGuard(ACTIONS_DEG_S),
     )
@@ -133,9 +171,12 @@ async def test_the_guard_keeps_the_twin_off_a_wall_it_drives_straight_at() -> No
         stats = await loop.run()
     assert twin.collisions == 0 and stats.bumper_stops == 0
     assert stats.guard_stops + stats.guard_turns > 0
-    assert any("guard_stop" in r.events or "guard_turn" in r.events for r in trace)
-    # It did not just stop for good: it turned away and drove on.
-    assert twin.pose[0] < 9.0 and any(r.action_deg_s == 0.0 for r in trace[-10:])
+    acted = {"guard_stop", "guard_turn"}
+    first = next(i for i, (r, _) in enumerate(trace) if acted & set(r.events))
+    # It did not just stop for good: it turned away and drove on, metres of it.
+    xy = np.array([p for _, p in trace[first:]])
+    assert np.hypot(*np.diff(xy, axis=0).T).sum() > 1.5
+    assert any(r.action_deg_s == 0.0 for r, _ in trace[-10:])
 
 
 async def test_a_learner_is_never_guarded() -> None:
