@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.clock import FastClock
 from controller.config import apply_flags, parse_config
@@ -105,8 +107,8 @@ def test_an_edge_lost_inside_the_blanking_distance_is_remembered() -> None:
     remembering.check(_obs({0: 0.4}), 0.0)
     turn, speed = remembering.check(_obs({}, near), 0.0)
     assert (turn, speed) != (0.0, LINEAR_SPEED_M_S)
-    for settings in (GuardSettings(memory_ticks=0), GuardSettings(memory_m=0.0)):
-        forgetful = CollisionGuard(ACTIONS_DEG_S, settings)
+    for forget in (GuardSettings(memory_ticks=0), GuardSettings(memory_m=0.0)):
+        forgetful = CollisionGuard(ACTIONS_DEG_S, forget)
         forgetful.check(_obs({0: 0.4}), 0.0)
         assert forgetful.check(_obs({}, near), 0.0) == (0.0, LINEAR_SPEED_M_S)
 
@@ -200,3 +202,24 @@ def test_the_robot_config_guards_by_default_and_can_be_told_not_to() -> None:
     assert parse_config("", source="x").robot.guard is True
     assert parse_config("[robot]\nguard = false\n", source="x").robot.guard is False
     assert apply_flags(parse_config("", source="x"), {"no_guard": True}).robot.guard is False
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    ranges=st.lists(st.floats(0.1524, 2.0), min_size=3 * 16, max_size=3 * 16),
+    turns=st.lists(st.sampled_from([float(a) for a in ACTIONS_DEG_S]), min_size=3, max_size=3),
+)
+def test_dropping_far_echoes_changes_no_choice(ranges: list[float], turns: list[float]) -> None:
+    # The guard drops echoes beyond its arcs' reach plus the margin before measuring
+    # gaps; one that keeps every echo must choose the same, tick after tick.
+    fast = CollisionGuard(ACTIONS_DEG_S)
+    full = CollisionGuard(ACTIONS_DEG_S)
+    full._near_m = math.inf
+    for k, turn in enumerate(turns):
+        obs = Observation(
+            np.array(ranges[16 * k : 16 * (k + 1)]),
+            np.zeros(20, dtype=bool),
+            Pose(0.03 * k, 0.0, 0.1 * k),
+            0.0,
+        )
+        assert fast.check(obs, turn) == full.check(obs, turn)
