@@ -9,8 +9,10 @@ and when the body would come within ``margin_m`` of one it
 1. takes the turn rate nearest the chosen one whose arc stays clear (never within the
    margin, or never nearer than the robot already is; the policy's
    choice bent as little as will do), or, when no forward arc is clear,
-2. stops and turns in place, away from the nearer echoes, until one is (a synchro
-   drive turns in place without sweeping anything: the body is round).
+2. stops and turns in place until one is (a synchro drive turns in place without
+   sweeping anything: the body is round): for a policy that follows a wall on one side,
+   towards the other side, so the wall stays where the policy's states see it; else
+   away from the nearer echoes.
 
 An echo is a range along a cone, not a point, so each reading stands for points
 across its cone at that range (five, edge to edge), the way a reading is
@@ -144,6 +146,9 @@ class CollisionGuard:
         turns_deg_s: the turn rates the policy may choose (the guard picks among them).
         settings: margins and horizon.
         speed_m_s: the task's forward speed.
+        wall_side: the side the policy keeps its wall on (``"right"`` or ``"left"``,
+            :func:`controller.tasks.followed_wall_side`): a turn in place goes the
+            other way. None: away from the nearer echoes.
     """
 
     def __init__(
@@ -152,8 +157,12 @@ class CollisionGuard:
         settings: GuardSettings | None = None,
         *,
         speed_m_s: float = LINEAR_SPEED_M_S,
+        wall_side: str | None = None,
     ) -> None:
+        if wall_side not in (None, "right", "left"):
+            raise ValueError(f"guard wall side {wall_side!r}: expected 'right', 'left' or None")
         self.settings = settings or GuardSettings()
+        self.wall_side = wall_side
         self.turns = np.asarray(turns_deg_s, dtype=np.float64)
         self.speed_m_s = speed_m_s
         self._arcs = arc_positions(self.turns, self.settings.horizon_ticks, speed_m_s)
@@ -232,8 +241,14 @@ class CollisionGuard:
             return float(self.turns[j]), self.speed_m_s
         self.spun += 1
         if self._spin == 0.0:
-            # Away from the nearest echo; kept until a forward arc clears, so the
-            # robot does not rock between two sides.
-            nearest = points[int(np.argmin((points * points).sum(axis=1)))]
-            self._spin = -self.settings.turn_deg_s if nearest[1] > 0 else self.settings.turn_deg_s
+            # Kept until a forward arc clears, so the robot does not rock between two
+            # sides. A wall follower turns away from its wall's side (left, for a wall
+            # on the right): turned the other way, the wall would end up on the side
+            # its states do not look at, and the policy, facing open floor, loses it.
+            if self.wall_side is not None:
+                left = self.wall_side == "right"
+            else:
+                nearest = points[int(np.argmin((points * points).sum(axis=1)))]
+                left = bool(nearest[1] <= 0)
+            self._spin = self.settings.turn_deg_s if left else -self.settings.turn_deg_s
         return self._spin, 0.0

@@ -53,6 +53,11 @@ class TaskSettings:
     door_beyond_m: float = 1.0
 
 
+def followed_wall_side(task: str) -> str | None:
+    """The side a task keeps a wall on: ``"right"`` for wall following, else None."""
+    return "right" if task == WALL_FOLLOWING else None
+
+
 def right_wall_distance_m(sonar_m: npt.NDArray[np.float64]) -> float:
     """Distance from the robot centre to the wall on its right, from the sonars."""
     return SONAR_RING_RADIUS_M + float(np.min(np.asarray(sonar_m)[list(RIGHT_SONARS)]))

@@ -35,7 +35,13 @@ from controller.perception import Perception
 from controller.policy_file import PolicyFile, PolicyFileError, load_policy, save_policy
 from controller.policy_runtime import GreedyPolicy
 from controller.recovery import BackOff, BackOffSettings, Outcome
-from controller.tasks import DOOR_TRAVERSAL, WALL_FOLLOWING, DoorGeometry, TaskMonitor
+from controller.tasks import (
+    DOOR_TRAVERSAL,
+    WALL_FOLLOWING,
+    DoorGeometry,
+    TaskMonitor,
+    followed_wall_side,
+)
 from drivers.base import TICK_S, Pose
 from drivers.sim import SimDriver
 from sim.maps import MapSpec, load_map
@@ -376,7 +382,11 @@ def evaluate_policy(
     does in a control loop configured with one.
     """
     policy = GreedyPolicy(pf)
-    guarding = CollisionGuard(pf.actions_deg_s, guard) if guard is not None else None
+    guarding = (
+        CollisionGuard(pf.actions_deg_s, guard, wall_side=followed_wall_side(pf.task))
+        if guard is not None
+        else None
+    )
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
     drv = SimDriver(map_spec, start=Pose.from_deg(x, y, h), rng=_twin_seed(10_000 + seed))
     door = _door_for(pf, map_spec)

@@ -238,7 +238,7 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 reward_fn=reward_fn,
                 stop_when=stop_when,
                 link_timeout_s=config.driver.link_timeout_s,
-                guard=CollisionGuard(ACTIONS_DEG_S) if config.robot.guard else None,
+                guard=_make_guard(config, brain),
             )
             if deployment is not None:
                 deployment.attach(loop)
@@ -349,6 +349,18 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
         extra={"event": "policy", "policy_id": pf.policy_id},
     )
     return GreedyPolicy(pf), None, None, reward_fn
+
+
+def _make_guard(config: Config, brain: Any) -> CollisionGuard | None:
+    """The collision guard for the policy the loop runs (or a deployment swaps in)."""
+    if not config.robot.guard:
+        return None
+    from controller.tasks import followed_wall_side
+
+    pf = getattr(brain, "policy_file", None)
+    task = pf.task if pf is not None else config.learn.task
+    turns = pf.actions_deg_s if pf is not None else ACTIONS_DEG_S
+    return CollisionGuard(turns, wall_side=None if task is None else followed_wall_side(task))
 
 
 def _map_spec(config: Config) -> Any:

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.clock import FastClock
+from controller.commands.run import _make_guard
 from controller.config import apply_flags, parse_config
 from controller.guard import (
     BODY_RADIUS_M,
@@ -20,10 +21,13 @@ from controller.guard import (
 )
 from controller.learner_api import ACTIONS_DEG_S
 from controller.loop import ControlLoop, TickRecord
+from controller.policy_file import policy_from_bytes
+from controller.policy_runtime import GreedyPolicy
+from controller.tasks import followed_wall_side
 from drivers.base import LINEAR_SPEED_M_S, TICK_S, Observation, Pose
 from drivers.sim import SimDriver
 
-from .fakes import ConstantPolicy
+from .fakes import ConstantPolicy, perception_model, turning_policy
 
 FAR_M = 6.48
 
@@ -97,6 +101,34 @@ def test_no_clear_arc_stops_and_turns_in_place_away_from_the_nearer_side() -> No
     turn2, speed2 = guard.check(_obs({15: 0.18, 14: 0.18, 0: 0.22, 1: 0.25}), 20.0)
     assert (turn2, speed2) == (turn, 0.0)
     assert guard.spun == 2
+
+
+def test_a_wall_follower_turns_in_place_away_from_its_wall_side() -> None:
+    # The same wall across the front, nearer on the left, where the rule for no side
+    # turns right: a policy that keeps its wall on the right turns left (the wall stays
+    # on its right, where its states look), one that keeps it on the left turns right.
+    blocked = {15: 0.25, 0: 0.22, 1: 0.18, 2: 0.18}
+    turns = {
+        side: CollisionGuard(ACTIONS_DEG_S, WIDE, wall_side=side).check(_obs(blocked), 0.0)
+        for side in (None, "right", "left")
+    }
+    assert turns[None][0] < 0.0 and turns["right"][0] > 0.0 and turns["left"][0] < 0.0
+    assert all(speed == 0.0 for _, speed in turns.values())
+    assert followed_wall_side("wall-following") == "right"
+    assert followed_wall_side("door-traversal") is None
+    with pytest.raises(ValueError, match="wall side"):
+        CollisionGuard(ACTIONS_DEG_S, wall_side="behind")
+
+
+def test_the_run_command_guards_a_policy_by_its_own_task_and_turn_rates() -> None:
+    actions = (-40.0, 0.0, 40.0)
+    for task, side in (("wall-following", "right"), ("door-traversal", None)):
+        pf = policy_from_bytes(turning_policy(perception_model(), 0.0, actions, task))
+        guard = _make_guard(parse_config("", source="x"), GreedyPolicy(pf))
+        assert guard is not None and guard.wall_side == side
+        assert list(guard.turns) == list(actions)
+    off = parse_config("[robot]\nguard = false\n", source="x")
+    assert _make_guard(off, GreedyPolicy(pf)) is None
 
 
 def test_an_edge_lost_inside_the_blanking_distance_is_remembered() -> None:
