@@ -65,6 +65,9 @@ async def test_deploy_command_exit_codes_against_the_daemon(
                 "r5",
                 "--trust",
                 str(tmp_path / "op" / "deploy.pub"),
+                # The policies alone: a circling policy beside a wall, its turns bent away
+                # from it by the guard, can pass for a wall follower in the health window.
+                "--no-guard",
             ],
             env=env,
             stdout=subprocess.DEVNULL,
