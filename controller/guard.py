@@ -44,6 +44,7 @@ import numpy.typing as npt
 from controller.tasks import SONAR_RING_RADIUS_M
 from drivers.base import (
     LINEAR_SPEED_M_S,
+    MAX_TURN_DEG_S,
     N_SONARS,
     SONAR_MIN_M,
     SONAR_SPACING_DEG,
@@ -95,8 +96,8 @@ class GuardSettings:
             raise ValueError(f"guard memory {self.memory_ticks} ticks: expected 0..50")
         if not 0.2 <= self.max_range_m <= 6.5:
             raise ValueError(f"guard range {self.max_range_m} m: expected 0.2..6.5")
-        if not 0.0 < self.turn_deg_s <= 60.0:
-            raise ValueError(f"guard turn {self.turn_deg_s} deg/s: expected (0, 60]")
+        if not 0.0 < self.turn_deg_s <= MAX_TURN_DEG_S:
+            raise ValueError(f"guard turn {self.turn_deg_s} deg/s: expected (0, {MAX_TURN_DEG_S}]")
 
 
 def echo_points(sonar_m: npt.ArrayLike, max_range_m: float) -> FloatArray:
@@ -220,14 +221,14 @@ class CollisionGuard:
             is clear; else the nearest clear turn; else a turn in place (speed 0).
         """
         points = self._points(obs)
-        points = points[(points * points).sum(axis=1) <= self._near_m**2]
+        d2 = (points * points).sum(axis=1)
+        near = d2 <= self._near_m**2
+        points, d2 = points[near], d2[near]
         gaps = self.clearances(points)
         # Clear: never within the margin, or, for a robot already inside it, never
         # nearer than it is now (a turn that leads away is not blocked by what it
         # leaves behind).
-        now = (
-            np.sqrt((points * points).sum(axis=1)).min() - BODY_RADIUS_M if len(points) else np.inf
-        )
+        now = math.sqrt(d2.min()) - BODY_RADIUS_M if len(points) else math.inf
         clear = (gaps > self.settings.margin_m) | (gaps >= now)
         i = int(np.argmin(np.abs(self.turns - turn_deg_s)))
         if clear[i]:
@@ -248,7 +249,7 @@ class CollisionGuard:
             if self.wall_side is not None:
                 left = self.wall_side == "right"
             else:
-                nearest = points[int(np.argmin((points * points).sum(axis=1)))]
+                nearest = points[int(np.argmin(d2))]
                 left = bool(nearest[1] <= 0)
             self._spin = self.settings.turn_deg_s if left else -self.settings.turn_deg_s
         return self._spin, 0.0

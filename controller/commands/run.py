@@ -28,6 +28,7 @@ from controller.clock import Clock, FastClock, RealClock
 from controller.config import Config, ConfigError, describe, resolve
 from controller.guard import CollisionGuard
 from controller.learner_api import ACTIONS_DEG_S
+from controller.tasks import followed_wall_side
 
 if TYPE_CHECKING:
     from controller.loop import ControlLoop, LoopStats, TickRecord
@@ -355,8 +356,6 @@ def _make_guard(config: Config, brain: Any) -> CollisionGuard | None:
     """The collision guard for the policy the loop runs (or a deployment swaps in)."""
     if not config.robot.guard:
         return None
-    from controller.tasks import followed_wall_side
-
     pf = getattr(brain, "policy_file", None)
     task = pf.task if pf is not None else config.learn.task
     turns = pf.actions_deg_s if pf is not None else ACTIONS_DEG_S
