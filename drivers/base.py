@@ -20,7 +20,7 @@ from typing import Self
 import numpy as np
 import numpy.typing as npt
 
-from sim.errors import NomadLearnError
+from drivers.errors import NomadLearnError
 
 N_SONARS = 16
 N_BUMPERS = 20

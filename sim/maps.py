@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from sim.errors import NomadLearnError
+from drivers.errors import NomadLearnError
 
 BUILTIN_MAPS = ("training", "test", "corridor", "door", "room", "training-joined")
 

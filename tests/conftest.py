@@ -27,7 +27,7 @@ import aiomqtt
 import msgpack
 import pytest
 
-from controller.mqtt_link import MqttSettings
+from controller.fleet.mqtt_link import MqttSettings
 
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED_ACL = REPO / "deploy" / "mosquitto" / "acl"

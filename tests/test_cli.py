@@ -2,7 +2,7 @@
 
 import pytest
 
-from controller.cli import build_parser, main
+from controller.cli.main import build_parser, main
 
 
 def test_every_subcommand_registers() -> None:

@@ -2,7 +2,7 @@
 
 :mod:`~drivers.nomad200.protocol` is the codec (bytes in, packets and typed errors
 out), :class:`Nomad200Driver` the robot behind the driver interface, and
-:mod:`~drivers.nomad200.virtual_robot` the robot's side answered from the twin.
+:mod:`~sim.virtual_nomad200` the robot's side answered from the twin.
 """
 
 from drivers.nomad200.protocol import ProtocolError, ReplyTimeout

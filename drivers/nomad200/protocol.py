@@ -2,7 +2,7 @@
 
 Nothing here touches a port, a clock or a thread (the h11 pattern): the host driver
 (:mod:`drivers.nomad200.serial`) and the virtual robot
-(:mod:`drivers.nomad200.virtual_robot`) are thin shells around the same functions,
+(:mod:`sim.virtual_nomad200`) are thin shells around the same functions,
 so every rule below is tested with byte strings alone.
 
 The wire format (both directions)::

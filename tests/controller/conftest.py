@@ -8,9 +8,9 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from controller.loop import freeze_startup_objects, prefer_the_loop_thread
-from controller.perception import Perception, fit_perception
-from controller.perception_check import gather_scans
+from controller.perception.check import gather_scans
+from controller.perception.model import Perception, fit_perception
+from controller.runtime.loop import freeze_startup_objects, prefer_the_loop_thread
 
 
 @pytest.fixture(scope="session")

@@ -6,8 +6,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from controller.perception import Perception
-from controller.policy_file import PolicyFile, policy_to_bytes
+from controller.perception.model import Perception
+from controller.policy.file import PolicyFile, policy_to_bytes
 from drivers.base import LINEAR_SPEED_M_S, Capabilities, Driver, Observation, Pose
 
 # Turn rates of the small test policies: 60 deg/s circles on the spot without meeting a wall.

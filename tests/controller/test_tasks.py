@@ -15,7 +15,7 @@ from controller.tasks import (
     right_wall_distance_m,
 )
 from drivers.base import Observation, Pose
-from drivers.sim import SimDriver
+from sim.driver import SimDriver
 
 ORIGIN = Pose(0.0, 0.0, 0.0)
 

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.errors import NomadLearnError
+from drivers.errors import NomadLearnError
 from sim.maps import BUILTIN_MAPS, ROBOT_RADIUS_M, MapError, load_map, nearest_wall, parse_map
 
 GOOD: dict[str, Any] = {

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.sim import SimDriver
+from sim.driver import SimDriver
 from sim.maps import load_map
 from sim.plot import plot_run
 

@@ -16,9 +16,9 @@ import pytest
 from drivers.base import Pose
 from drivers.nomad200 import protocol as p
 from drivers.nomad200.serial import LinkDownError, Nomad200Driver, RobotConfigError
-from drivers.nomad200.virtual_robot import PtyServer, VirtualNomad200
 from sim.maps import load_map
 from sim.twin import Twin
+from sim.virtual_nomad200 import PtyServer, VirtualNomad200
 
 C = p.Command
 
@@ -249,7 +249,7 @@ async def test_cli_serve_serial_prints_the_pty_and_serves(tmp_path: Path) -> Non
         [
             sys.executable,
             "-m",
-            "controller.cli",
+            "controller.cli.main",
             "sim",
             "serve-serial",
             "--map",
@@ -292,7 +292,7 @@ def _follow_right_wall(sonar_m: np.ndarray) -> float:
 
 
 async def test_same_run_through_the_serial_path_as_on_the_twin() -> None:
-    from drivers.sim import SimDriver
+    from sim.driver import SimDriver
 
     m = load_map("training")
     ticks = 80

@@ -8,9 +8,9 @@ import numpy as np
 
 from drivers.nomad200 import protocol as p
 from drivers.nomad200.serial import Nomad200Driver
-from drivers.nomad200.virtual_robot import PtyServer, VirtualNomad200
 from sim.maps import load_map
 from sim.twin import Twin
+from sim.virtual_nomad200 import PtyServer, VirtualNomad200
 
 C = p.Command
 
@@ -108,8 +108,8 @@ async def test_after_a_rear_contact_backwards_is_refused() -> None:
 
 
 async def test_the_loop_backs_a_robot_on_the_serial_line_off_a_wall() -> None:
-    from controller.clock import FastClock
-    from controller.loop import ControlLoop
+    from controller.runtime.clock import FastClock
+    from controller.runtime.loop import ControlLoop
 
     class Straight:
         policy_id = "straight"

@@ -1,0 +1,51 @@
+"""Which body to drive: the twin or a Nomad 200, chosen by the config."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from controller.cli.config import PROJECT_MASK, Config, ConfigError
+from drivers.base import Driver
+
+
+def make_driver(config: Config) -> Driver:
+    """Build the driver the config names (not yet connected).
+
+    Raises:
+        ConfigError: a setting the body needs is missing or cannot be honoured.
+    """
+    kind = config.driver.kind
+    if kind == "sim":
+        from sim.driver import SimDriver
+        from sim.maps import load_map
+
+        driver = SimDriver(load_map(config.sim.map), seed=config.sim.seed, noise=config.sim.noise)
+        if not config.sim.place:
+            # A twin that cannot be teleported stands in for a real robot: the learner's
+            # relocations are driven back by odometry, as on a Nomad 200.
+            driver.capabilities = replace(driver.capabilities, place=False)
+        return driver
+    if kind == "nomad200":
+        d = config.driver
+        if not d.port:
+            raise ConfigError(
+                "[driver] port is required for a Nomad 200 (for example /dev/ttyUSB0); "
+                "give it in the config file or with --port"
+            )
+        if d.mask != PROJECT_MASK:
+            raise ConfigError(
+                f"[driver] mask {d.mask!r} is not supported: the Nomad 200 driver reads the "
+                f"state packet laid out by the project mask {PROJECT_MASK!r}"
+            )
+        from drivers.nomad200.serial import Nomad200Driver
+
+        return Nomad200Driver(
+            d.port,
+            baud=d.baud,
+            scout=d.scout,
+            watchdog_s=d.watchdog_s,
+            reply_timeout_s=d.reply_timeout_s,
+            bumper_angles_deg=d.bumper_angles_deg,
+            observation=d.observation,  # type: ignore[arg-type]
+        )
+    raise ConfigError(f"[driver] kind {kind!r} is not a body this program can drive")

@@ -1,0 +1,19 @@
+"""``nomad-learn bench sim|learning|loop|deploy``: every performance figure comes from here."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from typing import Any
+
+BENCH_MODULES = ("bench_sim", "bench_learning", "bench_loop", "bench_deploy")
+
+
+def register(subparsers: Any) -> None:
+    """Add ``bench`` and its subcommands."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "bench", help="measure the twin, the learner or the control loop"
+    )
+    bench_sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    for name in BENCH_MODULES:
+        importlib.import_module(f"controller.cli.commands.{name}").register(bench_sub)

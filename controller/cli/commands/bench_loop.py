@@ -1,0 +1,368 @@
+"""``nomad-learn bench loop``: how well the control loop keeps its 300 ms deadlines.
+
+Real time (the default): the twin, driven through the same :class:`ControlLoop`,
+:class:`RealClock` and sinks as ``nomad-learn run``, with an online learner (RL + GA on
+wall following) choosing every turn and learning in the same process. Each tick's start
+is compared with its deadline: p50, p99 and max lateness, missed ticks (deadlines skipped
+because the loop was more than one period late), overruns, and the time the tick's own
+work took.
+
+``--fast``: the same loop on the fast clock (no sleeping), reported as ticks per second,
+the figure to hold against ``nomad-learn bench sim``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import sys
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from controller.runtime.loop import ControlLoop, TickRecord
+
+log = logging.getLogger("controller.bench_loop")
+
+
+def register(subparsers: Any) -> None:
+    """Add ``bench loop`` to the CLI."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "loop",
+        help="tick-start lateness of the real-time loop on the twin, with a learner training",
+    )
+    parser.add_argument(
+        "--ticks",
+        type=int,
+        default=None,
+        metavar="N",
+        help="ticks to run (default 200 real time, 5000 with --fast)",
+    )
+    parser.add_argument(
+        "--fast", action="store_true", help="fast clock: report ticks per second instead"
+    )
+    parser.add_argument("--map", default="training", metavar="M", help="twin map")
+    parser.add_argument(
+        "--task",
+        default="wall-following",
+        choices=("wall-following", "door-traversal"),
+        help="learning task",
+    )
+    parser.add_argument("--method", default="rlga", choices=("rlga", "ttd"), help="learning method")
+    parser.add_argument(
+        "--brain",
+        choices=("learner", "table"),
+        help="learner: an online learner acting and learning (default in real time); "
+        "table: bench sim's state-lookup policy (default with --fast)",
+    )
+    parser.add_argument(
+        "--background",
+        action="store_true",
+        help="also train a second learner flat out in a worker thread of the same process",
+    )
+    parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(func=handler)
+
+
+def handler(args: argparse.Namespace) -> int:
+    """Run the benchmark and print its figures."""
+    from drivers.errors import NomadLearnError
+
+    ticks = args.ticks if args.ticks is not None else (5000 if args.fast else 200)
+    if ticks < 1:
+        raise NomadLearnError("--ticks must be at least 1")
+    brain = args.brain or ("table" if args.fast else "learner")
+    result = asyncio.run(
+        bench_loop(
+            ticks,
+            fast=args.fast,
+            map_name=args.map,
+            task=args.task,
+            method=args.method,
+            seed=args.seed,
+            brain=brain,
+            background=args.background,
+        )
+    )
+    if args.json:
+        print(json.dumps(result))
+    else:
+        _print_text(result)
+    return 0
+
+
+class _Timing:
+    """Tick-start hook and sink: when each tick began, and how long its work took."""
+
+    def __init__(self) -> None:
+        self.lateness_s: list[float] = []
+        self.work_s: list[float] = []
+        self._start = 0.0
+
+    def on_tick_start(self, _loop: ControlLoop) -> None:
+        self._start = time.perf_counter()
+
+    def sink(self, record: TickRecord) -> None:
+        self.work_s.append(time.perf_counter() - self._start)
+        self.lateness_s.append(record.lateness_s)
+
+
+async def interleaved_comparison(
+    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 10
+) -> dict[str, Any]:
+    """The loop against ``bench sim``'s bare tick, in alternating rounds.
+
+    On a shared machine the load changes from one second to the next, so two commands
+    run one after the other measure the neighbours as much as the code. Here each round
+    runs ``bench sim``'s timed loop (observe, look up, command or place, synchronously)
+    and then the same work through :class:`ControlLoop` on the fast clock; the best
+    round of each is the figure, and their ratio is the loop's share.
+    """
+    from controller.learning.api import Relocate
+    from controller.runtime.clock import FastClock
+    from controller.runtime.loop import ControlLoop
+    from sim.driver import SimDriver
+
+    def bare() -> float:
+        drv = SimDriver(map_spec, seed=seed)
+        policy = TablePolicy(map_spec, np.random.default_rng(seed))
+        t0 = time.perf_counter()
+        for _ in range(ticks_per_round):
+            decision = policy.act(drv.observe_sync())
+            if isinstance(decision, Relocate):
+                drv.place_sync(decision.pose)
+            else:
+                drv.command_sync(decision)
+        return time.perf_counter() - t0
+
+    async def looped() -> float:
+        drv = SimDriver(map_spec, seed=seed)
+        policy = TablePolicy(map_spec, np.random.default_rng(seed))
+        loop = ControlLoop(drv, FastClock(), policy, max_ticks=ticks_per_round)
+        t0 = time.perf_counter()
+        await loop.run()
+        return time.perf_counter() - t0
+
+    bare_s, loop_s = [], []
+    for r in range(rounds):
+        # Alternate which goes first, so a load that rises or falls favours neither.
+        if r % 2:
+            loop_s.append(await looped())
+            bare_s.append(bare())
+        else:
+            bare_s.append(bare())
+            loop_s.append(await looped())
+    ratios = [b / lp for b, lp in zip(bare_s, loop_s, strict=True)]
+    return {
+        "rounds": rounds,
+        "ticks_per_round": ticks_per_round,
+        "bench_sim_ticks_per_s": round(ticks_per_round / min(bare_s), 1),
+        "loop_ticks_per_s": round(ticks_per_round / min(loop_s), 1),
+        # Per round, the loop's ticks/s over bench sim's; the median of the rounds.
+        "loop_vs_bench_sim": round(float(np.median(ratios)), 3),
+    }
+
+
+class _BackgroundTrainer:
+    """A second learner training on its own twin, flat out, in a worker thread."""
+
+    def __init__(self, task: str, method: str, seed: int, map_spec: Any) -> None:
+        from controller.learning.api import make_learner
+        from sim.driver import SimDriver
+
+        self.learner = make_learner(task, method, seed, map_spec)
+        self.driver = SimDriver(map_spec, seed=seed)
+        self.ticks = 0
+        self._stop = threading.Event()
+        self._task: asyncio.Future[None] | None = None
+
+    def start(self) -> None:
+        self._task = asyncio.ensure_future(asyncio.to_thread(self._train))
+
+    async def stop(self) -> None:
+        self._stop.set()
+        if self._task is not None:
+            await self._task
+
+    def _train(self) -> None:
+        from controller.learning.api import Relocate
+
+        drv, learner = self.driver, self.learner
+        while not self._stop.is_set():
+            decision = learner.act(drv.observe_sync())
+            if isinstance(decision, Relocate):
+                drv.place_sync(decision.pose)
+            else:
+                drv.command_sync(decision)
+                drv.commands.clear()
+            self.ticks += 1
+
+
+class TablePolicy:
+    """``bench sim``'s brain: the shipped perception model's state, a random action per
+    state, and a relocation to the next map start on a bumper contact."""
+
+    def __init__(self, map_spec: Any, rng: np.random.Generator) -> None:
+        from controller.learning.api import Relocate
+        from drivers.base import Pose
+
+        self._relocate = Relocate
+        from controller.perception.model import default_perception
+
+        self._state_of = default_perception().state
+        self._table = np.linspace(-40.0, 40.0, 9)[rng.integers(0, 9, size=1024)]
+        self._starts = [Pose.from_deg(*s) for s in map_spec.starts]
+        self._relocations = 0
+
+    def act(self, obs: Any) -> Any:
+        """The table's turn, or a relocation after a contact."""
+        if obs.bumped:
+            self._relocations += 1
+            return self._relocate(self._starts[self._relocations % len(self._starts)])
+        return float(self._table[self._state_of(obs.sonar_m)])
+
+    @property
+    def status(self) -> None:
+        """No learner status."""
+        return None
+
+
+async def bench_loop(
+    ticks: int,
+    *,
+    fast: bool = False,
+    map_name: str = "training",
+    task: str = "wall-following",
+    method: str = "rlga",
+    seed: int = 0,
+    brain: str = "learner",
+    background: bool = False,
+) -> dict[str, Any]:
+    """Run the loop on the twin; return the figures.
+
+    ``brain`` is ``"learner"`` (an online learner, acting and learning each tick) or
+    ``"table"`` (:class:`TablePolicy`, the per-tick work ``bench sim`` times).
+    ``background`` trains a second learner on its own twin in a worker thread meanwhile,
+    so the loop also competes with it for the interpreter.
+    """
+    from controller.learning.api import make_learner
+    from controller.runtime.clock import Clock, FastClock, RealClock
+    from controller.runtime.loop import ControlLoop, freeze_startup_objects, prefer_the_loop_thread
+    from sim.driver import SimDriver
+    from sim.maps import load_map
+
+    map_spec = load_map(map_name)
+    learner: Any = None
+    if brain == "learner":
+        learner = make_learner(task, method, seed, map_spec)
+        chosen: Any = learner
+    else:
+        chosen = TablePolicy(map_spec, np.random.default_rng(seed))
+    driver = SimDriver(map_spec, seed=seed)
+    clock: Clock = FastClock() if fast else RealClock()
+    timing = _Timing()
+    load_before = os.getloadavg()
+    # The fast figure is throughput alone: no per-tick timing to weigh it down.
+    loop = ControlLoop(
+        driver,
+        clock,
+        chosen,
+        sinks=[] if fast else [timing.sink],
+        on_tick_start=[] if fast else [timing.on_tick_start],
+        max_ticks=ticks,
+    )
+    # Warm up on a throwaway twin first, as bench sim does: the compiled sonar kernels
+    # load on first use, and that is not the loop's cost.
+    warm = SimDriver(map_spec, seed=seed)
+    warm_brain = TablePolicy(map_spec, np.random.default_rng(seed))
+    async with warm:
+        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200).run()
+    if not fast:
+        prefer_the_loop_thread()
+    freeze_startup_objects()
+    trainer = _BackgroundTrainer(task, method, seed + 1, map_spec) if background else None
+    async with driver:
+        if trainer is not None:
+            trainer.start()
+        t0 = time.perf_counter()
+        try:
+            stats = await loop.run()
+        finally:
+            wall_s = time.perf_counter() - t0
+            if trainer is not None:
+                await trainer.stop()
+    load_after = os.getloadavg()
+    lateness_ms = np.asarray(timing.lateness_s or [0.0]) * 1000.0
+    work_ms = np.asarray(timing.work_s or [0.0]) * 1000.0
+    result: dict[str, Any] = {
+        "clock": "fast" if fast else "real",
+        "brain": brain,
+        "ticks": stats.ticks,
+        "wall_s": round(wall_s, 3),
+        "ticks_per_s": round(stats.ticks / wall_s, 1),
+        "missed_ticks": stats.missed_ticks,
+        "overruns": stats.overruns,
+        "relocations": stats.relocations,
+        "map": map_name,
+        "seed": seed,
+        "load_avg_1m": [round(load_before[0], 2), round(load_after[0], 2)],
+        "cpus": os.cpu_count(),
+        "python": sys.version.split()[0],
+    }
+    if fast and brain == "table":
+        result["interleaved"] = await interleaved_comparison(
+            map_spec, seed, max(ticks // 10, 200), rounds=10
+        )
+    if trainer is not None:
+        result["background_ticks"] = trainer.ticks
+        result["background_ticks_per_s"] = round(trainer.ticks / wall_s, 1)
+    if learner is not None:
+        status = learner.status
+        result["learner"] = {
+            "task": task,
+            "method": method,
+            "stage": status.stage,
+            "ticks": status.ticks,
+            "generation": status.generation,
+        }
+    if not fast:
+        result.update(
+            work_p50_ms=_pct(work_ms, 50),
+            work_p99_ms=_pct(work_ms, 99),
+            work_max_ms=round(float(work_ms.max()), 3),
+            lateness_p50_ms=_pct(lateness_ms, 50),
+            lateness_p99_ms=_pct(lateness_ms, 99),
+            lateness_max_ms=round(float(lateness_ms.max()), 3),
+        )
+    return result
+
+
+def _pct(values: np.ndarray, q: float) -> float:
+    return round(float(np.percentile(values, q)), 3)
+
+
+def _print_text(r: dict[str, Any]) -> None:
+    if r["clock"] == "real":
+        print(
+            f"{r['ticks']} real-time ticks: lateness p50 {r['lateness_p50_ms']} ms, "
+            f"p99 {r['lateness_p99_ms']} ms, max {r['lateness_max_ms']} ms; "
+            f"{r['missed_ticks']} missed, {r['overruns']} overruns; "
+            f"tick work p99 {r['work_p99_ms']} ms (load {r['load_avg_1m']})"
+        )
+    else:
+        line = f"{r['ticks']} fast ticks in {r['wall_s']} s: {r['ticks_per_s']} ticks/s"
+        if "interleaved" in r:
+            i = r["interleaved"]
+            line += (
+                f"; interleaved rounds: loop {i['loop_ticks_per_s']} vs bench sim's tick "
+                f"{i['bench_sim_ticks_per_s']} ticks/s at best, median ratio "
+                f"{i['loop_vs_bench_sim']:.0%}"
+            )
+        print(line)

@@ -1,0 +1,85 @@
+"""``nomad-learn perception check|fit``: can the states hold a wall follower?"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is not a probability in [0, 1]")
+    return value
+
+
+def _map_side(text: str) -> int:
+    value = int(text)
+    if not 2 <= value <= 32:
+        raise argparse.ArgumentTypeError(f"{text} units a side: expected 2 to 32")
+    return value
+
+
+def register(subparsers: Any) -> None:
+    """Add ``perception`` and its subcommands."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "perception", help="check or refit the sonar-to-state perception"
+    )
+    sub = parser.add_subparsers(dest="perception", required=True, metavar="ACTION")
+    check = sub.add_parser(
+        "check",
+        help="project a hand-written wall follower onto the states and run that table",
+    )
+    check.add_argument("--model", default=None, metavar="FILE", help="perception model file")
+    check.add_argument("--ticks", type=int, default=6000, metavar="N", help="ticks per map")
+    check.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    check.add_argument("--json", action="store_true", help="print one JSON object")
+    check.set_defaults(func=check_handler)
+    fit = sub.add_parser("fit", help="gather scans in the training map (or --map) and fit the maps")
+    fit.add_argument("--out", required=True, metavar="FILE", help="model file to write")
+    fit.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    fit.add_argument("--ticks", type=int, default=30000, metavar="N", help="scans to gather")
+    fit.add_argument("--layers", type=int, choices=(1, 2), default=2, help="Kohonen layers")
+    fit.add_argument(
+        "--disturb",
+        type=_probability,
+        default=0.25,
+        metavar="P",
+        help="chance a tick that the gathering driver holds a random turn for a while",
+    )
+    fit.add_argument(
+        "--l1-units",
+        type=_map_side,
+        default=8,
+        metavar="N",
+        help="each layer-1 map is N x N units",
+    )
+    fit.add_argument(
+        "--task",
+        choices=("wall-following", "door-traversal"),
+        default="wall-following",
+        help="whose training map the scans come from",
+    )
+    fit.add_argument(
+        "--map",
+        default=None,
+        metavar="M",
+        help="wall following: gather the scans in this map (built-in name or file) "
+        "instead of the task's training map",
+    )
+    fit.add_argument("--json", action="store_true", help="print one JSON object")
+    fit.set_defaults(func=fit_handler)
+
+
+def check_handler(args: argparse.Namespace) -> int:
+    """Run the perception gate."""
+    from controller.perception.check import check_command
+
+    return check_command(args)
+
+
+def fit_handler(args: argparse.Namespace) -> int:
+    """Fit a perception model."""
+    from controller.perception.check import fit_command
+
+    return fit_command(args)

@@ -1,0 +1,395 @@
+"""``nomad-learn bench learning``: learning time over seeds per method, as the paper's table.
+
+Every run goes through :func:`controller.runtime.training.run_learning` (the code path of
+``nomad-learn train``) and every converged policy through
+:func:`controller.runtime.training.evaluate_policy` in the task's test map for 10 minutes.
+Runs that hit the robot-time cap count as not converged and stay in the table. Each
+converged policy is also driven again from where its convergence window began, with
+fresh sonar noise (:func:`controller.runtime.training.redrive_policy`): the share of those
+windows it passes says how much of a learning time is the policy and how much the draw.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import itertools
+import json
+import multiprocessing as mp
+import os
+import platform
+import statistics
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from controller.learning.api import METHODS, LearnerSettings, parse_actions
+from controller.perception.model import Perception, default_perception
+from controller.policy.file import save_bytes_atomic
+from controller.runtime.guard import GuardSettings
+from controller.runtime.training import (
+    default_map,
+    default_test_map,
+    evaluate_policy,
+    learner_settings_from_flags,
+    redrive_policy,
+    run_learning,
+)
+from drivers.errors import NomadLearnError
+from sim.maps import load_map
+
+PAPER = {
+    "wall-following": {"rlga": (19, 25 * 60 + 9), "ttd": (6, 97 * 60 + 30)},
+    "door-traversal": {"rlga": (21, 86 * 60 + 42)},
+}
+
+
+class BenchError(NomadLearnError):
+    """Bad benchmark arguments."""
+
+
+@functools.cache
+def _perception(path: str) -> Perception:
+    return Perception.load(path)
+
+
+Job = tuple[str, str, int, float, str | None, int, str | None, LearnerSettings | None]
+
+
+def _job(job: Job) -> dict[str, Any]:
+    task, method, seed, max_minutes, perception_path, redrives, map_name, settings = job
+    # One core per worker: numpy's own threads would fight the other worker.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from controller.learning.api import make_learner  # noqa: F401  (warm the import)
+
+    perception = _perception(perception_path) if perception_path else None
+    res = run_learning(
+        task,
+        method,
+        seed,
+        map_name=map_name,
+        max_minutes=max_minutes,
+        keep_policy=True,
+        perception=perception,
+        settings=settings,
+    )
+    pf = res.policy_file
+    res.policy_file = None
+    out = asdict(res)
+    out["test"] = None
+    out["test_guarded"] = None
+    out["redrive"] = None
+    if res.converged and pf is not None:
+        test_map = load_map(default_test_map(task))
+        ev = evaluate_policy(pf, test_map, minutes=10.0, seed=seed)
+        out["test"] = asdict(ev)
+        # The same drive with the collision guard a deployed robot runs: the policy
+        # alone stays the figure the paper's method is judged by.
+        guarded = evaluate_policy(pf, test_map, minutes=10.0, seed=seed, guard=GuardSettings())
+        out["test_guarded"] = asdict(guarded)
+        if redrives > 0 and res.window_start is not None:
+            rd = redrive_policy(
+                pf,
+                load_map(map_name or default_map(task)),
+                res.window_start,
+                windows=redrives,
+                ticks=LearnerSettings().cycle.converge_ticks,
+                seed=seed,
+                segment_ticks=(settings or LearnerSettings()).cycle.window_segment_ticks,
+            )
+            out["redrive"] = asdict(rd)
+    return out
+
+
+def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
+    """Clean ticks and collisions over the 10-minute drives of the converged policies."""
+    return {
+        f"{prefix}_fraction_ok_mean": statistics.mean(t["fraction_ok"] for t in drives)
+        if drives
+        else None,
+        f"{prefix}_fraction_ok_min": min(t["fraction_ok"] for t in drives) if drives else None,
+        f"{prefix}_collisions_total": sum(t["collisions"] for t in drives) if drives else None,
+        f"{prefix}_runs_with_collision": sum(1 for t in drives if t["collisions"] > 0),
+    }
+
+
+def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    conv = [r for r in runs if r["converged"]]
+    lts = [r["learning_time_s"] for r in conv]
+    tests = [r["test"] for r in conv if r["test"] is not None]
+    guarded = [r["test_guarded"] for r in conv if r.get("test_guarded") is not None]
+    redrives = [r["redrive"] for r in conv if r.get("redrive") is not None]
+    windows = sum(d["windows"] for d in redrives)
+    return {
+        "runs": len(runs),
+        "converged": len(conv),
+        "mean_learning_time_s": statistics.mean(lts) if lts else None,
+        "median_learning_time_s": statistics.median(lts) if lts else None,
+        "min_learning_time_s": min(lts) if lts else None,
+        "max_learning_time_s": max(lts) if lts else None,
+        "mean_wall_s": statistics.mean(r["wall_s"] for r in runs) if runs else None,
+        "mean_generations": statistics.mean(r["generations"] for r in runs) if runs else None,
+        **_drive_stats("test", tests),
+        "test_backoffs_total": sum(t.get("backoffs", 0) for t in tests) if tests else None,
+        "test_runs_stuck": sum(1 for t in tests if t.get("stuck_ticks", 0) > 0),
+        **_drive_stats("guarded_test", guarded),
+        "redrive_windows": windows,
+        "redrive_pass_fraction": sum(d["passed"] for d in redrives) / windows if windows else None,
+        "redrive_runs_passing_half": sum(1 for d in redrives if 2 * d["passed"] >= d["windows"]),
+    }
+
+
+def _fmt_t(s: float | None) -> str:
+    if s is None:
+        return "-"
+    m, sec = divmod(round(s), 60)
+    return f"{m} min {sec:02d} s"
+
+
+def _count(total: int | None, runs: int | None, what: str = "") -> str:
+    if total is None:
+        return "-"
+    if runs is None:
+        return str(total)
+    return f"{total} ({runs}{' ' + what if what else ''})"
+
+
+def _rates(actions: list[float] | None) -> str:
+    return ", ".join(f"{a:g}" for a in actions) if actions else "-"
+
+
+def _cycle_notes(result: dict[str, Any]) -> str:
+    n = int(result.get("window_segment_ticks") or 0)
+    text = f"; the window moved to a random start every {n} ticks" if n else ""
+    if result.get("extend_pins"):
+        text += "; unpinned states take the nearest pinned state's action"
+    if result.get("adopt_at_progress") and result.get("progress_m"):
+        text += (
+            f"; a chromosome {result['progress_m']:g} m past its problem becomes the greedy"
+            " policy there"
+        )
+    return text
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The paper's table with our rows beside it."""
+    task = result["task"]
+    lines = [
+        f"Learning {task} on the twin in map {result.get('map', '-')!r} "
+        f"({result['seeds']} seeds per method, cap "
+        f"{result['max_minutes']:.0f} robot-minutes; learning time is robot time before the "
+        "10-minute convergence window; turn rates "
+        f"{_rates(result.get('actions_deg_s'))} deg/s{_cycle_notes(result)}).",
+        "",
+        "| method | runs | converged | mean learning time | median | min | max "
+        "| test map: clean ticks (mean / min) | test collisions (runs with one) "
+        "| test back-offs | with the guard: clean ticks (mean / min), collisions (runs) "
+        "| re-drives passed (runs passing half) | paper |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    paper = PAPER.get(task, {})
+    for name, st in result["methods"].items():
+        p = paper.get(name)
+        ptxt = f"{p[0]} runs, {_fmt_t(p[1])}" if p else "-"
+        fo = st["test_fraction_ok_mean"]
+        fm = st["test_fraction_ok_min"]
+        clean = f"{100 * fo:.1f} % / {100 * fm:.1f} %" if fo is not None else "-"
+        go = st.get("guarded_test_fraction_ok_mean")
+        gm = st.get("guarded_test_fraction_ok_min")
+        guard = (
+            f"{100 * go:.1f} % / {100 * gm:.1f} %, "
+            f"{_count(st['guarded_test_collisions_total'], st['guarded_test_runs_with_collision'])}"
+            if go is not None and gm is not None
+            else "-"
+        )
+        rp = st.get("redrive_pass_fraction")
+        redrive = (
+            f"{100 * rp:.0f} % of {st['redrive_windows']} ({st['redrive_runs_passing_half']})"
+            if rp is not None
+            else "-"
+        )
+        lines.append(
+            f"| {name} | {st['runs']} | {st['converged']} | {_fmt_t(st['mean_learning_time_s'])}"
+            f" | {_fmt_t(st['median_learning_time_s'])} | {_fmt_t(st['min_learning_time_s'])}"
+            f" | {_fmt_t(st['max_learning_time_s'])} | {clean}"
+            f" | {_count(st['test_collisions_total'], st['test_runs_with_collision'])}"
+            f" | {_count(st.get('test_backoffs_total'), st.get('test_runs_stuck'), 'stuck')}"
+            f" | {guard} | {redrive} | {ptxt} |"
+        )
+    if result.get("speedup_mean") is not None:
+        lines += [
+            "",
+            f"TTD / RL+GA mean learning time: {result['speedup_mean']:.2f}x (paper 3.9x).",
+        ]
+    lines += [
+        "",
+        "Test runs: 10 minutes of the converged greedy policy; a contact that holds the "
+        "robot is backed away from as the control loop does (back-offs: count, and in "
+        "brackets runs the back-off could not free). With the guard: the same drive with "
+        "every turn checked by the sonar collision guard a deployed robot runs "
+        "(controller.runtime.guard), which bends a turn or stops and turns in place before a "
+        "contact it can see. Re-drives: each converged policy "
+        "driven again from its convergence window's start with fresh sonar noise; the "
+        "share of those windows without a failure (in brackets, runs that pass half or "
+        "more).",
+        "",
+        f"Wall clock {result['wall_s']:.0f} s with {result['workers']} workers; perception "
+        f"model {result.get('perception_hash', '-')}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(result: dict[str, Any], path: str | Path) -> None:
+    """Time between greedy-policy failures against robot time, per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (name, runs) in enumerate(result["runs"].items()):
+        c = colours[i % len(colours)]
+        for j, r in enumerate(runs):
+            pts = r["failures"]
+            xs = [t / 60.0 for t, _ in pts]
+            ys = [n * 0.3 for _, n in pts]
+            if r["converged"] and r["learning_time_s"] is not None:
+                xs.append((r["learning_time_s"] + 600.0) / 60.0)
+                ys.append(600.0)
+            ax.plot(xs, ys, ".-", color=c, alpha=0.35, lw=0.8, ms=2, label=name if j == 0 else None)
+        # The median over seeds of the time to failure, in 5-minute bins (a converged
+        # run counts as 600 s from the start of its window on).
+        edges = list(range(0, 305, 5))
+        med_x, med_y = [], []
+        for lo, hi in itertools.pairwise(edges):
+            vals = []
+            for r in runs:
+                if (
+                    r["converged"]
+                    and r["learning_time_s"] is not None
+                    and (r["learning_time_s"] / 60.0 < lo)
+                ):
+                    vals.append(600.0)
+                    continue
+                vals += [n * 0.3 for t, n in r["failures"] if lo <= t / 60.0 < hi]
+            if vals:
+                med_x.append((lo + hi) / 2.0)
+                med_y.append(statistics.median(vals))
+        ax.plot(med_x, med_y, "-", color=c, lw=2.4, label=f"{name} (median)")
+    ax.axhline(600.0, color="k", lw=0.6, ls="--")
+    ax.set_yscale("log")
+    ax.set_xlabel("robot time (min)")
+    ax.set_ylabel("greedy policy: time to failure (s)")
+    ax.set_title(f"{result['task']}: learning curves ({result['seeds']} seeds)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def bench_learning_command(args: argparse.Namespace) -> int:
+    """Run every method on every seed and print the table."""
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in methods:
+        if m not in METHODS:
+            raise BenchError(f"unknown method {m!r}; expected some of {', '.join(METHODS)}")
+    if args.seeds < 1 or args.workers < 1:
+        raise BenchError("--seeds and --workers must be at least 1")
+    if args.redrives < 0:
+        raise BenchError("--redrives must be 0 or more")
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    # Loaded here first so that a bad file stops the bench before any worker starts.
+    train_map = load_map(args.map or default_map(args.task))
+    perception = _perception(args.perception) if args.perception else default_perception(args.task)
+    actions = parse_actions(args.actions) if args.actions else None
+    settings = learner_settings_from_flags(args, actions)
+    cap = float(args.max_minutes)
+    jobs: list[Job] = [
+        (args.task, m, s, cap, args.perception, args.redrives, args.map, settings)
+        for m in methods
+        for s in seeds
+    ]
+    # The slow method first, so the workers finish together.
+    jobs.sort(key=lambda j: j[1] != "ttd")
+    t0 = time.perf_counter()
+    done: list[dict[str, Any]] = []
+    ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
+    with ctx.Pool(args.workers) as pool:
+        for out in pool.imap_unordered(_job, jobs):
+            done.append(out)
+            if not args.quiet:
+                lt = _fmt_t(out["learning_time_s"]) if out["converged"] else "not converged"
+                ok = out["test"]["fraction_ok"] if out["test"] else None
+                ttxt = (
+                    f", test {100 * ok:.1f} % clean, {out['test']['collisions']} coll."
+                    if ok is not None
+                    else ""
+                )
+                rd = out["redrive"]
+                if rd is not None:
+                    ttxt += f", re-drives {rd['passed']}/{rd['windows']}"
+                print(
+                    f"[{len(done)}/{len(jobs)}] {out['method']} seed {out['seed']}: {lt}{ttxt}"
+                    f" ({out['wall_s']:.1f} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    wall = time.perf_counter() - t0
+    by_method = {
+        m: sorted((r for r in done if r["method"] == m), key=lambda r: r["seed"]) for m in methods
+    }
+    result: dict[str, Any] = {
+        "task": args.task,
+        "map": train_map.name,
+        "seeds": args.seeds,
+        "first_seed": args.first_seed,
+        "max_minutes": float(args.max_minutes),
+        "workers": args.workers,
+        "wall_s": wall,
+        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
+        f"Python {platform.python_version()}",
+        "perception_hash": perception.content_hash,
+        "actions_deg_s": list(actions or LearnerSettings().actions_deg_s),
+        "window_segment_ticks": int(args.window_segment or 0),
+        "extend_pins": settings.cycle.extend_pins,
+        "adopt_at_progress": settings.cycle.adopt_at_progress,
+        "progress_m": settings.cycle.progress_m,
+        "methods": {m: _stats(rs) for m, rs in by_method.items()},
+    }
+    r_mean = result["methods"].get("rlga", {}).get("mean_learning_time_s")
+    t_mean = result["methods"].get("ttd", {}).get("mean_learning_time_s")
+    result["speedup_mean"] = t_mean / r_mean if r_mean and t_mean else None
+    result["runs"] = {
+        m: [
+            {
+                k: r[k]
+                for k in (
+                    "seed",
+                    "converged",
+                    "learning_time_s",
+                    "ticks",
+                    "generations",
+                    "wall_s",
+                    "failures",
+                    "test",
+                    "test_guarded",
+                    "window_start",
+                    "redrive",
+                )
+            }
+            for r in rs
+        ]
+        for m, rs in by_method.items()
+    }
+    text = markdown(result)
+    print(text)
+    if args.json:
+        save_bytes_atomic(args.json, json.dumps(result, indent=1).encode())
+    if args.markdown:
+        save_bytes_atomic(args.markdown, text.encode())
+    if args.plot:
+        plot_curves(result, args.plot)
+    return 0

@@ -1,0 +1,66 @@
+"""The ``nomad-learn`` entry point: one argparse tree, one module per subcommand.
+
+Each module in :mod:`controller.cli.commands` exposes ``register(subparsers)`` which adds
+its parser and sets ``func`` to a callable taking the parsed namespace and returning
+an exit code. Typed errors become one line on stderr and exit code 2; nothing a user
+can cause by bad input ends in a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from drivers.errors import NomadLearnError
+
+# Order is the order of `nomad-learn --help`.
+COMMAND_MODULES = (
+    "train",
+    "evaluate",
+    "bench",
+    "perception",
+    "run",
+    "sim",
+    "deploy",
+    "monitor",
+    "keygen",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the full argument parser (every subcommand registered)."""
+    parser = argparse.ArgumentParser(
+        prog="nomad-learn",
+        description="Learn and run Nomad 200 behaviours (wall following, door traversal).",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"controller.cli.commands.{name}").register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return int(args.func(args))
+    except NomadLearnError as exc:
+        print(f"nomad-learn {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"nomad-learn {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

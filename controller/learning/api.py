@@ -1,0 +1,311 @@
+"""What a control loop needs of an on-line learner: push-style, no I/O, no sleeping.
+
+The loop calls :meth:`OnlineLearner.act` once per tick with the tick's observation and
+gets either a turn rate (deg/s) for this tick or a :class:`Relocate`: "put the robot at
+``pose`` before the next tick". The twin places the robot; a body that cannot place it
+drives back along ``path``. The learner computes its own reinforcement from the
+observation, so the same object learns inside the asyncio loop and in the synchronous
+training runner.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+from controller.learning.ga import GASettings
+from controller.learning.markov import MarkovSettings
+from controller.learning.ttd import TTDSettings
+from controller.tasks import TaskSettings
+from drivers.base import MAX_TURN_DEG_S, Observation, Pose
+from drivers.errors import NomadLearnError
+
+if TYPE_CHECKING:
+    from controller.perception.model import Perception
+    from controller.policy.file import PolicyFile
+    from sim.maps import MapSpec
+
+# 9 turn rates evenly spaced from -40 to +40 deg/s (positive = counter-clockwise).
+ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
+
+
+class SettingsError(NomadLearnError):
+    """A learner setting that cannot be used."""
+
+
+class ActionsError(SettingsError):
+    """A list of turn rates a learner cannot use."""
+
+
+def check_actions(rates: object, what: str = "turn rates") -> tuple[float, ...]:
+    """``rates`` as a tuple of deg/s, checked: at least two, finite, strictly increasing and
+    within the robot's steering limit (+-60 deg/s); a policy's action index is a position
+    in this list. Raises :class:`ActionsError` naming ``what``."""
+    try:
+        out = tuple(float(r) for r in rates)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        raise ActionsError(f"{what}: expected a list of turn rates in deg/s") from None
+    if len(out) < 2:
+        raise ActionsError(f"{what}: a learner needs at least two")
+    if not all(math.isfinite(r) and abs(r) <= MAX_TURN_DEG_S for r in out):
+        raise ActionsError(f"{what}: each must lie within +-{MAX_TURN_DEG_S:g} deg/s")
+    if any(b <= a for a, b in itertools.pairwise(out)):
+        raise ActionsError(f"{what}: must be strictly increasing")
+    return out
+
+
+def check_progress(value: object, what: str = "progress_m") -> float | None:
+    """A progress distance: None (off) or metres above 0. Raises :class:`SettingsError`
+    naming ``what``."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SettingsError(f"{what}: expected a distance in metres, got {value!r}")
+    if not math.isfinite(value) or value <= 0:
+        raise SettingsError(f"{what}: must be a distance in metres above 0, got {value!r}")
+    return float(value)
+
+
+def parse_actions(text: str) -> tuple[float, ...]:
+    """Turn rates from a comma list of deg/s (``"-40,-20,0,20,40"``), checked as
+    :func:`check_actions` does."""
+    return check_actions(text.split(","), f"turn rates {text!r}")
+
+
+METHODS = ("rlga", "ttd", "rlga-no-markov", "rlga-no-qbias", "rlga-no-ga")
+
+
+@dataclass(frozen=True)
+class Relocate:
+    """Put the robot at ``pose`` before the next tick.
+
+    Attributes:
+        pose: start of the next episode (odometry frame).
+        path: odometry poses recorded from ``pose`` to here, oldest first, for a body
+            that cannot place: drive it back along them.
+    """
+
+    pose: Pose
+    path: tuple[Pose, ...] = ()
+
+
+Decision = float | Relocate
+
+
+@dataclass(frozen=True)
+class LearnerStatus:
+    """A learner's progress, for progress lines, telemetry and checkpoints.
+
+    Attributes:
+        stage: ``greedy`` (looking for a start / convergence), ``explore`` (GA),
+            ``ttd`` (baseline learning), ``trial`` (baseline greedy trial), ``converged``.
+        robot_time_s: robot time spent (ticks x 300 ms, retracing included).
+        ticks: control ticks.
+        population: chromosomes in the current population (0 outside the GA).
+        clean_run: ticks since the last failure under the greedy policy.
+        converged: the convergence criterion has been met.
+        state: perception state of the last observation.
+        reward: last reinforcement.
+        generation: GA generations so far.
+    """
+
+    stage: str
+    robot_time_s: float
+    ticks: int
+    population: int
+    clean_run: int
+    converged: bool
+    state: int
+    reward: float
+    generation: int
+
+
+@runtime_checkable
+class OnlineLearner(Protocol):
+    """A learner the control loop can drive tick by tick."""
+
+    def act(self, obs: Observation) -> Decision:
+        """Learn from ``obs`` (the result of the last decision) and decide this tick."""
+        ...
+
+    @property
+    def status(self) -> LearnerStatus:
+        """Progress so far."""
+        ...
+
+    def checkpoint(self) -> PolicyFile:
+        """A snapshot of what has been learnt (cheap, no I/O)."""
+        ...
+
+    def note_retrace_ticks(self, n: int) -> None:
+        """Count ``n`` ticks spent driving back to a start as robot time."""
+        ...
+
+
+@dataclass(frozen=True)
+class CycleSettings:
+    """Constants of the RL + GA cycle and of convergence (ours unless noted).
+
+    Attributes:
+        converge_ticks: greedy ticks without a failure that mean converged
+            (paper: 10 minutes = 2000 ticks).
+        k_back: the new starting position is this many ticks before the first
+            negative reinforcement of the failure.
+        k_learnt: states of the last ``k_learnt`` ticks before a failure stay mutable;
+            those of the proper part before them are learnt (paper's K).
+        clean_before_start: the starting position must follow at least this many
+            ticks with no negative reinforcement (the robot still has the wall).
+        replays: off-line replays of the best chromosome through TTD.
+        max_generations: generations per local problem before giving up on it. A
+            problem still unsolved after three rarely yields to more: the robot time
+            goes further coming at it again from another start (development seeds
+            0-11, shipped perception: wall following 45.2 min mean with 3 against
+            49.2 with 5; door traversal 12/12 converged, 48.0 min, against 11/12 and
+            70.6 min counting the capped run at 150).
+        progress_m: a chromosome failing at least this far from the local problem's
+            failure point (and later) has solved it: its failure becomes the next local
+            problem at once (None: only ``max_fitness`` ticks solve a problem). 0.5 m
+            for wall following (:func:`default_settings`), with ``adopt_at_progress``.
+        unpin_from_start: a local problem frees the pinned actions of the states met
+            from its starting position on (else: of its last K ticks).
+        given_up_radius_m: a failure this close to one given up on before starts
+            ``k_back`` ticks further back per earlier give-up.
+        trial_every: TTD baseline: a greedy trial every this many learning ticks.
+        max_robot_s: cap of a run; a capped run has not converged.
+        imprint: after a solved local problem, the greedy policy takes the solving
+            chromosome's action in every state it met (until that state is part of a
+            new local problem); without it the greedy policy is argmax Q alone.
+        extend_pins: the greedy policy gives a state no solution pinned the pinned action
+            of the nearest pinned state (by the perception's unit weights: a near unit
+            stands for a similar scan) instead of its argmax Q, which for a state met
+            little is its random initial values. On by default for wall following only
+            (:func:`default_settings`).
+        window_segment_ticks: 0 (the paper's window: one stretch of greedy driving),
+            or put the robot at a random start of the map every this many clean ticks
+            of a greedy window, so that the window must hold in several places of the
+            map and not on one loop. Only a body that can be placed (the twin) moves; a
+            robot drives on from where it is.
+        adopt_at_progress: a chromosome that has got ``progress_m`` past the local
+            problem's failure point (and driven longer than the greedy policy did) has
+            solved it at once: it becomes the greedy policy, and the greedy stage and its
+            window start there, with no relocation. Without it the chromosome drives on
+            until it fails (its failure is the next local problem) or reaches
+            ``max_fitness`` ticks, after which the greedy policy drives again from the
+            problem's start. On by default for wall following only
+            (:func:`default_settings`).
+    """
+
+    converge_ticks: int = 2000
+    k_back: int = 10
+    k_learnt: int = 20
+    clean_before_start: int = 3
+    replays: int = 10
+    max_generations: int = 3
+    given_up_radius_m: float = 0.5
+    unpin_from_start: bool = True
+    progress_m: float | None = 2.0
+    trial_every: int = 200
+    max_robot_s: float = 300.0 * 60.0
+    imprint: bool = True
+    extend_pins: bool = False
+    window_segment_ticks: int = 0
+    adopt_at_progress: bool = False
+
+
+@dataclass(frozen=True)
+class LearnerSettings:
+    """Every named setting of a learning run, grouped by part.
+
+    Attributes:
+        ttd: TTD(lambda, m) constants.
+        ga: genetic operators.
+        markov: steady-vector estimate.
+        task: reinforcement and failure rule.
+        cycle: RL + GA cycle and convergence.
+        use_markov: restrict the genes to the steady vector's support.
+        use_ga: run the GA exploration stage (False: greedy stage and TTD only).
+        fill_unmet: a policy file gives states never met the action of the nearest
+            met state instead of the argmax of their initial random Q-values.
+        actions_deg_s: the turn rates the learner chooses from (METHOD.md: nine, -40 to
+            +40 deg/s).
+    """
+
+    ttd: TTDSettings = field(default_factory=TTDSettings)
+    ga: GASettings = field(default_factory=GASettings)
+    markov: MarkovSettings = field(default_factory=MarkovSettings)
+    task: TaskSettings = field(default_factory=TaskSettings)
+    cycle: CycleSettings = field(default_factory=CycleSettings)
+    use_markov: bool = True
+    use_ga: bool = True
+    fill_unmet: bool = True
+    actions_deg_s: tuple[float, ...] = ACTIONS_DEG_S
+
+
+def default_settings(task: str) -> LearnerSettings:
+    """A task's default settings: METHOD.md's, and for wall following extended pins
+    (``CycleSettings.extend_pins``) and a solution adopted 0.5 m past its problem
+    (``adopt_at_progress``, ``progress_m``), which door traversal does not take (all
+    measured, README)."""
+    s = LearnerSettings()
+    if task == "wall-following":
+        import dataclasses
+
+        cycle = dataclasses.replace(
+            s.cycle, extend_pins=True, adopt_at_progress=True, progress_m=0.5
+        )
+        s = dataclasses.replace(s, cycle=cycle)
+    return s
+
+
+def settings_for_method(method: str, base: LearnerSettings | None = None) -> LearnerSettings:
+    """The settings of a named method or ablation."""
+    import dataclasses
+
+    s = base or LearnerSettings()
+    if method in ("rlga", "ttd"):
+        return s
+    if method == "rlga-no-markov":
+        return dataclasses.replace(s, use_markov=False)
+    if method == "rlga-no-qbias":
+        return dataclasses.replace(s, ga=dataclasses.replace(s.ga, q_bias=False))
+    if method == "rlga-no-ga":
+        return dataclasses.replace(s, use_ga=False)
+    raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+
+
+def make_learner(
+    task: str,
+    method: str,
+    seed: int,
+    map_spec: MapSpec,
+    settings: LearnerSettings | None = None,
+    *,
+    perception: Perception | None = None,
+    resume: PolicyFile | None = None,
+) -> OnlineLearner:
+    """Build the learner of a method for a task in a map.
+
+    Args:
+        task: ``"wall-following"`` or ``"door-traversal"``.
+        method: one of :data:`METHODS`.
+        seed: seeds the learner's generator (Q initial values, GA, exploration).
+        map_spec: the training map (start poses, the door).
+        settings: named settings (default: :func:`default_settings` of the task).
+        perception: the state model (default: the shipped one).
+        resume: a checkpoint to continue from.
+    """
+    from controller.learning.rlga import RLGALearner
+    from controller.learning.ttd_learner import TTDLearner
+
+    cls: type[RLGALearner] | type[TTDLearner] = TTDLearner if method == "ttd" else RLGALearner
+    return cls(
+        task,
+        method,
+        seed,
+        map_spec,
+        settings_for_method(method, settings or default_settings(task)),
+        perception=perception,
+        resume=resume,
+    )

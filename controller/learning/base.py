@@ -1,0 +1,344 @@
+"""What the on-line learners share: states, reinforcement, TTD, robot time, checkpoints.
+
+A learner sees one observation per call of ``act``. The observation is the result of
+the previous decision, so each call first scores it (reinforcement and failure rule),
+feeds ``(s, a, r, s')`` to TTD and the transition counts, then decides. An episode ends
+on a failure (or a success, or a cut) and the learner answers with a
+:class:`~controller.learning.api.Relocate`; the next call brings the observation taken
+at the new pose.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.learning.api import (
+    Decision,
+    LearnerSettings,
+    LearnerStatus,
+    Relocate,
+    check_actions,
+)
+from controller.learning.markov import TransitionCounts
+from controller.learning.ttd import TTD
+from controller.perception.model import Perception, default_perception
+from controller.policy.file import PolicyFile, PolicyFileError, decode_array, encode_array
+from controller.tasks import DOOR_TRAVERSAL, DoorGeometry, Outcome, TaskMonitor
+from drivers.base import TICK_S, Observation, Pose
+from sim.maps import MapSpec
+
+
+@dataclass(frozen=True)
+class FailureRecord:
+    """One failure: when (robot time) and after how many ticks of its episode.
+
+    Attributes:
+        robot_time_s: robot time at the failure.
+        run_ticks: ticks the episode lasted.
+        greedy: the greedy policy was driving (not a chromosome or exploration).
+    """
+
+    robot_time_s: float
+    run_ticks: int
+    greedy: bool
+
+
+def _rng_state_to_msgpack(state: dict[str, Any]) -> dict[str, Any]:
+    # PCG64 state integers exceed 64 bits: keep them as decimal strings.
+    def conv(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        if isinstance(v, int) and not isinstance(v, bool):
+            return str(v)
+        return v
+
+    return {k: conv(v) for k, v in state.items()}
+
+
+def _rng_state_from_msgpack(state: dict[str, Any]) -> dict[str, Any]:
+    def conv(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        if isinstance(v, str) and v.isdigit():
+            return int(v)
+        return v
+
+    return {k: conv(v) for k, v in state.items()}
+
+
+class LearnerBase:
+    """Shared machinery of the RL + GA learner and the TTD baseline.
+
+    Args:
+        task: task name.
+        method: method name (recorded in checkpoints).
+        seed: seed of the learner's generator.
+        map_spec: training map: start poses and door.
+        settings: named settings.
+        perception: state model (default: the shipped one).
+        resume: checkpoint to continue from.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        method: str,
+        seed: int,
+        map_spec: MapSpec,
+        settings: LearnerSettings,
+        *,
+        perception: Perception | None = None,
+        resume: PolicyFile | None = None,
+    ) -> None:
+        self.task = task
+        self.method = method
+        self.seed = seed
+        self.map_spec = map_spec
+        self.settings = settings
+        self.rng = np.random.default_rng(seed)
+        self.perception = perception or default_perception(task)
+        self.n_states = self.perception.n_states
+        self.actions = check_actions(settings.actions_deg_s, "settings.actions_deg_s")
+        self.n_actions = len(self.actions)
+        self.ttd = TTD(self.n_states, self.n_actions, settings.ttd, self.rng)
+        self.counts = TransitionCounts(self.n_states)
+        self.learnt = np.zeros(self.n_states, dtype=bool)
+        self.active = np.zeros(self.n_states, dtype=bool)
+        door = None
+        if task == DOOR_TRAVERSAL and map_spec.door is not None:
+            door = DoorGeometry(tuple(map_spec.door.a), tuple(map_spec.door.b))  # type: ignore[arg-type]
+        self.monitor = TaskMonitor(task, door, settings.task)
+        if not map_spec.starts:
+            raise PolicyFileError(f"map {map_spec.name!r} has no start poses")
+        self.ticks = 0
+        self.retrace_ticks = 0
+        self.generation = 0
+        self.converged = False
+        self.learning_time_s: float | None = None
+        self.failures: list[FailureRecord] = []
+        self.stage = "greedy"
+        self.population_n = 0
+        self.clean_run = 0
+        self.last_state = -1
+        self.last_reward = 0.0
+        # The current episode: one entry per observation.
+        self.ep_poses: list[Pose] = []
+        self.ep_states: list[int] = []
+        self.ep_rewards: list[float] = []
+        self.ep_actions: list[int] = []
+        self.prev: tuple[int, int] | None = None
+        self.pending_pose: Pose | None = None
+        #: Where the current greedy window began, and, once converged, where the
+        #: convergence window began (so the policy can be driven from there again).
+        self.window_pose: Pose | None = None
+        self.converged_from: Pose | None = None
+        if resume is not None:
+            self._restore(resume)
+
+    # ----- time -------------------------------------------------------------------------
+    @property
+    def robot_time_s(self) -> float:
+        """Robot time so far: control ticks and retrace ticks at 300 ms."""
+        return (self.ticks + self.retrace_ticks) * TICK_S
+
+    @property
+    def capped(self) -> bool:
+        """The run has used its robot-time budget without converging."""
+        return not self.converged and self.robot_time_s >= self.settings.cycle.max_robot_s
+
+    def note_retrace_ticks(self, n: int) -> None:
+        """Count ``n`` ticks spent driving back to a start pose as robot time."""
+        self.retrace_ticks += int(n)
+
+    @property
+    def status(self) -> LearnerStatus:
+        """Progress so far."""
+        return LearnerStatus(
+            stage="converged" if self.converged else self.stage,
+            robot_time_s=self.robot_time_s,
+            ticks=self.ticks,
+            population=self.population_n,
+            clean_run=self.clean_run,
+            converged=self.converged,
+            state=self.last_state,
+            reward=self.last_reward,
+            generation=self.generation,
+        )
+
+    # ----- episodes ---------------------------------------------------------------------
+    def random_start(self) -> Pose:
+        """A start pose of the training map, chosen by the learner's generator."""
+        x, y, h = self.map_spec.starts[int(self.rng.integers(len(self.map_spec.starts)))]
+        return Pose(x, y, math.radians(h))
+
+    def relocate(self, pose: Pose, from_index: int | None = None) -> Relocate:
+        """End the episode here and ask for the robot at ``pose``.
+
+        ``from_index`` is where ``pose`` lies in this episode's record, so a body that
+        cannot place can drive back along the recorded path.
+        """
+        path: tuple[Pose, ...] = ()
+        if from_index is not None:
+            path = tuple(self.ep_poses[from_index:])
+        self.pending_pose = pose
+        self.prev = None
+        self.ep_poses, self.ep_states, self.ep_rewards, self.ep_actions = [], [], [], []
+        return Relocate(pose=pose, path=path)
+
+    def perceive(self, obs: Observation) -> tuple[int, Outcome]:
+        """Score ``obs``, learn from the last move, and record it in the episode."""
+        if not self.ep_poses:
+            self.monitor.reset(self.pending_pose or obs.pose)
+        s = self.perception.state(obs.sonar_m)
+        out = self.monitor.step(obs)
+        if self.prev is not None:
+            ps, pa = self.prev
+            self.counts.add(ps, s)
+            self.ttd.observe(ps, pa, out.reward, s)
+        self.ep_poses.append(obs.pose)
+        self.ep_states.append(s)
+        self.ep_rewards.append(out.reward)
+        self.last_state = s
+        self.last_reward = out.reward
+        return s, out
+
+    def command(self, s: int, a: int) -> float:
+        """Commit action ``a`` in state ``s`` for this tick."""
+        self.prev = (s, a)
+        self.ep_actions.append(a)
+        self.ticks += 1
+        return self.actions[a]
+
+    def end_failure(self, greedy: bool) -> None:
+        """Flush TTD with the failure's fictitious successor and record the failure."""
+        self.ttd.end_episode("failure")
+        self.failures.append(FailureRecord(self.robot_time_s, len(self.ep_actions), greedy))
+
+    def end_success(self) -> None:
+        """Flush TTD after a successful episode end (door crossed)."""
+        self.ttd.end_episode("success")
+
+    def end_cut(self, s: int) -> None:
+        """Flush TTD for an episode cut short (time limit, relocation) in state ``s``."""
+        self.ttd.end_episode("cut", s)
+
+    def window_moves_now(self, s: int) -> Relocate | None:
+        """Put the greedy window at a random start, every ``window_segment_ticks`` clean
+        ticks (see :class:`~controller.learning.api.CycleSettings`); None otherwise."""
+        n = self.settings.cycle.window_segment_ticks
+        if n <= 0 or self.converged or self.clean_run == 0 or self.clean_run % n:
+            return None
+        if not self.ep_actions:
+            return None  # the first tick after the move: the segment has not begun
+        # The move is not a failure: the episode is cut and the window goes on.
+        self.end_cut(s)
+        return self.relocate(self.random_start())
+
+    def mark_converged(self, window_start_s: float) -> None:
+        """Record convergence: the clean window began at ``window_start_s``."""
+        if not self.converged:
+            self.converged = True
+            self.learning_time_s = window_start_s
+            self.converged_from = self.window_pose
+
+    def act(self, obs: Observation) -> Decision:  # pragma: no cover - overridden
+        """Learn from ``obs`` and decide this tick."""
+        raise NotImplementedError
+
+    # ----- checkpoints ------------------------------------------------------------------
+    def greedy_table(self) -> npt.NDArray[np.int64]:
+        """The greedy action of every state."""
+        return self.ttd.greedy_policy()
+
+    def policy_table(self) -> npt.NDArray[np.int64]:
+        """The greedy table a policy file carries.
+
+        A state the robot never met still holds the random Q-values it started with,
+        which mean nothing; it takes the greedy action of the nearest met state (the
+        units of the map are ordered, so a near unit stands for a similar scan).
+        """
+        table = self.greedy_table()
+        if not self.settings.fill_unmet:
+            return table
+        c = self.counts.counts
+        met = (c.sum(axis=1) > 0) | (c.sum(axis=0) > 0)
+        if met.all() or not met.any():
+            return table
+        return table[self.perception.nearest_within(met)]
+
+    def checkpoint(self) -> PolicyFile:
+        """A snapshot of what has been learnt (no I/O)."""
+        state = {
+            "ticks": self.ticks,
+            "retrace_ticks": self.retrace_ticks,
+            "generation": self.generation,
+            "counts": encode_array(self.counts.counts),
+            "rng": _rng_state_to_msgpack(dict(self.rng.bit_generator.state)),
+            "failures": [[f.robot_time_s, f.run_ticks, f.greedy] for f in self.failures],
+            "converged": self.converged,
+            "learning_time_s": self.learning_time_s,
+        }
+        return PolicyFile(
+            task=self.task,
+            actions_deg_s=self.actions,
+            q=self.ttd.q.copy(),
+            greedy=self.policy_table(),
+            active=self.active.copy(),
+            learnt=self.learnt.copy(),
+            perception=self.perception.params,
+            perception_hash=self.perception.content_hash,
+            provenance={
+                "seed": self.seed,
+                "method": self.method,
+                "map": self.map_spec.name,
+                "ticks": self.ticks,
+                "robot_time_s": self.robot_time_s,
+                "converged": self.converged,
+                "learning_time_s": self.learning_time_s,
+                "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            },
+            learner_state=state,
+        )
+
+    def _restore(self, pf: PolicyFile) -> None:
+        if pf.perception_hash != self.perception.content_hash:
+            raise PolicyFileError(
+                f"checkpoint perception {pf.perception_hash} differs from this model "
+                f"{self.perception.content_hash}"
+            )
+        if pf.task != self.task:
+            raise PolicyFileError(f"checkpoint is for {pf.task!r}, not {self.task!r}")
+        if tuple(pf.actions_deg_s) != self.actions:
+            raise PolicyFileError(
+                f"checkpoint turn rates {list(pf.actions_deg_s)} differ from this run's "
+                f"{list(self.actions)}"
+            )
+        if pf.q.shape != self.ttd.q.shape:
+            raise PolicyFileError("checkpoint Q table has the wrong shape")
+        st = pf.learner_state
+        if st is None:
+            raise PolicyFileError("the file holds no learner state; it cannot be resumed")
+        try:
+            self.ttd.q = pf.q.copy()
+            self.learnt = pf.learnt.copy()
+            self.active = pf.active.copy()
+            self.ticks = int(st["ticks"])
+            self.retrace_ticks = int(st["retrace_ticks"])
+            self.generation = int(st["generation"])
+            counts = decode_array(st["counts"], "learner_state.counts", "<f8", 2)
+            if counts.shape != (self.n_states, self.n_states):
+                raise PolicyFileError("learner_state.counts has the wrong shape")
+            self.counts = TransitionCounts(self.n_states, counts)
+            self.rng.bit_generator.state = _rng_state_from_msgpack(st["rng"])
+            self.failures = [FailureRecord(float(t), int(n), bool(g)) for t, n, g in st["failures"]]
+            self.converged = bool(st["converged"])
+            lt = st["learning_time_s"]
+            self.learning_time_s = None if lt is None else float(lt)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise PolicyFileError(f"learner_state is incomplete or malformed ({exc})") from None

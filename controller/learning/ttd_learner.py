@@ -1,0 +1,60 @@
+"""The baseline: TTD(lambda, m) alone, with Boltzmann exploration and greedy trials.
+
+The robot explores with actions drawn from ``exp(Q / T)``; every ``trial_every``
+learning ticks it runs a greedy trial (TTD keeps learning, its ticks are robot time)
+from a start pose of the map. A trial of ``converge_ticks`` ticks without a failure is
+convergence; ``learning_time_s`` is the robot time when that trial began. After a
+failure the robot is put back at a start pose.
+"""
+
+from __future__ import annotations
+
+from controller.learning.api import Decision
+from controller.learning.base import LearnerBase
+from drivers.base import Observation
+
+
+class TTDLearner(LearnerBase):
+    """TTD(lambda, m) with Boltzmann exploration (the paper's comparison)."""
+
+    _learn_ticks = 0
+    _trial_start_s = 0.0
+    _started = False
+
+    def act(self, obs: Observation) -> Decision:
+        """Learn from ``obs`` and decide this tick (a turn rate or a relocation)."""
+        if not self._started:
+            self._started = True
+            self.stage = "ttd"
+            self.pending_pose = obs.pose
+        s, out = self.perceive(obs)
+        trial = self.stage == "trial"
+        if out.failed:
+            self.end_failure(greedy=trial)
+            return self._restart()
+        if out.succeeded:
+            self.end_success()
+            return self.relocate(self.random_start())
+        if trial:
+            if not self.converged and self.clean_run >= self.settings.cycle.converge_ticks:
+                self.mark_converged(self._trial_start_s)
+            moved = self.window_moves_now(s)
+            if moved is not None:
+                return moved
+            self.clean_run += 1
+            return self.command(s, self.ttd.greedy(s))
+        if self._learn_ticks >= self.settings.cycle.trial_every:
+            self._learn_ticks = 0
+            self.end_cut(s)
+            self.stage = "trial"
+            self.clean_run = 0
+            self._trial_start_s = self.robot_time_s
+            self.window_pose = self.random_start()
+            return self.relocate(self.window_pose)
+        self._learn_ticks += 1
+        return self.command(s, self.ttd.boltzmann(s, self.rng))
+
+    def _restart(self) -> Decision:
+        self.stage = "ttd"
+        self.clean_run = 0
+        return self.relocate(self.random_start())

@@ -1,0 +1,296 @@
+"""The perception gate: can the states hold a wall follower at all?
+
+A hand-written sonar wall follower drives a wandering robot in the training map (the
+follower's action, with random disturbances so that the scans cover recoveries too);
+each scan is labelled with the follower's own choice. The most frequent label per state
+is the *projected tabular policy*; its action purity (the share of scans whose label is
+their state's most frequent one) says how much of the follower the states can express,
+and running the table in ``training`` and ``test`` says whether that is enough: a state
+space whose best table cannot run 2000 ticks without a failure cannot converge by the
+paper's criterion, whatever the learner.
+
+The same wandering scans fit the perception maps (``nomad-learn perception fit``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.learning.api import ACTIONS_DEG_S
+from controller.perception.model import Perception, default_perception, fit_perception
+from controller.tasks import (
+    DOOR_TRAVERSAL,
+    WALL_FOLLOWING,
+    DoorGeometry,
+    TaskMonitor,
+    right_wall_distance_m,
+)
+from drivers.base import Pose
+from sim.driver import SimDriver
+from sim.maps import MapError, MapSpec, load_map
+
+FOLLOW_GAIN = 3.5  # rad/s per metre of distance error
+ALIGN_GAIN = 2.0  # rad/s per metre of back-right minus front-right range
+FRONT_TURN_M = 0.9  # turn left hard when something is this close in front
+TARGET_M = 0.55
+
+
+def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
+    """A proportional right-wall follower on the sonar distance estimate (deg/s)."""
+    s = sonar_m
+    front = min(s[15], s[0], s[1]) + 0.225
+    if front < FRONT_TURN_M:
+        return max(ACTIONS_DEG_S)
+    w = -FOLLOW_GAIN * (right_wall_distance_m(s) - TARGET_M) + ALIGN_GAIN * (s[11] - s[13])
+    return float(np.clip(math.degrees(w), min(ACTIONS_DEG_S), max(ACTIONS_DEG_S)))
+
+
+def nearest_action(turn_deg_s: float) -> int:
+    """Index of the turn rate closest to ``turn_deg_s``."""
+    return int(np.argmin([abs(a - turn_deg_s) for a in ACTIONS_DEG_S]))
+
+
+class _Disturbance:
+    """Now and then a random turn held for 2 to 7 ticks (``disturb`` / 4 a tick to start one),
+    so that the scans also show the robot too close, too far and askew."""
+
+    def __init__(self, rng: np.random.Generator, disturb: float) -> None:
+        self.rng = rng
+        self.disturb = disturb
+        self.hold = 0
+        self.held = 0.0
+
+    def turn(self) -> float | None:
+        """The held turn for this tick, or None when the driver steers itself."""
+        if self.hold == 0 and self.rng.random() < self.disturb / 4:
+            self.hold = int(self.rng.integers(2, 8))
+            self.held = float(self.rng.choice(ACTIONS_DEG_S))
+        if self.hold > 0:
+            self.hold -= 1
+            return self.held
+        return None
+
+
+def gather_scans(
+    map_spec: str | MapSpec, n: int, seed: int, *, disturb: float = 0.25
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    """Scans of a wandering robot and the follower's action for each.
+
+    The follower drives, but with probability ``disturb`` a tick a random turn is held
+    for a few ticks, so the robot also sees itself too close, too far and askew.
+    """
+    rng = np.random.default_rng(seed)
+    drv = SimDriver(map_spec, rng=np.random.default_rng(seed + 1))
+    spec = drv.map_spec
+    mon = TaskMonitor(WALL_FOLLOWING)
+    scans = np.zeros((n, 16))
+    labels = np.zeros(n, dtype=np.int64)
+    disturbance = _Disturbance(rng, disturb)
+    for i in range(n):
+        obs = drv.observe_sync()
+        out = mon.step(obs)
+        scans[i] = obs.sonar_m
+        labels[i] = nearest_action(hand_follower_deg_s(obs.sonar_m))
+        if out.failed or obs.bumped:
+            x, y, h = spec.starts[int(rng.integers(len(spec.starts)))]
+            drv.place_sync(Pose.from_deg(x, y, h + float(rng.uniform(-20, 20))))
+            mon.reset()
+            continue
+        held = disturbance.turn()
+        drv.command_sync(ACTIONS_DEG_S[labels[i]] if held is None else held)
+    return scans, labels
+
+
+def gather_door_scans(n: int, seed: int, *, disturb: float = 0.25) -> npt.NDArray[np.float64]:
+    """Scans of a robot heading for the door of the ``door`` map, with disturbances.
+
+    The wanderer steers at the door centre by odometry (what a door-traversal episode
+    sees), holding a random turn now and then; every episode starts from a map start
+    with some jitter and ends past the door or on a failure.
+    """
+    rng = np.random.default_rng(seed)
+    drv = SimDriver("door", rng=np.random.default_rng(seed + 1))
+    spec = drv.map_spec
+    assert spec.door is not None
+    door = DoorGeometry(spec.door.a, spec.door.b)
+    cx, cy = door.centre
+    mon = TaskMonitor(DOOR_TRAVERSAL, door)
+    scans = np.zeros((n, 16))
+    disturbance = _Disturbance(rng, disturb)
+
+    def restart() -> None:
+        x, y, h = spec.starts[int(rng.integers(len(spec.starts)))]
+        pose = Pose.from_deg(
+            x + float(rng.uniform(-0.2, 0.2)),
+            y + float(rng.uniform(-0.2, 0.2)),
+            h + float(rng.uniform(-25, 25)),
+        )
+        drv.place_sync(pose)
+        mon.reset(pose)
+
+    restart()
+    for i in range(n):
+        obs = drv.observe_sync()
+        out = mon.step(obs)
+        scans[i] = obs.sonar_m
+        if out.failed or out.succeeded:
+            restart()
+            continue
+        held = disturbance.turn()
+        if held is not None:
+            drv.command_sync(held)
+            continue
+        p = obs.pose
+        target = math.atan2(cy - p.y, cx - p.x) if not mon.crossed else p.heading
+        err = (target - p.heading + math.pi) % (2 * math.pi) - math.pi
+        drv.command_sync(float(np.clip(math.degrees(2.0 * err), -40, 40)))
+    return scans
+
+
+def project(
+    perception: Perception, scans: npt.NDArray[np.float64], labels: npt.NDArray[np.int64]
+) -> tuple[npt.NDArray[np.int64], float, int]:
+    """The most frequent label per state, the action purity, and states used."""
+    states = perception.states(scans)
+    n_a = len(ACTIONS_DEG_S)
+    counts = np.zeros((perception.n_states, n_a))
+    np.add.at(counts, (states, labels), 1.0)
+    table = np.argmax(counts, axis=1).astype(np.int64)
+    unseen = counts.sum(axis=1) == 0
+    table[unseen] = n_a // 2  # straight ahead where the follower never was
+    purity = float(counts.max(axis=1).sum() / max(1, len(labels)))
+    return table, purity, int((~unseen).sum())
+
+
+@dataclass
+class TableRun:
+    """How a tabular policy drove in one map."""
+
+    ticks: int
+    failures: int
+    longest_run: int
+    failures_per_1000_ticks: float
+    negative_fraction: float
+    collisions: int
+
+
+def run_table(
+    perception: Perception, table: npt.NDArray[np.int64], map_name: str, ticks: int, seed: int
+) -> TableRun:
+    """Drive a state -> action table; after a failure start again from a map start."""
+    rng = np.random.default_rng(seed)
+    drv = SimDriver(map_name, rng=np.random.default_rng(seed + 7))
+    spec = drv.map_spec
+    mon = TaskMonitor(WALL_FOLLOWING)
+    run = longest = failures = neg = 0
+    for _ in range(ticks):
+        obs = drv.observe_sync()
+        out = mon.step(obs)
+        neg += out.reward < 0
+        if out.failed:
+            failures += 1
+            longest = max(longest, run)
+            run = 0
+            x, y, h = spec.starts[int(rng.integers(len(spec.starts)))]
+            drv.place_sync(Pose.from_deg(x, y, h))
+            mon.reset()
+            continue
+        run += 1
+        drv.command_sync(ACTIONS_DEG_S[table[perception.state(obs.sonar_m)]])
+    longest = max(longest, run)
+    return TableRun(
+        ticks=ticks,
+        failures=failures,
+        longest_run=longest,
+        failures_per_1000_ticks=1000.0 * failures / ticks,
+        negative_fraction=neg / ticks,
+        collisions=int(drv.twin.collisions),
+    )
+
+
+def gate(perception: Perception, ticks: int, seed: int) -> dict[str, Any]:
+    """Purity and projected-table runs in ``training`` and ``test``."""
+    scans, labels = gather_scans("training", max(ticks * 3, 10_000), seed)
+    table, purity, used = project(perception, scans, labels)
+    maps = {m: asdict(run_table(perception, table, m, ticks, seed)) for m in ("training", "test")}
+    return {
+        "n_states": perception.n_states,
+        "states_used": used,
+        "purity": purity,
+        "perception_hash": perception.content_hash,
+        "layers": perception.layers,
+        "maps": maps,
+        "training": maps["training"],
+        "test": maps["test"],
+        "passes": all(v["longest_run"] >= 2000 for v in maps.values()) if ticks >= 2000 else None,
+    }
+
+
+def check_command(args: argparse.Namespace) -> int:
+    """``nomad-learn perception check``."""
+    perception = Perception.load(args.model) if args.model else default_perception()
+    t0 = time.perf_counter()
+    result = gate(perception, int(args.ticks), int(args.seed))
+    result["wall_s"] = time.perf_counter() - t0
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"perception {result['perception_hash']} ({result['layers']} layer(s)): "
+            f"{result['n_states']} states, {result['states_used']} used, "
+            f"action purity {100 * result['purity']:.1f} %"
+        )
+        for m, v in result["maps"].items():
+            print(
+                f"  {m:9s} longest run {v['longest_run']:5d} ticks, "
+                f"{v['failures_per_1000_ticks']:.2f} failures / 1000 ticks, "
+                f"{100 * v['negative_fraction']:.1f} % negative, {v['collisions']} collisions"
+            )
+    return 0
+
+
+def fit_command(args: argparse.Namespace) -> int:
+    """``nomad-learn perception fit``."""
+    t0 = time.perf_counter()
+    map_name = "door" if args.task == DOOR_TRAVERSAL else (args.map or "training")
+    if args.task == DOOR_TRAVERSAL:
+        if args.map is not None:
+            # The door scans come from the door scenario's own start poses, not from a map.
+            print("nomad-learn: --map is for wall following only", file=sys.stderr)
+            return 2
+        scans = gather_door_scans(int(args.ticks), int(args.seed), disturb=float(args.disturb))
+    else:
+        try:
+            spec = load_map(map_name)
+        except MapError as exc:
+            print(f"nomad-learn: {exc}", file=sys.stderr)
+            return 2
+        scans, _ = gather_scans(spec, int(args.ticks), int(args.seed), disturb=float(args.disturb))
+    n = int(args.l1_units)
+    model = fit_perception(
+        scans, np.random.default_rng(args.seed), layers=int(args.layers), l1_shape=(n, n)
+    )
+    model.save(Path(args.out))
+    out = {
+        "out": str(args.out),
+        "perception_hash": model.content_hash,
+        "layers": model.layers,
+        "scans": len(scans),
+        "map": map_name,
+        "wall_s": time.perf_counter() - t0,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"wrote {args.out} ({model.content_hash}, {len(scans)} scans)", file=sys.stderr)
+    return 0

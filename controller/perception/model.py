@@ -1,0 +1,415 @@
+"""Perception: sonar ranges to one of 220 states through two layers of Kohonen maps.
+
+Layer 1 is one self-organising map per sonar group (front: sonars 2, 1, 0, 15, 14;
+right: 14, 13, 12, 11, 10); each passes on its winning unit's weights (a quantised,
+denoised copy of the group's scan) or, as an option, the unit's two grid coordinates.
+Layer 2 is a 220-unit map over the layer-1 outputs; its winner is the state. Ranges are
+clipped to [0.15, 3.0] m and scaled as ``0.15 / range`` so that the near readings, which
+decide a move, get the resolution.
+
+A one-layer variant (a 220-unit map straight over the scaled ranges) exists to be
+measured against: ``nomad-learn perception check --model FILE`` reports how well a
+model's states hold a hand-written wall follower.
+
+The maps are a short vectorised numpy batch SOM rather than a library: the batch rule
+is deterministic for a given ``numpy.random.Generator`` (MiniSom seeds a legacy
+``RandomState`` of its own), fits 30,000 scans in seconds, and the winner search of one
+scan is a single matrix expression that the control loop calls every tick.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import numpy.typing as npt
+
+from drivers.errors import NomadLearnError
+
+FloatArray = npt.NDArray[np.float64]
+
+N_STATES = 220
+MIN_RANGE_M = 0.15
+MAX_RANGE_M = 3.0
+FRONT_SONARS = (2, 1, 0, 15, 14)
+RIGHT_SONARS = (14, 13, 12, 11, 10)
+DEFAULT_MODEL = "perception.msgpack"
+# One shipped model per task, each fitted on scans of that task's training map.
+TASK_MODELS = {"wall-following": DEFAULT_MODEL, "door-traversal": "perception-door.msgpack"}
+
+
+class PerceptionError(NomadLearnError):
+    """A perception model that cannot be used."""
+
+
+def scale_ranges(sonar_m: npt.ArrayLike) -> FloatArray:
+    """``0.15 / clip(range, 0.15, 3.0)``: 1 when touching, 0.05 at 3 m and beyond."""
+    r = np.clip(np.asarray(sonar_m, dtype=np.float64), MIN_RANGE_M, MAX_RANGE_M)
+    return MIN_RANGE_M / r
+
+
+def grid(rows: int, cols: int) -> FloatArray:
+    """Unit coordinates of a ``rows x cols`` map, shape ``(rows*cols, 2)``."""
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    return np.stack([r.ravel(), c.ravel()], axis=1).astype(np.float64)
+
+
+def winners(weights: FloatArray, x: FloatArray) -> npt.NDArray[np.int64]:
+    """Best-matching unit of each row of ``x`` (squared Euclidean distance)."""
+    # |w|^2 - 2 w.x (the |x|^2 term does not change the winner).
+    d = (weights * weights).sum(axis=1)[None, :] - 2.0 * x @ weights.T
+    return np.argmin(d, axis=1).astype(np.int64)
+
+
+def fit_som(
+    data: FloatArray,
+    rows: int,
+    cols: int,
+    rng: np.random.Generator,
+    *,
+    epochs: int = 30,
+    sigma0: float | None = None,
+    sigma1: float = 0.5,
+) -> FloatArray:
+    """Fit a ``rows x cols`` self-organising map by the batch rule.
+
+    Each epoch assigns every sample to its winner, then sets every unit to the
+    neighbourhood-weighted mean of the samples, with a Gaussian neighbourhood whose
+    width shrinks geometrically from ``sigma0`` to ``sigma1``.
+
+    Returns:
+        ``(rows*cols, dim)`` unit weights.
+    """
+    n_units = rows * cols
+    coords = grid(rows, cols)
+    w = data[rng.choice(len(data), size=n_units, replace=len(data) < n_units)].copy()
+    s0 = sigma0 if sigma0 is not None else max(rows, cols) / 2.0
+    d2 = ((coords[:, None, :] - coords[None, :, :]) ** 2).sum(axis=2)
+    for e in range(epochs):
+        sigma = s0 * (sigma1 / s0) ** (e / max(1, epochs - 1))
+        h = np.exp(-d2 / (2.0 * sigma * sigma))
+        bmu = winners(w, data)
+        onehot_sum = np.zeros((n_units, data.shape[1]))
+        np.add.at(onehot_sum, bmu, data)
+        counts = np.bincount(bmu, minlength=n_units).astype(np.float64)
+        num = h @ onehot_sum
+        den = h @ counts
+        ok = den > 1e-12
+        w[ok] = num[ok] / den[ok, None]
+    return w
+
+
+def _enc(a: FloatArray) -> dict[str, Any]:
+    arr = np.ascontiguousarray(a, dtype="<f8")
+    return {"dtype": "<f8", "shape": list(arr.shape), "data": arr.tobytes()}
+
+
+def _dec(raw: object, name: str) -> FloatArray:
+    if not isinstance(raw, dict) or raw.get("dtype") != "<f8":
+        raise PerceptionError(f"{name}: expected a float64 array map")
+    shape = raw.get("shape")
+    data = raw.get("data")
+    if (
+        not isinstance(shape, list)
+        or len(shape) != 2
+        or not all(isinstance(n, int) and 0 < n <= 100_000 for n in shape)
+        or not isinstance(data, bytes)
+        or len(data) != 8 * shape[0] * shape[1]
+    ):
+        raise PerceptionError(f"{name}: bad shape or size")
+    arr = np.frombuffer(data, dtype="<f8").reshape(shape).copy()
+    if not np.all(np.isfinite(arr)):
+        raise PerceptionError(f"{name}: holds NaN or infinite values")
+    return arr
+
+
+def _indices(raw: object, name: str) -> tuple[int, ...]:
+    if (
+        not isinstance(raw, list)
+        or not raw
+        or not all(isinstance(i, int) and 0 <= i < 16 for i in raw)
+    ):
+        raise PerceptionError(f"{name}: expected a list of sonar numbers 0..15")
+    return tuple(raw)
+
+
+@dataclass(frozen=True)
+class _Layer1:
+    sonars: tuple[int, ...]
+    weights: FloatArray
+    rows: int
+    cols: int
+    gain: float
+    output: str = "grid"
+
+    def outputs(self, scaled: FloatArray) -> FloatArray:
+        x = scaled[:, list(self.sonars)]
+        bmu = winners(self.weights, x)
+        if self.output == "codebook":
+            return self.gain * self.weights[bmu]
+        coords = grid(self.rows, self.cols)[bmu]
+        span = np.array([max(1, self.rows - 1), max(1, self.cols - 1)], dtype=np.float64)
+        return self.gain * coords / span
+
+
+class Perception:
+    """A fitted sonar-to-state model.
+
+    Build one with :func:`fit_perception`, :meth:`from_params` or
+    :func:`default_perception`.
+    """
+
+    def __init__(self, params: dict[str, Any]) -> None:
+        self._params = params
+        layers = params.get("layers")
+        if layers not in (1, 2):
+            raise PerceptionError(f"'layers' must be 1 or 2, got {layers!r}")
+        self.layers: int = int(layers)
+        self._l1: list[_Layer1] = []
+        if self.layers == 2:
+            groups = params.get("groups")
+            if not isinstance(groups, list) or not groups:
+                raise PerceptionError("'groups': expected a list of layer-1 maps")
+            for i, g in enumerate(groups):
+                if not isinstance(g, dict):
+                    raise PerceptionError(f"groups[{i}]: expected a map")
+                sonars = _indices(g.get("sonars"), f"groups[{i}].sonars")
+                w = _dec(g.get("weights"), f"groups[{i}].weights")
+                rows, cols, gain = g.get("rows"), g.get("cols"), g.get("gain")
+                if (
+                    not isinstance(rows, int)
+                    or not isinstance(cols, int)
+                    or rows * cols != w.shape[0]
+                ):
+                    raise PerceptionError(f"groups[{i}]: rows x cols does not match the weights")
+                if w.shape[1] != len(sonars):
+                    raise PerceptionError(f"groups[{i}]: weights width differs from sonars")
+                if not isinstance(gain, (int, float)) or not gain > 0:
+                    raise PerceptionError(f"groups[{i}]: bad gain")
+                output = g.get("output", "grid")
+                if output not in ("grid", "codebook"):
+                    raise PerceptionError(f"groups[{i}]: output must be 'grid' or 'codebook'")
+                self._l1.append(_Layer1(sonars, w, rows, cols, float(gain), output))
+            dim = sum(2 if g.output == "grid" else len(g.sonars) for g in self._l1)
+            self._sonars: tuple[int, ...] = ()
+        else:
+            self._sonars = _indices(params.get("sonars"), "sonars")
+            dim = len(self._sonars)
+        self._w2 = _dec(params.get("states"), "states")
+        if self._w2.shape[1] != dim:
+            raise PerceptionError(f"'states': width {self._w2.shape[1]}, expected {dim}")
+        self._w2_sq = (self._w2 * self._w2).sum(axis=1)
+        self.content_hash: str = hashlib.sha256(
+            msgpack.packb(params, use_bin_type=True)
+        ).hexdigest()[:16]
+        self._one_scan = self._one_scan_lookup()
+
+    def _one_scan_lookup(self) -> tuple[Any, ...]:
+        """What :meth:`state` needs, prepared once.
+
+        With two layers, the state is a function of the layer-1 winners alone (layer 2
+        sees only what they pass on), so it is tabulated for every combination of
+        winners: a tick then costs one small winner search per group and a table read
+        instead of the layer-2 search.
+        """
+        if self.layers == 1:
+            return ((np.array(self._sonars), self._w2, self._w2_sq, 1),), None
+        groups = []
+        stride = 1
+        for g in reversed(self._l1):
+            groups.append((np.array(g.sonars), g.weights, (g.weights**2).sum(axis=1), stride))
+            stride *= g.weights.shape[0]
+        groups.reverse()
+        if stride > 1 << 20:  # too many combinations to tabulate: search layer 2 each tick
+            return tuple(groups), None
+        # Every combination of winners, in the order the strides index them.
+        units = [np.arange(g.weights.shape[0]) for g in self._l1]
+        combos = np.stack(np.meshgrid(*units, indexing="ij"), axis=-1).reshape(-1, len(units))
+        outputs = []
+        for k, g in enumerate(self._l1):
+            if g.output == "codebook":
+                per_unit = g.gain * g.weights
+            else:
+                span = np.array([max(1, g.rows - 1), max(1, g.cols - 1)], dtype=np.float64)
+                per_unit = g.gain * grid(g.rows, g.cols) / span
+            outputs.append(per_unit[combos[:, k]])
+        x = np.concatenate(outputs, axis=1)
+        table = np.argmin(self._w2_sq[None, :] - 2.0 * x @ self._w2.T, axis=1)
+        return tuple(groups), table.astype(np.int64)
+
+    @property
+    def n_states(self) -> int:
+        """Number of states (units of the last layer)."""
+        return int(self._w2.shape[0])
+
+    @property
+    def params(self) -> dict[str, Any]:
+        """The parameters (msgpack-ready); :meth:`from_params` rebuilds the model."""
+        return self._params
+
+    @classmethod
+    def from_params(cls, params: object) -> Perception:
+        """Rebuild a model from :attr:`params`; refuses anything malformed."""
+        if not isinstance(params, dict):
+            raise PerceptionError("perception parameters must be a map")
+        return cls(params)
+
+    def nearest_within(self, allowed: npt.NDArray[np.bool_]) -> npt.NDArray[np.int64]:
+        """For every state, the closest state (by unit weights) among ``allowed``."""
+        idx = np.flatnonzero(allowed)
+        if idx.size == 0:
+            return np.arange(self.n_states, dtype=np.int64)
+        w = self._w2
+        d = ((w[:, None, :] - w[None, idx, :]) ** 2).sum(axis=2)
+        return idx[np.argmin(d, axis=1)].astype(np.int64)
+
+    def features(self, sonar_m: npt.ArrayLike) -> FloatArray:
+        """The last layer's input for a batch ``(n, 16)`` of scans."""
+        scaled = scale_ranges(np.atleast_2d(sonar_m))
+        if self.layers == 1:
+            return scaled[:, list(self._sonars)]
+        return np.concatenate([g.outputs(scaled) for g in self._l1], axis=1)
+
+    def states(self, sonar_m: npt.ArrayLike) -> npt.NDArray[np.int64]:
+        """State of each scan in a batch ``(n, 16)``."""
+        x = self.features(sonar_m)
+        d = self._w2_sq[None, :] - 2.0 * x @ self._w2.T
+        return np.argmin(d, axis=1).astype(np.int64)
+
+    def state(self, sonar_m: npt.ArrayLike) -> int:
+        """State of one scan of 16 ranges in metres (the per-tick call; same as
+        :meth:`states` on a batch of one, at a fraction of its cost)."""
+        groups, table = self._one_scan
+        if table is None and self.layers == 2:
+            return int(self.states(np.asarray(sonar_m).reshape(1, -1))[0])
+        r = np.asarray(sonar_m, dtype=np.float64).reshape(-1)
+        scaled = MIN_RANGE_M / np.minimum(np.maximum(r, MIN_RANGE_M), MAX_RANGE_M)
+        index = 0
+        for sonars, w, w_sq, stride in groups:
+            index += stride * int(np.argmin(w_sq - 2.0 * (w @ scaled[sonars])))
+        return index if table is None else int(table[index])
+
+    def to_bytes(self) -> bytes:
+        """Serialise the model."""
+        data = msgpack.packb(self._params, use_bin_type=True)
+        assert isinstance(data, bytes)
+        return data
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Perception:
+        """Load a model serialised by :meth:`to_bytes`."""
+        try:
+            params = msgpack.unpackb(data, raw=False)
+        except Exception as exc:  # msgpack raises several types on bad input
+            raise PerceptionError(f"not a perception model ({exc})") from None
+        return cls.from_params(params)
+
+    def save(self, path: str | Path) -> None:
+        """Write the model atomically."""
+        from controller.policy.file import save_bytes_atomic
+
+        save_bytes_atomic(path, self.to_bytes())
+
+    @classmethod
+    def load(cls, path: str | Path) -> Perception:
+        """Read a model file."""
+        try:
+            data = Path(path).read_bytes()
+        except OSError as exc:
+            raise PerceptionError(f"{path}: cannot read perception model ({exc})") from None
+        return cls.from_bytes(data)
+
+
+def fit_perception(
+    scans: FloatArray,
+    rng: np.random.Generator,
+    *,
+    layers: int = 2,
+    n_states: int = N_STATES,
+    l1_shape: tuple[int, int] = (8, 8),
+    l2_shape: tuple[int, int] = (20, 11),
+    front: tuple[int, ...] = FRONT_SONARS,
+    right: tuple[int, ...] = RIGHT_SONARS,
+    epochs: int = 30,
+    l1_output: str = "codebook",
+) -> Perception:
+    """Fit a perception model on scans ``(n, 16)`` in metres.
+
+    Args:
+        scans: sonar ranges gathered in the training map.
+        rng: generator (initial units).
+        layers: 2 (the paper's two layers) or 1 (one map over the scaled ranges).
+        n_states: states; must equal ``l2_shape[0] * l2_shape[1]``.
+        l1_shape: grid of each layer-1 map.
+        l2_shape: grid of the state map.
+        front: sonars of the front group.
+        right: sonars of the right group.
+        epochs: batch SOM epochs per map.
+        l1_output: what layer 1 passes on: ``"codebook"`` (the winning unit's weights,
+            a quantised, denoised scan) or ``"grid"`` (its two grid coordinates).
+    """
+    if l2_shape[0] * l2_shape[1] != n_states:
+        raise PerceptionError(f"state grid {l2_shape} does not hold {n_states} states")
+    scaled = scale_ranges(scans)
+    if layers == 1:
+        sonars = tuple(dict.fromkeys(front + right))
+        w2 = fit_som(scaled[:, list(sonars)], *l2_shape, rng, epochs=epochs)
+        return Perception(
+            {
+                "layers": 1,
+                "sonars": list(sonars),
+                "states": _enc(w2),
+                "min_m": MIN_RANGE_M,
+                "max_m": MAX_RANGE_M,
+            }
+        )
+    groups: list[dict[str, Any]] = []
+    outs = []
+    for sonars in (front, right):
+        w1 = fit_som(scaled[:, list(sonars)], *l1_shape, rng, epochs=epochs)
+        layer = _Layer1(tuple(sonars), w1, l1_shape[0], l1_shape[1], 1.0, l1_output)
+        outs.append(layer.outputs(scaled))
+        groups.append(
+            {
+                "sonars": list(sonars),
+                "weights": _enc(w1),
+                "rows": l1_shape[0],
+                "cols": l1_shape[1],
+                "gain": 1.0,
+                "output": l1_output,
+            }
+        )
+    feats = np.concatenate(outs, axis=1)
+    w2 = fit_som(feats, *l2_shape, rng, epochs=epochs)
+    return Perception(
+        {
+            "layers": 2,
+            "groups": groups,
+            "states": _enc(w2),
+            "min_m": MIN_RANGE_M,
+            "max_m": MAX_RANGE_M,
+        }
+    )
+
+
+@functools.cache
+def default_perception(task: str = "wall-following") -> Perception:
+    """The fitted model shipped with the package for ``task`` (``controller/models/``)."""
+    name = TASK_MODELS.get(task)
+    if name is None:
+        raise PerceptionError(f"no perception model for task {task!r}")
+    ref = resources.files("controller.perception").joinpath("models", name)
+    try:
+        data = ref.read_bytes()
+    except (FileNotFoundError, OSError):
+        raise PerceptionError(
+            f"the shipped perception model controller/models/{name} is missing; "
+            "fit one with `nomad-learn perception fit --out FILE`"
+        ) from None
+    return Perception.from_bytes(data)

@@ -1,0 +1,335 @@
+"""Policy files: one self-describing msgpack map, written atomically, loaded strictly.
+
+A file holds everything needed to run a learnt policy with no other data: the task, the
+turn rates, the Q table and greedy policy, the active and learnt masks, the perception
+model's parameters (so state numbers mean the same thing wherever the file goes) and
+their content hash, the provenance, and optionally the learner's state for ``--resume``.
+Loading checks every field, type and shape; a wrong, truncated or hostile file is refused
+with a :class:`PolicyFileError` and nothing of it is used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import msgpack
+import numpy as np
+import numpy.typing as npt
+
+from drivers.errors import NomadLearnError
+
+if TYPE_CHECKING:
+    from controller.perception.model import Perception
+
+FORMAT = "nomad-learn/policy"
+VERSION = 1
+MAX_FILE_BYTES = 64 * 1024 * 1024
+MAX_STATES = 100_000
+MAX_ACTIONS = 64
+
+
+class PolicyFileError(NomadLearnError):
+    """A policy file that cannot be used; the message says what is wrong."""
+
+
+def encode_array(a: npt.NDArray[Any]) -> dict[str, Any]:
+    """A numpy array as a msgpack-friendly map (dtype, shape, raw little-endian bytes)."""
+    arr = np.ascontiguousarray(a)
+    kinds = {"f": "<f8", "i": "<i8", "b": "|b1", "u": "<i8"}
+    if arr.dtype.kind not in kinds:
+        raise PolicyFileError(f"cannot store an array of dtype {arr.dtype}")
+    dt = kinds[arr.dtype.kind]
+    return {"dtype": dt, "shape": list(arr.shape), "data": arr.astype(dt).tobytes()}
+
+
+def decode_array(raw: object, name: str, dtype: str, ndim: int | None = None) -> npt.NDArray[Any]:
+    """Decode and check an array written by :func:`encode_array`."""
+    if not isinstance(raw, dict):
+        raise PolicyFileError(f"field {name!r}: expected an array map, got {type(raw).__name__}")
+    if raw.get("dtype") != dtype:
+        raise PolicyFileError(f"field {name!r}: dtype {raw.get('dtype')!r}, expected {dtype!r}")
+    shape = raw.get("shape")
+    if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+        raise PolicyFileError(f"field {name!r}: bad shape {shape!r}")
+    if ndim is not None and len(shape) != ndim:
+        raise PolicyFileError(f"field {name!r}: {len(shape)} dimensions, expected {ndim}")
+    data = raw.get("data")
+    if not isinstance(data, bytes):
+        raise PolicyFileError(f"field {name!r}: data is not bytes")
+    itemsize = np.dtype(dtype).itemsize
+    count = int(np.prod(shape)) if shape else 1
+    if len(data) != count * itemsize:
+        raise PolicyFileError(
+            f"field {name!r}: {len(data)} bytes for shape {shape} (expected {count * itemsize})"
+        )
+    arr = np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise PolicyFileError(f"field {name!r}: holds NaN or infinite values")
+    return arr
+
+
+@dataclass
+class PolicyFile:
+    """A learnt policy and what it needs to run.
+
+    Attributes:
+        task: ``"wall-following"`` or ``"door-traversal"``.
+        actions_deg_s: the turn rates, deg/s, indexed by action number.
+        q: ``(n_states, n_actions)`` Q table.
+        greedy: ``(n_states,)`` action index per state.
+        active: ``(n_states,)`` states in the steady vector's support.
+        learnt: ``(n_states,)`` states labelled learnt.
+        perception: the perception model's parameters (see ``controller.perception.model``).
+        perception_hash: content hash of those parameters.
+        provenance: seed, method, ticks, robot time, created, converged, ...
+        learner_state: optional learner state for resuming a killed run.
+        version: file format version.
+    """
+
+    task: str
+    actions_deg_s: tuple[float, ...]
+    q: npt.NDArray[np.float64]
+    greedy: npt.NDArray[np.int64]
+    active: npt.NDArray[np.bool_]
+    learnt: npt.NDArray[np.bool_]
+    perception: dict[str, Any]
+    perception_hash: str
+    provenance: dict[str, Any] = field(default_factory=dict)
+    learner_state: dict[str, Any] | None = None
+    version: int = VERSION
+
+    @classmethod
+    def constant(
+        cls,
+        model: Perception,
+        task: str,
+        actions_deg_s: tuple[float, ...],
+        action: int,
+        provenance: dict[str, Any] | None = None,
+    ) -> PolicyFile:
+        """A policy that takes action ``action`` in every state of ``model``.
+
+        Deployment benchmarks and tests use it: its moves are known in advance (a full
+        turn circles on the spot, clear of every wall on open floor).
+        """
+        n, n_actions = model.n_states, len(actions_deg_s)
+        q = np.full((n, n_actions), -1.0)
+        q[:, action] = 0.0
+        return cls(
+            task=task,
+            actions_deg_s=actions_deg_s,
+            q=q,
+            greedy=np.full(n, action, dtype=np.int64),
+            active=np.ones(n, dtype=bool),
+            learnt=np.ones(n, dtype=bool),
+            perception=model.params,
+            perception_hash=model.content_hash,
+            provenance=dict(provenance or {}),
+        )
+
+    @property
+    def n_states(self) -> int:
+        """Number of perception states."""
+        return int(self.q.shape[0])
+
+    @property
+    def policy_id(self) -> str:
+        """Short content hash of what decides the robot's moves (greedy table, perception)."""
+        h = hashlib.sha256()
+        h.update(self.task.encode())
+        h.update(np.asarray(self.actions_deg_s, dtype="<f8").tobytes())
+        h.update(np.asarray(self.greedy, dtype="<i8").tobytes())
+        h.update(self.perception_hash.encode())
+        return h.hexdigest()[:12]
+
+
+def _to_map(pf: PolicyFile) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "format": FORMAT,
+        "version": pf.version,
+        "task": pf.task,
+        "actions_deg_s": [float(a) for a in pf.actions_deg_s],
+        "n_states": pf.n_states,
+        "q": encode_array(pf.q),
+        "greedy": encode_array(pf.greedy),
+        "active": encode_array(pf.active),
+        "learnt": encode_array(pf.learnt),
+        "perception": pf.perception,
+        "perception_hash": pf.perception_hash,
+        "provenance": pf.provenance,
+    }
+    if pf.learner_state is not None:
+        out["learner_state"] = pf.learner_state
+    return out
+
+
+def _default(obj: object) -> object:
+    if isinstance(obj, np.ndarray):
+        return encode_array(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot serialise {type(obj).__name__}")
+
+
+def policy_to_bytes(pf: PolicyFile) -> bytes:
+    """Serialise a policy file."""
+    data = msgpack.packb(_to_map(pf), use_bin_type=True, default=_default)
+    assert isinstance(data, bytes)
+    return data
+
+
+def _require(m: dict[str, Any], key: str, kind: type | tuple[type, ...]) -> Any:
+    if key not in m:
+        raise PolicyFileError(f"missing field {key!r}")
+    v = m[key]
+    if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
+        raise PolicyFileError(f"field {key!r}: wrong type {type(v).__name__}")
+    return v
+
+
+def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyFile:
+    """Parse and check a policy file.
+
+    Args:
+        data: the file's bytes.
+        expect_task: refuse a file for another task.
+
+    Raises:
+        PolicyFileError: anything malformed, inconsistent or of another version.
+    """
+    if len(data) > MAX_FILE_BYTES:
+        raise PolicyFileError(f"file of {len(data)} bytes is larger than {MAX_FILE_BYTES}")
+    try:
+        m = msgpack.unpackb(
+            data,
+            raw=False,
+            strict_map_key=True,
+            max_bin_len=MAX_FILE_BYTES,
+        )
+    except Exception as exc:  # msgpack raises several unrelated types on bad input
+        raise PolicyFileError(f"not a policy file (msgpack: {exc})") from None
+    if not isinstance(m, dict):
+        raise PolicyFileError("not a policy file: top level is not a map")
+    if m.get("format") != FORMAT:
+        raise PolicyFileError(f"not a policy file: format {m.get('format')!r}, expected {FORMAT!r}")
+    version = _require(m, "version", int)
+    if version != VERSION:
+        raise PolicyFileError(f"policy file version {version}; this program reads {VERSION}")
+    task = _require(m, "task", str)
+    if task not in ("wall-following", "door-traversal"):
+        raise PolicyFileError(f"field 'task': unknown task {task!r}")
+    if expect_task is not None and task != expect_task:
+        raise PolicyFileError(f"policy is for {task!r}, not {expect_task!r}")
+    actions = _require(m, "actions_deg_s", list)
+    if not 1 <= len(actions) <= MAX_ACTIONS or not all(
+        isinstance(a, (int, float)) and not isinstance(a, bool) and abs(a) <= 360 for a in actions
+    ):
+        raise PolicyFileError("field 'actions_deg_s': expected 1 to 64 turn rates in deg/s")
+    n_states = _require(m, "n_states", int)
+    if not 1 <= n_states <= MAX_STATES:
+        raise PolicyFileError(f"field 'n_states': {n_states} out of range")
+    n_actions = len(actions)
+    q = decode_array(m.get("q"), "q", "<f8", 2)
+    if q.shape != (n_states, n_actions):
+        raise PolicyFileError(f"field 'q': shape {q.shape}, expected ({n_states}, {n_actions})")
+    greedy = decode_array(m.get("greedy"), "greedy", "<i8", 1)
+    if greedy.shape != (n_states,) or (
+        greedy.size and (greedy.min() < 0 or greedy.max() >= n_actions)
+    ):
+        raise PolicyFileError("field 'greedy': wrong length or an action out of range")
+    active = decode_array(m.get("active"), "active", "|b1", 1)
+    learnt = decode_array(m.get("learnt"), "learnt", "|b1", 1)
+    for name, arr in (("active", active), ("learnt", learnt)):
+        if arr.shape != (n_states,):
+            raise PolicyFileError(f"field {name!r}: length {arr.shape[0]}, expected {n_states}")
+    perception = _require(m, "perception", dict)
+    perception_hash = _require(m, "perception_hash", str)
+    provenance = _require(m, "provenance", dict)
+    learner_state = m.get("learner_state")
+    if learner_state is not None and not isinstance(learner_state, dict):
+        raise PolicyFileError("field 'learner_state': expected a map")
+    # The embedded perception must be the one the hash names, with this many states.
+    from controller.perception.model import Perception, PerceptionError
+
+    try:
+        model = Perception.from_params(perception)
+    except PerceptionError as exc:
+        raise PolicyFileError(f"field 'perception': {exc}") from None
+    if model.content_hash != perception_hash:
+        raise PolicyFileError(
+            f"perception hash mismatch: file says {perception_hash}, "
+            f"parameters hash to {model.content_hash}"
+        )
+    if model.n_states != n_states:
+        raise PolicyFileError(f"perception has {model.n_states} states, the policy {n_states}")
+    return PolicyFile(
+        task=task,
+        actions_deg_s=tuple(float(a) for a in actions),
+        q=q,
+        greedy=greedy.astype(np.int64),
+        active=active.astype(bool),
+        learnt=learnt.astype(bool),
+        perception=perception,
+        perception_hash=perception_hash,
+        provenance=provenance,
+        learner_state=learner_state,
+        version=version,
+    )
+
+
+def save_bytes_atomic(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: temp file in the same folder, fsync, rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    try:
+        dfd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def save_policy(path: str | Path, pf: PolicyFile) -> None:
+    """Write a policy file atomically (a reader sees the old file or the new, never half)."""
+    save_bytes_atomic(path, policy_to_bytes(pf))
+
+
+def load_policy(path: str | Path, *, expect_task: str | None = None) -> PolicyFile:
+    """Read and check a policy file.
+
+    Raises:
+        PolicyFileError: the file is missing, unreadable or malformed.
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise PolicyFileError(f"{path}: {size} bytes is larger than {MAX_FILE_BYTES}")
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise PolicyFileError(f"{path}: no such policy file") from None
+    except IsADirectoryError:
+        raise PolicyFileError(f"{path}: is a directory, not a policy file") from None
+    except OSError as exc:
+        raise PolicyFileError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        return policy_from_bytes(data, expect_task=expect_task)
+    except PolicyFileError as exc:
+        raise PolicyFileError(f"{path}: {exc}") from None

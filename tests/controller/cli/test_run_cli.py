@@ -1,0 +1,195 @@
+"""``nomad-learn run`` end to end on the twin: learning to convergence, signals, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from controller.cli.main import main
+from controller.policy.file import load_policy
+
+NOMAD_LEARN = [sys.executable, "-m", "controller.cli.main"]
+
+
+def test_learn_fast_on_the_twin_converges_and_leaves_a_loadable_checkpoint(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A 500-tick convergence window (the default is 2000) keeps the test short; the
+    # setting goes through the config file, as a robot's would.
+    config = tmp_path / "robot.toml"
+    config.write_text("[learn.settings.cycle]\nconverge_ticks = 500\n")
+    out = tmp_path / "out"
+    code = main(
+        [
+            "run",
+            "--config",
+            str(config),
+            "--driver",
+            "sim",
+            "--learn",
+            "--task",
+            "wall-following",
+            "--fast",
+            "--seed",
+            "2",
+            "--ticks",
+            "40000",  # a bound, so that a learner that no longer converges fails quickly
+            "--out",
+            str(out),
+            "--json",
+        ]
+    )
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["converged"] is True
+    assert summary["end_reason"] == "the run's goal was reached"
+    assert summary["overruns"] == 0 and summary["relocations"] > 0
+    pf = load_policy(out / "checkpoint.policy", expect_task="wall-following")
+    assert pf.n_states > 0 and pf.provenance.get("converged") is True
+
+
+def test_sigterm_in_real_time_stops_the_robot_and_exits_cleanly(tmp_path: Path) -> None:
+    record = tmp_path / "commands.json"
+    proc = subprocess.Popen(
+        [
+            *NOMAD_LEARN,
+            "run",
+            "--driver",
+            "sim",
+            "--learn",
+            "--task",
+            "wall-following",
+            "--out",
+            str(tmp_path / "out"),
+            "--seed",
+            "0",
+            "--record",
+            str(record),
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    assert proc.stderr is not None
+    log: list[str] = []
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        log.append(line)
+        if "event=loop_start" in line:
+            break
+    time.sleep(1.2)
+    proc.send_signal(signal.SIGTERM)
+    _, rest = proc.communicate(timeout=20)
+    text = "".join(log) + rest
+    assert proc.returncode == 0, text
+    assert "SIGTERM received" in text
+    commands = json.loads(record.read_text())
+    assert 2 <= sum(c is not None for c in commands) <= 8  # about 1.2 s of 0.3 s ticks
+    assert commands[-1] is None  # the last thing the body was told: stop
+    assert (tmp_path / "out" / "checkpoint.policy").exists()  # written on the way out
+
+
+def test_a_bad_config_key_is_one_clear_line(tmp_path: Path) -> None:
+    config = tmp_path / "robot.toml"
+    config.write_text("[driver]\nkind = 'sim'\nbuad = 9600\n")
+    proc = subprocess.run(
+        [*NOMAD_LEARN, "run", "--config", str(config), "--learn", "--task", "wall-following"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert "[driver]" in lines[0] and "'buad'" in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_fast_is_refused_on_a_real_robot(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(
+        [
+            "run",
+            "--driver",
+            "nomad200",
+            "--port",
+            "/dev/null",
+            "--fast",
+            "--learn",
+            "--task",
+            "wall-following",
+        ]
+    )
+    assert code == 2
+    assert "--fast is for the twin only" in capsys.readouterr().err
+
+
+def test_without_place_learning_and_a_policy_run_get_past_collisions(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The twin standing in for a real robot: nothing teleports it, so every collision
+    # is backed away from and every relocation is driven.
+    out = tmp_path / "out"
+    common = ["run", "--driver", "sim", "--fast", "--no-place", "--seed", "2", "--json"]
+    learn = ["--learn", "--task", "wall-following", "--ticks", "1000", "--out", str(out)]
+    assert main([*common, *learn]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["end_reason"] == "tick budget reached (1000 ticks)"
+    assert summary["backoffs"] > 3 and summary["relocations"] > 3
+    assert summary["retrace_ticks"] > 0
+    # A barely learnt policy without the guard hits walls often: each time it backs off
+    # and carries on.
+    policy = ["--policy", str(out / "checkpoint.policy"), "--ticks", "2000"]
+    assert main([*common, *policy, "--no-guard"]) == 0
+    unguarded = json.loads(capsys.readouterr().out)
+    assert unguarded["end_reason"] == "tick budget reached (2000 ticks)"
+    assert unguarded["backoffs"] > 3 and unguarded["relocations"] == 0
+    assert unguarded["guard_turns"] == unguarded["guard_stops"] == 0
+    # With it (the default) the same policy is steered or stopped before most contacts.
+    assert main([*common, *policy]) == 0
+    guarded = json.loads(capsys.readouterr().out)
+    assert guarded["end_reason"] == "tick budget reached (2000 ticks)"
+    assert guarded["guard_turns"] + guarded["guard_stops"] > 0
+    assert guarded["bumper_stops"] < unguarded["bumper_stops"]
+
+
+def test_learn_takes_turn_rates_from_the_config_and_refuses_bad_ones(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "robot.toml"
+    out = tmp_path / "out"
+    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
+    argv += ["--task", "wall-following"]
+    argv += ["--ticks", "300", "--out", str(out)]
+    config.write_text("[learn.settings]\nactions_deg_s = [-40.0, -20.0, 0.0, 20.0, 40.0]\n")
+    assert main(argv) == 0
+    pf = load_policy(out / "checkpoint.policy")
+    assert pf.actions_deg_s == (-40.0, -20.0, 0.0, 20.0, 40.0) and pf.q.shape[1] == 5
+    capsys.readouterr()
+    # Other rates cannot continue that checkpoint's action indices.
+    config.write_text("[learn.settings]\nactions_deg_s = [-40.0, 0.0, 40.0]\n")
+    assert main(argv) == 2
+    assert "differ from this run's" in capsys.readouterr().err
+    config.write_text('[learn.settings]\nactions_deg_s = ["left", 40.0]\n')
+    assert main([*argv, "--fresh"]) == 2
+    assert "[learn.settings] actions_deg_s" in capsys.readouterr().err
+
+
+def test_learn_takes_the_cycle_from_the_config_and_refuses_a_bad_progress(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "robot.toml"
+    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
+    argv += ["--task", "wall-following", "--ticks", "300", "--out", str(tmp_path / "out")]
+    config.write_text("[learn.settings.cycle]\nadopt_at_progress = false\nprogress_m = 1\n")
+    assert main(argv) == 0
+    capsys.readouterr()
+    for bad in ("0", "-1.5"):
+        config.write_text(f"[learn.settings.cycle]\nprogress_m = {bad}\n")
+        assert main([*argv, "--fresh"]) == 2
+        assert "[learn.settings.cycle] progress_m" in capsys.readouterr().err

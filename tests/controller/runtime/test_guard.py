@@ -1,0 +1,257 @@
+"""The sonar collision guard: geometry, its choices, and the twin kept off a wall."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controller.cli.commands.run import _make_guard
+from controller.cli.config import apply_flags, parse_config
+from controller.learning.api import ACTIONS_DEG_S
+from controller.policy.file import policy_from_bytes
+from controller.policy.greedy import GreedyPolicy
+from controller.runtime.clock import FastClock
+from controller.runtime.guard import (
+    BODY_RADIUS_M,
+    CollisionGuard,
+    GuardSettings,
+    arc_positions,
+    echo_points,
+)
+from controller.runtime.loop import ControlLoop, TickRecord
+from controller.tasks import followed_wall_side
+from drivers.base import LINEAR_SPEED_M_S, TICK_S, Observation, Pose
+from sim.driver import SimDriver
+
+from ..fakes import ConstantPolicy, perception_model, turning_policy
+
+FAR_M = 6.48
+
+
+ORIGIN = Pose(0.0, 0.0, 0.0)
+# A margin wide enough that echoes a little beyond the module's floor (which stands for
+# the rim) already block the sharper arcs, so the choices are seen at whole-inch ranges.
+WIDE = GuardSettings(margin_m=0.12)
+
+
+def _obs(sonar: dict[int, float], pose: Pose = ORIGIN) -> Observation:
+    ranges = np.full(16, FAR_M)
+    for i, r in sonar.items():
+        ranges[i] = r
+    return Observation(ranges, np.zeros(20, dtype=bool), pose, 0.0)
+
+
+def test_a_reading_stands_for_points_across_its_cone_at_its_range() -> None:
+    pts = echo_points(_obs({0: 1.0, 4: 0.5, 8: 2.0}).sonar_m, max_range_m=1.5)
+    assert pts.shape == (10, 2)  # two readings kept (2.0 m is beyond range), five each
+    front = pts[:5]
+    # From the transducer on the rim, 1 m out, across +-12.5 deg of the axis.
+    mount = np.array([BODY_RADIUS_M, 0.0])
+    assert np.allclose(np.hypot(*(front - mount).T), 1.0)
+    assert np.allclose(front[2], [BODY_RADIUS_M + 1.0, 0.0])
+    angles = np.degrees(np.arctan2(*(front - mount).T[::-1]))
+    assert angles.min() == pytest.approx(-12.5) and angles.max() == pytest.approx(12.5)
+    left = pts[5:]
+    assert np.allclose(left[2], [0.0, BODY_RADIUS_M + 0.5], atol=1e-12)
+
+
+def test_arcs_follow_the_unicycle_at_the_task_speed() -> None:
+    arcs = arc_positions(np.array([0.0, 40.0]), ticks=2, speed_m_s=LINEAR_SPEED_M_S)
+    straight, left = arcs
+    assert np.allclose(straight[-1], [2 * TICK_S * LINEAR_SPEED_M_S, 0.0])
+    # Turning left at 40 deg/s: on the circle of radius v / w to the left of the start.
+    rho = LINEAR_SPEED_M_S / math.radians(40.0)
+    assert np.allclose(np.hypot(left[:, 0], left[:, 1] - rho), rho)
+    assert (left[:, 1] > 0).all()
+
+
+def test_a_clear_turn_is_commanded_as_chosen() -> None:
+    guard = CollisionGuard(ACTIONS_DEG_S)
+    # A wall on the right at wall-following distance does not touch any forward arc.
+    assert guard.check(_obs({12: 0.35, 11: 0.4, 13: 0.4}), -10.0) == (-10.0, LINEAR_SPEED_M_S)
+    assert guard.bent == guard.spun == 0
+
+
+def test_an_edge_close_on_the_right_bends_the_turn_to_the_nearest_clear_one() -> None:
+    guard = CollisionGuard(ACTIONS_DEG_S, WIDE)
+    # An edge ahead and to the right, 20 cm off: the hardest right turn would come
+    # within the margin, a gentler one does not; the guard takes the clear rate
+    # nearest the chosen one, not the hardest left.
+    obs = _obs({14: 0.2})
+    gaps = guard.clearances(echo_points(obs.sonar_m, 1.5))
+    margin = guard.settings.margin_m
+    assert gaps[0] < margin < gaps[-1]
+    turn, speed = guard.check(obs, -40.0)
+    assert speed == LINEAR_SPEED_M_S and -40.0 < turn < 40.0
+    clear = [a for a, g in zip(ACTIONS_DEG_S, gaps, strict=True) if g > margin]
+    assert turn == min(clear, key=lambda a: abs(a + 40.0))
+    assert guard.bent == 1
+
+
+def test_no_clear_arc_stops_and_turns_in_place_away_from_the_nearer_side() -> None:
+    guard = CollisionGuard(ACTIONS_DEG_S, WIDE)
+    # A wall across the front, nearer on the left: turn in place to the right.
+    turn, speed = guard.check(_obs({15: 0.25, 0: 0.22, 1: 0.18, 2: 0.18}), 20.0)
+    assert speed == 0.0 and turn < 0.0
+    # The turn is kept while no arc clears, even if the nearer side swaps.
+    turn2, speed2 = guard.check(_obs({15: 0.18, 14: 0.18, 0: 0.22, 1: 0.25}), 20.0)
+    assert (turn2, speed2) == (turn, 0.0)
+    assert guard.spun == 2
+
+
+def test_a_wall_follower_turns_in_place_away_from_its_wall_side() -> None:
+    # The same wall across the front, nearer on the left, where the rule for no side
+    # turns right: a policy that keeps its wall on the right turns left (the wall stays
+    # on its right, where its states look), one that keeps it on the left turns right.
+    blocked = {15: 0.25, 0: 0.22, 1: 0.18, 2: 0.18}
+    turns = {
+        side: CollisionGuard(ACTIONS_DEG_S, WIDE, wall_side=side).check(_obs(blocked), 0.0)
+        for side in (None, "right", "left")
+    }
+    assert turns[None][0] < 0.0 and turns["right"][0] > 0.0 and turns["left"][0] < 0.0
+    assert all(speed == 0.0 for _, speed in turns.values())
+    assert followed_wall_side("wall-following") == "right"
+    assert followed_wall_side("door-traversal") is None
+    with pytest.raises(ValueError, match="wall side"):
+        CollisionGuard(ACTIONS_DEG_S, wall_side="behind")
+
+
+def test_the_run_command_guards_a_policy_by_its_own_task_and_turn_rates() -> None:
+    actions = (-40.0, 0.0, 40.0)
+    for task, side in (("wall-following", "right"), ("door-traversal", None)):
+        pf = policy_from_bytes(turning_policy(perception_model(), 0.0, actions, task))
+        guard = _make_guard(parse_config("", source="x"), GreedyPolicy(pf))
+        assert guard is not None and guard.wall_side == side
+        assert list(guard.turns) == list(actions)
+    off = parse_config("[robot]\nguard = false\n", source="x")
+    assert _make_guard(off, GreedyPolicy(pf)) is None
+
+
+def test_an_edge_lost_inside_the_blanking_distance_is_remembered() -> None:
+    # Tick 1: an edge 0.4 m ahead of the rim. Tick 2: the robot has come 0.3 m closer
+    # and the edge is inside the transducer's blanking distance: it reads far away.
+    near = Pose(0.3, 0.0, 0.0)
+    remembering = CollisionGuard(ACTIONS_DEG_S)
+    remembering.check(_obs({0: 0.4}), 0.0)
+    turn, speed = remembering.check(_obs({}, near), 0.0)
+    assert (turn, speed) != (0.0, LINEAR_SPEED_M_S)
+    for forget in (GuardSettings(memory_ticks=0), GuardSettings(memory_m=0.0)):
+        forgetful = CollisionGuard(ACTIONS_DEG_S, forget)
+        forgetful.check(_obs({0: 0.4}), 0.0)
+        assert forgetful.check(_obs({}, near), 0.0) == (0.0, LINEAR_SPEED_M_S)
+
+
+def test_echoes_are_forgotten_by_distance_driven_not_by_ticks_turning_in_place() -> None:
+    # An edge 0.3 m ahead of the rim, then ten ticks turning in place (no distance
+    # driven, more ticks than a time-based memory would keep): still there.
+    guard = CollisionGuard(ACTIONS_DEG_S, GuardSettings(memory_m=0.3, memory_ticks=20))
+    guard.check(_obs({0: 0.3}), 0.0)
+    for _ in range(10):
+        guard.check(_obs({}), 0.0)
+    kept = guard._points(_obs({}))
+    assert len(kept) == 5 and np.allclose(kept[2], [BODY_RADIUS_M + 0.3, 0.0])
+    # Driven 0.35 m on (past memory_m), the old echo is dropped.
+    guard.check(_obs({}, Pose(0.2, 0.0, 0.0)), 0.0)
+    assert len(guard._points(_obs({}, Pose(0.35, 0.0, 0.0)))) == 0
+
+
+def test_a_reading_at_the_module_floor_stands_for_points_on_the_rim() -> None:
+    # 6 in, the least reading: the wall may be anywhere nearer, so the guard puts it
+    # on the body; one inch more is a range like any other.
+    on_rim = echo_points(_obs({12: 6 * 0.0254}).sonar_m, max_range_m=1.5)
+    assert np.allclose(np.hypot(*on_rim.T), BODY_RADIUS_M)
+    beyond = echo_points(_obs({12: 7 * 0.0254}).sonar_m, max_range_m=1.5)
+    assert np.allclose(beyond[2], [0.0, -(BODY_RADIUS_M + 7 * 0.0254)], atol=1e-12)
+    # Sliding along such a wall on the right, the guard leaves it rather than drive on
+    # or turn into it.
+    guard = CollisionGuard(ACTIONS_DEG_S)
+    turn, speed = guard.check(_obs({11: 0.1524, 12: 0.1524, 13: 0.1524}), -10.0)
+    assert turn > 0.0 or speed == 0.0
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"margin_m": -0.1},
+        {"horizon_ticks": 0},
+        {"memory_m": -0.1},
+        {"memory_ticks": 99},
+        {"turn_deg_s": 90.0},
+    ],
+)
+def test_settings_out_of_range_are_refused(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError, match="guard"):
+        GuardSettings(**bad)  # type: ignore[arg-type]
+
+
+async def test_the_guard_keeps_the_twin_off_a_wall_it_drives_straight_at() -> None:
+    # 1 m from the training room's east wall, facing it, a policy that never turns.
+    driver = SimDriver("training", seed=3, start=Pose(9.0, 3.0, 0.0))
+    twin = driver.twin
+    trace: list[tuple[TickRecord, tuple[float, float]]] = []
+    loop = ControlLoop(
+        driver,
+        FastClock(),
+        ConstantPolicy(0.0),
+        sinks=[lambda r: trace.append((r, (twin.pose[0], twin.pose[1])))],
+        max_ticks=120,
+        guard=CollisionGuard(ACTIONS_DEG_S),
+    )
+    async with driver:
+        stats = await loop.run()
+    assert twin.collisions == 0 and stats.bumper_stops == 0
+    assert stats.guard_stops + stats.guard_turns > 0
+    acted = {"guard_stop", "guard_turn"}
+    first = next(i for i, (r, _) in enumerate(trace) if acted & set(r.events))
+    # It did not just stop for good: it turned away and drove on, metres of it.
+    xy = np.array([p for _, p in trace[first:]])
+    assert np.hypot(*np.diff(xy, axis=0).T).sum() > 1.5
+    assert any(r.action_deg_s == 0.0 for r, _ in trace[-10:])
+
+
+async def test_a_learner_is_never_guarded() -> None:
+    class Learner:
+        status = None
+
+        def act(self, obs: Observation) -> float:
+            return 0.0
+
+    driver = SimDriver("training", seed=3, start=Pose(9.0, 3.0, 0.0))
+    loop = ControlLoop(
+        driver, FastClock(), Learner(), max_ticks=60, guard=CollisionGuard(ACTIONS_DEG_S)
+    )
+    async with driver:
+        stats = await loop.run()
+    assert stats.guard_stops == stats.guard_turns == 0
+    assert driver.twin.collisions >= 1
+
+
+def test_the_robot_config_guards_by_default_and_can_be_told_not_to() -> None:
+    assert parse_config("", source="x").robot.guard is True
+    assert parse_config("[robot]\nguard = false\n", source="x").robot.guard is False
+    assert apply_flags(parse_config("", source="x"), {"no_guard": True}).robot.guard is False
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    ranges=st.lists(st.floats(0.1524, 2.0), min_size=3 * 16, max_size=3 * 16),
+    turns=st.lists(st.sampled_from([float(a) for a in ACTIONS_DEG_S]), min_size=3, max_size=3),
+)
+def test_dropping_far_echoes_changes_no_choice(ranges: list[float], turns: list[float]) -> None:
+    # The guard drops echoes beyond its arcs' reach plus the margin before measuring
+    # gaps; one that keeps every echo must choose the same, tick after tick.
+    fast = CollisionGuard(ACTIONS_DEG_S)
+    full = CollisionGuard(ACTIONS_DEG_S)
+    full._near_m = math.inf
+    for k, turn in enumerate(turns):
+        obs = Observation(
+            np.array(ranges[16 * k : 16 * (k + 1)]),
+            np.zeros(20, dtype=bool),
+            Pose(0.03 * k, 0.0, 0.1 * k),
+            0.0,
+        )
+        assert fast.check(obs, turn) == full.check(obs, turn)
