@@ -17,11 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from controller.names import TASKS, Task
 from drivers.base import Observation, Pose
-
-WALL_FOLLOWING = "wall-following"
-DOOR_TRAVERSAL = "door-traversal"
-TASKS = (WALL_FOLLOWING, DOOR_TRAVERSAL)
 
 SONAR_RING_RADIUS_M = 0.225
 # Sonars 11, 12, 13 look at 247.5, 270 and 292.5 deg: their cones (25 deg each) cover the
@@ -55,7 +52,7 @@ class TaskSettings:
 
 def followed_wall_side(task: str) -> str | None:
     """The side a task keeps a wall on: ``"right"`` for wall following, else None."""
-    return "right" if task == WALL_FOLLOWING else None
+    return "right" if task == Task.WALL_FOLLOWING else None
 
 
 def right_wall_distance_m(sonar_m: npt.NDArray[np.float64]) -> float:
@@ -131,13 +128,13 @@ def reinforcement(
         crossed: door traversal: the robot has already crossed the door line.
         settings: band and door constants.
     """
-    if task == WALL_FOLLOWING:
+    if task == Task.WALL_FOLLOWING:
         if obs.bumped:
             return -1.0
         d = right_wall_distance_m(obs.sonar_m)
         lo, hi = settings.band_m
         return 0.0 if lo <= d <= hi else -1.0
-    if task == DOOR_TRAVERSAL:
+    if task == Task.DOOR_TRAVERSAL:
         if door is None:
             raise TaskError("door traversal needs the door's posts (map 'door' or config)")
         return door_reinforcement(obs.pose, obs.bumped, door, crossed, settings)
@@ -178,7 +175,7 @@ class TaskMonitor:
     ) -> None:
         if task not in TASKS:
             raise TaskError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
-        if task == DOOR_TRAVERSAL and door is None:
+        if task == Task.DOOR_TRAVERSAL and door is None:
             raise TaskError("door traversal needs the door's posts (map 'door' or config)")
         self.task = task
         self.door = door
@@ -197,7 +194,7 @@ class TaskMonitor:
     def step(self, obs: Observation) -> Outcome:
         """Score one observation and apply the failure rule."""
         succeeded = False
-        if self.task == DOOR_TRAVERSAL and self.door is not None:
+        if self.task == Task.DOOR_TRAVERSAL and self.door is not None:
             sd = self.door.signed_distance(obs.pose.x, obs.pose.y)
             if self._side == 0.0:
                 self._side = math.copysign(1.0, sd) if sd != 0 else 1.0

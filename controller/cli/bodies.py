@@ -6,6 +6,9 @@ from dataclasses import replace
 
 from controller.cli.config import PROJECT_MASK, Config, ConfigError
 from drivers.base import Driver
+from drivers.nomad200.serial import Nomad200Driver
+from sim.driver import SimDriver
+from sim.maps import load_map
 
 
 def make_driver(config: Config) -> Driver:
@@ -16,8 +19,6 @@ def make_driver(config: Config) -> Driver:
     """
     kind = config.driver.kind
     if kind == "sim":
-        from sim.driver import SimDriver
-        from sim.maps import load_map
 
         driver = SimDriver(load_map(config.sim.map), seed=config.sim.seed, noise=config.sim.noise)
         if not config.sim.place:
@@ -37,7 +38,6 @@ def make_driver(config: Config) -> Driver:
                 f"[driver] mask {d.mask!r} is not supported: the Nomad 200 driver reads the "
                 f"state packet laid out by the project mask {PROJECT_MASK!r}"
             )
-        from drivers.nomad200.serial import Nomad200Driver
 
         return Nomad200Driver(
             d.port,

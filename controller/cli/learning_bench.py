@@ -25,9 +25,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from controller.learning.api import METHODS, LearnerSettings, parse_actions
+from controller.atomic_file import save_bytes_atomic
+from controller.learning.api import LearnerSettings, parse_actions
+from controller.names import METHODS
 from controller.perception.model import Perception, default_perception
-from controller.policy.file import save_bytes_atomic
 from controller.runtime.guard import GuardSettings
 from controller.runtime.training import (
     default_map,
@@ -62,7 +63,6 @@ def _job(job: Job) -> dict[str, Any]:
     task, method, seed, max_minutes, perception_path, redrives, map_name, settings = job
     # One core per worker: numpy's own threads would fight the other worker.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from controller.learning.api import make_learner  # noqa: F401  (warm the import)
 
     perception = _perception(perception_path) if perception_path else None
     res = run_learning(

@@ -38,7 +38,10 @@ from typing import Any
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
+from controller.atomic_file import save_bytes_atomic
 from controller.fleet.signing import EnvelopeError, SignedPolicy, verify_envelope
+from controller.policy.file import policy_from_bytes
+from controller.policy.greedy import GreedyPolicy
 from drivers.errors import NomadLearnError
 
 log = logging.getLogger(__name__)
@@ -141,7 +144,6 @@ def load_deployed_version(policy_path: Path) -> int:
 
 
 def _write_deployed(policy_path: Path, signed: SignedPolicy, policy_id: str) -> None:
-    from controller.policy.file import save_bytes_atomic
 
     # The version first: should the policy write fail, the robot still refuses replays.
     state = {
@@ -158,13 +160,11 @@ def _write_deployed(policy_path: Path, signed: SignedPolicy, policy_id: str) -> 
 
 
 def _default_load(data: bytes) -> Any:
-    from controller.policy.file import policy_from_bytes
 
     return policy_from_bytes(data)
 
 
 def _default_brain(pf: Any) -> Any:
-    from controller.policy.greedy import GreedyPolicy
 
     return GreedyPolicy(pf)
 

@@ -27,16 +27,14 @@ from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, Self
+from typing import Any, Self
 from urllib.parse import urlsplit
 
 import aiomqtt
 import msgpack
 
+from controller.fleet.deployment import DeploymentManager
 from drivers.errors import NomadLearnError
-
-if TYPE_CHECKING:
-    from controller.fleet.deployment import DeploymentManager
 
 log = logging.getLogger(__name__)
 

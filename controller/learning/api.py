@@ -10,22 +10,19 @@ training runner.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 from controller.learning.ga import GASettings
 from controller.learning.markov import MarkovSettings
 from controller.learning.ttd import TTDSettings
+from controller.policy.file import PolicyFile
 from controller.tasks import TaskSettings
 from drivers.base import MAX_TURN_DEG_S, Observation, Pose
 from drivers.errors import NomadLearnError
-
-if TYPE_CHECKING:
-    from controller.perception.model import Perception
-    from controller.policy.file import PolicyFile
-    from sim.maps import MapSpec
 
 # 9 turn rates evenly spaced from -40 to +40 deg/s (positive = counter-clockwise).
 ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
@@ -74,7 +71,6 @@ def parse_actions(text: str) -> tuple[float, ...]:
     return check_actions(text.split(","), f"turn rates {text!r}")
 
 
-METHODS = ("rlga", "ttd", "rlga-no-markov", "rlga-no-qbias", "rlga-no-ga")
 
 
 @dataclass(frozen=True)
@@ -250,62 +246,8 @@ def default_settings(task: str) -> LearnerSettings:
     measured, README)."""
     s = LearnerSettings()
     if task == "wall-following":
-        import dataclasses
-
         cycle = dataclasses.replace(
             s.cycle, extend_pins=True, adopt_at_progress=True, progress_m=0.5
         )
         s = dataclasses.replace(s, cycle=cycle)
     return s
-
-
-def settings_for_method(method: str, base: LearnerSettings | None = None) -> LearnerSettings:
-    """The settings of a named method or ablation."""
-    import dataclasses
-
-    s = base or LearnerSettings()
-    if method in ("rlga", "ttd"):
-        return s
-    if method == "rlga-no-markov":
-        return dataclasses.replace(s, use_markov=False)
-    if method == "rlga-no-qbias":
-        return dataclasses.replace(s, ga=dataclasses.replace(s.ga, q_bias=False))
-    if method == "rlga-no-ga":
-        return dataclasses.replace(s, use_ga=False)
-    raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-
-
-def make_learner(
-    task: str,
-    method: str,
-    seed: int,
-    map_spec: MapSpec,
-    settings: LearnerSettings | None = None,
-    *,
-    perception: Perception | None = None,
-    resume: PolicyFile | None = None,
-) -> OnlineLearner:
-    """Build the learner of a method for a task in a map.
-
-    Args:
-        task: ``"wall-following"`` or ``"door-traversal"``.
-        method: one of :data:`METHODS`.
-        seed: seeds the learner's generator (Q initial values, GA, exploration).
-        map_spec: the training map (start poses, the door).
-        settings: named settings (default: :func:`default_settings` of the task).
-        perception: the state model (default: the shipped one).
-        resume: a checkpoint to continue from.
-    """
-    from controller.learning.rlga import RLGALearner
-    from controller.learning.ttd_learner import TTDLearner
-
-    cls: type[RLGALearner] | type[TTDLearner] = TTDLearner if method == "ttd" else RLGALearner
-    return cls(
-        task,
-        method,
-        seed,
-        map_spec,
-        settings_for_method(method, settings or default_settings(task)),
-        perception=perception,
-        resume=resume,
-    )

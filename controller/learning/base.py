@@ -27,9 +27,10 @@ from controller.learning.api import (
 )
 from controller.learning.markov import TransitionCounts
 from controller.learning.ttd import TTD
+from controller.names import Task
 from controller.perception.model import Perception, default_perception
 from controller.policy.file import PolicyFile, PolicyFileError, decode_array, encode_array
-from controller.tasks import DOOR_TRAVERSAL, DoorGeometry, Outcome, TaskMonitor
+from controller.tasks import DoorGeometry, Outcome, TaskMonitor
 from drivers.base import TICK_S, Observation, Pose
 from sim.maps import MapSpec
 
@@ -111,7 +112,7 @@ class LearnerBase:
         self.learnt = np.zeros(self.n_states, dtype=bool)
         self.active = np.zeros(self.n_states, dtype=bool)
         door = None
-        if task == DOOR_TRAVERSAL and map_spec.door is not None:
+        if task == Task.DOOR_TRAVERSAL and map_spec.door is not None:
             door = DoorGeometry(tuple(map_spec.door.a), tuple(map_spec.door.b))  # type: ignore[arg-type]
         self.monitor = TaskMonitor(task, door, settings.task)
         if not map_spec.starts:

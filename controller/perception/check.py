@@ -27,14 +27,9 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.learning.api import ACTIONS_DEG_S
+from controller.names import Task
 from controller.perception.model import Perception, default_perception, fit_perception
-from controller.tasks import (
-    DOOR_TRAVERSAL,
-    WALL_FOLLOWING,
-    DoorGeometry,
-    TaskMonitor,
-    right_wall_distance_m,
-)
+from controller.tasks import DoorGeometry, TaskMonitor, right_wall_distance_m
 from drivers.base import Pose
 from sim.driver import SimDriver
 from sim.maps import MapError, MapSpec, load_map
@@ -92,7 +87,7 @@ def gather_scans(
     rng = np.random.default_rng(seed)
     drv = SimDriver(map_spec, rng=np.random.default_rng(seed + 1))
     spec = drv.map_spec
-    mon = TaskMonitor(WALL_FOLLOWING)
+    mon = TaskMonitor(Task.WALL_FOLLOWING)
     scans = np.zeros((n, 16))
     labels = np.zeros(n, dtype=np.int64)
     disturbance = _Disturbance(rng, disturb)
@@ -124,7 +119,7 @@ def gather_door_scans(n: int, seed: int, *, disturb: float = 0.25) -> npt.NDArra
     assert spec.door is not None
     door = DoorGeometry(spec.door.a, spec.door.b)
     cx, cy = door.centre
-    mon = TaskMonitor(DOOR_TRAVERSAL, door)
+    mon = TaskMonitor(Task.DOOR_TRAVERSAL, door)
     scans = np.zeros((n, 16))
     disturbance = _Disturbance(rng, disturb)
 
@@ -191,7 +186,7 @@ def run_table(
     rng = np.random.default_rng(seed)
     drv = SimDriver(map_name, rng=np.random.default_rng(seed + 7))
     spec = drv.map_spec
-    mon = TaskMonitor(WALL_FOLLOWING)
+    mon = TaskMonitor(Task.WALL_FOLLOWING)
     run = longest = failures = neg = 0
     for _ in range(ticks):
         obs = drv.observe_sync()
@@ -262,8 +257,8 @@ def check_command(args: argparse.Namespace) -> int:
 def fit_command(args: argparse.Namespace) -> int:
     """``nomad-learn perception fit``."""
     t0 = time.perf_counter()
-    map_name = "door" if args.task == DOOR_TRAVERSAL else (args.map or "training")
-    if args.task == DOOR_TRAVERSAL:
+    map_name = "door" if args.task == Task.DOOR_TRAVERSAL else (args.map or "training")
+    if args.task == Task.DOOR_TRAVERSAL:
         if args.map is not None:
             # The door scans come from the door scenario's own start poses, not from a map.
             print("nomad-learn: --map is for wall following only", file=sys.stderr)

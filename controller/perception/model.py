@@ -30,6 +30,7 @@ import msgpack
 import numpy as np
 import numpy.typing as npt
 
+from controller.atomic_file import save_bytes_atomic
 from drivers.errors import NomadLearnError
 
 FloatArray = npt.NDArray[np.float64]
@@ -312,7 +313,6 @@ class Perception:
 
     def save(self, path: str | Path) -> None:
         """Write the model atomically."""
-        from controller.policy.file import save_bytes_atomic
 
         save_bytes_atomic(path, self.to_bytes())
 

@@ -11,20 +11,17 @@ with a :class:`PolicyFileError` and nothing of it is used.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import msgpack
 import numpy as np
 import numpy.typing as npt
 
+from controller.atomic_file import save_bytes_atomic
+from controller.perception.model import Perception, PerceptionError
 from drivers.errors import NomadLearnError
-
-if TYPE_CHECKING:
-    from controller.perception.model import Perception
 
 FORMAT = "nomad-learn/policy"
 VERSION = 1
@@ -254,7 +251,6 @@ def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyF
     if learner_state is not None and not isinstance(learner_state, dict):
         raise PolicyFileError("field 'learner_state': expected a map")
     # The embedded perception must be the one the hash names, with this many states.
-    from controller.perception.model import Perception, PerceptionError
 
     try:
         model = Perception.from_params(perception)
@@ -280,30 +276,6 @@ def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyF
         learner_state=learner_state,
         version=version,
     )
-
-
-def save_bytes_atomic(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: temp file in the same folder, fsync, rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
 
 
 def save_policy(path: str | Path, pf: PolicyFile) -> None:

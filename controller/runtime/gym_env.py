@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from gymnasium import spaces
 
+from controller.names import Task
 from drivers.base import SONAR_MIN_M
 from sim.maps import MapSpec, load_map
 from sim.sensing import right_wall_distance_from_sonar
@@ -33,8 +34,6 @@ from sim.sonar import N_SONARS
 from sim.twin import Twin
 
 ACTIONS_DEG_S = np.linspace(-40.0, 40.0, 9)
-WALL_FOLLOWING = "wall-following"
-DOOR_TRAVERSAL = "door-traversal"
 ObsArray = npt.NDArray[np.float32]
 
 
@@ -74,19 +73,19 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
 
     def __init__(
         self,
-        task: str = WALL_FOLLOWING,
+        task: str = Task.WALL_FOLLOWING,
         map_name: str | None = None,
         max_episode_ticks: int = 2000,
         noise: bool = True,
         rules: TaskRules | None = None,
     ) -> None:
-        if task not in (WALL_FOLLOWING, DOOR_TRAVERSAL):
-            raise ValueError(f"unknown task {task!r}: {WALL_FOLLOWING} or {DOOR_TRAVERSAL}")
+        if task not in (Task.WALL_FOLLOWING, Task.DOOR_TRAVERSAL):
+            raise ValueError(f"unknown task {task!r}: {Task.WALL_FOLLOWING} or {Task.DOOR_TRAVERSAL}")
         self.task = task
-        default_map = "training" if task == WALL_FOLLOWING else "door"
+        default_map = "training" if task == Task.WALL_FOLLOWING else "door"
         self.map_spec: MapSpec = load_map(map_name or default_map)
-        if task == DOOR_TRAVERSAL and self.map_spec.door is None:
-            raise ValueError(f"map {self.map_spec.name!r} has no door for {DOOR_TRAVERSAL}")
+        if task == Task.DOOR_TRAVERSAL and self.map_spec.door is None:
+            raise ValueError(f"map {self.map_spec.name!r} has no door for {Task.DOOR_TRAVERSAL}")
         self.max_episode_ticks = max_episode_ticks
         self.noise = noise
         self.rules = rules or TaskRules()
@@ -133,7 +132,7 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         self.twin.step(float(ACTIONS_DEG_S[int(action)]))
         self._ticks += 1
-        if self.task == WALL_FOLLOWING:
+        if self.task == Task.WALL_FOLLOWING:
             negative, success = self._wall_following(), False
         else:
             negative, success = self._door_traversal()
@@ -199,8 +198,8 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
 
 def _register() -> None:
     for env_id, task in (
-        ("nomad-learn/WallFollowing-v0", WALL_FOLLOWING),
-        ("nomad-learn/DoorTraversal-v0", DOOR_TRAVERSAL),
+        ("nomad-learn/WallFollowing-v0", Task.WALL_FOLLOWING),
+        ("nomad-learn/DoorTraversal-v0", Task.DOOR_TRAVERSAL),
     ):
         if env_id not in gymnasium.registry:
             gymnasium.register(id=env_id, entry_point="controller.runtime.gym_env:NomadEnv", kwargs={"task": task})

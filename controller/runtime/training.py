@@ -26,25 +26,21 @@ from controller.learning.api import (
     SettingsError,
     check_progress,
     default_settings,
-    make_learner,
     parse_actions,
 )
 from controller.learning.base import LearnerBase
+from controller.learning.methods import make_learner
+from controller.names import Task
 from controller.perception.model import Perception
 from controller.policy.file import PolicyFile, PolicyFileError, load_policy, save_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.backoff import BackOff, BackOffSettings, Outcome
 from controller.runtime.guard import CollisionGuard, GuardSettings
-from controller.tasks import (
-    DOOR_TRAVERSAL,
-    WALL_FOLLOWING,
-    DoorGeometry,
-    TaskMonitor,
-    followed_wall_side,
-)
+from controller.tasks import DoorGeometry, TaskMonitor, followed_wall_side
 from drivers.base import TICK_S, Pose
 from sim.driver import SimDriver
 from sim.maps import MapSpec, load_map
+from sim.plot import plot_run
 
 CHECKPOINT = "checkpoint.msgpack"
 POLICY = "policy.msgpack"
@@ -52,12 +48,12 @@ POLICY = "policy.msgpack"
 
 def default_map(task: str) -> str:
     """The training map of a task."""
-    return "door" if task == DOOR_TRAVERSAL else "training"
+    return "door" if task == Task.DOOR_TRAVERSAL else "training"
 
 
 def default_test_map(task: str) -> str:
     """The map a task's policies are tested in."""
-    return "door" if task == DOOR_TRAVERSAL else "test"
+    return "door" if task == Task.DOOR_TRAVERSAL else "test"
 
 
 @dataclass
@@ -216,7 +212,7 @@ def _pose_tuple(pose: Pose | None) -> tuple[float, float, float] | None:
 
 def _door_for(pf: PolicyFile, map_spec: MapSpec) -> DoorGeometry | None:
     """The door a policy's task scores against in ``map_spec`` (None for wall following)."""
-    if pf.task != DOOR_TRAVERSAL:
+    if pf.task != Task.DOOR_TRAVERSAL:
         return None
     if map_spec.door is None:
         raise PolicyFileError(f"map {map_spec.name!r} has no door for a door policy")
@@ -420,7 +416,7 @@ def evaluate_policy(
             mon.streak = 0
         else:
             run += 1
-        if out.succeeded and pf.task == DOOR_TRAVERSAL:
+        if out.succeeded and pf.task == Task.DOOR_TRAVERSAL:
             # A crossed door: the next traversal starts from another start pose.
             sx, sy, sh = map_spec.starts[(failures + run) % len(map_spec.starts)]
             drv.place_sync(Pose.from_deg(sx, sy, sh))
@@ -575,7 +571,6 @@ def evaluate_command(args: argparse.Namespace) -> int:
         guard=GuardSettings() if args.guard else None,
     )
     if args.plot:
-        from sim.plot import plot_run
 
         plot_run(
             spec,
@@ -608,9 +603,9 @@ def evaluate_command(args: argparse.Namespace) -> int:
 
 
 __all__ = [
-    "WALL_FOLLOWING",
     "EvalResult",
     "RunResult",
+
     "evaluate_policy",
     "run_learning",
 ]

@@ -5,9 +5,8 @@ import math
 import numpy as np
 import pytest
 
+from controller.names import Task
 from controller.tasks import (
-    DOOR_TRAVERSAL,
-    WALL_FOLLOWING,
     DoorGeometry,
     TaskError,
     TaskMonitor,
@@ -42,14 +41,14 @@ def test_sonar_estimate_matches_the_twins_truth_along_a_wall() -> None:
 
 
 def test_wall_band_and_bumper() -> None:
-    assert reinforcement(WALL_FOLLOWING, obs(right=0.3)) == 0.0  # 0.525 m from centre
-    assert reinforcement(WALL_FOLLOWING, obs(right=0.05)) == -1.0
-    assert reinforcement(WALL_FOLLOWING, obs(right=1.0)) == -1.0
-    assert reinforcement(WALL_FOLLOWING, obs(right=0.3, bump=True)) == -1.0
+    assert reinforcement(Task.WALL_FOLLOWING, obs(right=0.3)) == 0.0  # 0.525 m from centre
+    assert reinforcement(Task.WALL_FOLLOWING, obs(right=0.05)) == -1.0
+    assert reinforcement(Task.WALL_FOLLOWING, obs(right=1.0)) == -1.0
+    assert reinforcement(Task.WALL_FOLLOWING, obs(right=0.3, bump=True)) == -1.0
 
 
 def test_failure_after_five_negatives_or_a_bump() -> None:
-    mon = TaskMonitor(WALL_FOLLOWING)
+    mon = TaskMonitor(Task.WALL_FOLLOWING)
     outs = [mon.step(obs(right=1.5)) for _ in range(5)]
     assert [o.failed for o in outs] == [False] * 4 + [True]
     mon.reset()
@@ -60,11 +59,11 @@ def test_failure_after_five_negatives_or_a_bump() -> None:
 
 def test_door_traversal() -> None:
     door = DoorGeometry((2.55, 3.5), (3.45, 3.5))
-    r = lambda p: reinforcement(DOOR_TRAVERSAL, obs(pose=p), door=door)  # noqa: E731
+    r = lambda p: reinforcement(Task.DOOR_TRAVERSAL, obs(pose=p), door=door)  # noqa: E731
     assert r(Pose(3.0, 2.0, math.pi / 2)) == 0.0  # facing the door, 1.5 m away
     assert r(Pose(3.0, 2.0, -math.pi / 2)) == -1.0  # back to the door
     assert r(Pose(3.0, 1.0, math.pi / 2)) == -1.0  # 2.5 m away
-    mon = TaskMonitor(DOOR_TRAVERSAL, door)
+    mon = TaskMonitor(Task.DOOR_TRAVERSAL, door)
     mon.reset(Pose(3.0, 2.0, math.pi / 2))
     ys = np.arange(2.0, 4.7, 0.1)
     outs = [mon.step(obs(pose=Pose(3.0, float(y), math.pi / 2))) for y in ys]
@@ -72,6 +71,6 @@ def test_door_traversal() -> None:
     first = next(i for i, o in enumerate(outs) if o.succeeded)
     assert ys[first] == pytest.approx(4.5, abs=0.051)  # 1 m past the door line
     with pytest.raises(TaskError):
-        TaskMonitor(DOOR_TRAVERSAL)
+        TaskMonitor(Task.DOOR_TRAVERSAL)
     with pytest.raises(TaskError):
         reinforcement("juggling", obs())

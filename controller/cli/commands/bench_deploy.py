@@ -37,7 +37,24 @@ from typing import Any
 
 import numpy as np
 
+from controller.cli.commands.deploy import deploy
+from controller.fleet.deployment import DeploymentManager, PolicyShape
+from controller.fleet.mqtt_link import MqttSettings, RobotLink
+from controller.fleet.signing import (
+    generate_keypair,
+    load_private_key,
+    load_trusted_keys,
+    sign_policy,
+)
+from controller.learning.api import ACTIONS_DEG_S
+from controller.perception.model import default_perception
+from controller.policy.file import PolicyFile, policy_from_bytes, policy_to_bytes
+from controller.policy.greedy import GreedyPolicy
+from controller.runtime.clock import RealClock
+from controller.runtime.loop import ControlLoop, TickRecord
+from drivers.base import Pose
 from drivers.errors import NomadLearnError
+from sim.driver import SimDriver
 
 
 class BenchDeployError(NomadLearnError):
@@ -131,9 +148,6 @@ def private_broker() -> Iterator[str]:
 
 def _default_policy() -> bytes:
     """A policy on the shipped perception that circles in every state (safe on open floor)."""
-    from controller.learning.api import ACTIONS_DEG_S
-    from controller.perception.model import default_perception
-    from controller.policy.file import PolicyFile, policy_to_bytes
 
     actions = tuple(float(a) for a in ACTIONS_DEG_S)
     pf = PolicyFile.constant(
@@ -187,13 +201,6 @@ async def lateness_with_and_without_telemetry(
     url: str, policy_bytes: bytes, *, ticks: int, period_s: float, seed: int
 ) -> dict[str, Any]:
     """Tick lateness of the same loop with no MQTT link, then with telemetry every tick."""
-    from controller.fleet.mqtt_link import MqttSettings, RobotLink
-    from controller.policy.file import policy_from_bytes
-    from controller.policy.greedy import GreedyPolicy
-    from controller.runtime.clock import RealClock
-    from controller.runtime.loop import ControlLoop, TickRecord
-    from drivers.base import Pose
-    from sim.driver import SimDriver
 
     pf = policy_from_bytes(policy_bytes)
     start = Pose(2.0, 3.0, math.pi)
@@ -230,21 +237,6 @@ async def bench_deploy(
     url: str, policy_bytes: bytes, *, count: int, period_s: float, seed: int
 ) -> dict[str, Any]:
     """Run the benchmark against the broker at ``url``; returns the figures."""
-    from controller.cli.commands.deploy import deploy
-    from controller.fleet.deployment import DeploymentManager, PolicyShape
-    from controller.fleet.mqtt_link import MqttSettings, RobotLink
-    from controller.fleet.signing import (
-        generate_keypair,
-        load_private_key,
-        load_trusted_keys,
-        sign_policy,
-    )
-    from controller.policy.file import policy_from_bytes
-    from controller.policy.greedy import GreedyPolicy
-    from controller.runtime.clock import RealClock
-    from controller.runtime.loop import ControlLoop, TickRecord
-    from drivers.base import Pose
-    from sim.driver import SimDriver
 
     rng = np.random.default_rng(seed)
     pf = policy_from_bytes(policy_bytes)

@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from controller.cli.commands.learner_flags import add_learner_flags
+from controller.cli.learning_bench import bench_learning_command
 
 
 def register(subparsers: Any) -> None:
@@ -64,6 +65,5 @@ def register(subparsers: Any) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     """Run the benchmark and print its table."""
-    from controller.cli.learning_bench import bench_learning_command
 
     return bench_learning_command(args)

@@ -21,12 +21,24 @@ import os
 import sys
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from controller.runtime.loop import ControlLoop, TickRecord
+from controller.learning.api import Relocate
+from controller.learning.methods import make_learner
+from controller.perception.model import default_perception
+from controller.runtime.clock import Clock, FastClock, RealClock
+from controller.runtime.loop import (
+    ControlLoop,
+    TickRecord,
+    freeze_startup_objects,
+    prefer_the_loop_thread,
+)
+from drivers.base import Pose
+from drivers.errors import NomadLearnError
+from sim.driver import SimDriver
+from sim.maps import load_map
 
 log = logging.getLogger("controller.bench_loop")
 
@@ -73,7 +85,6 @@ def register(subparsers: Any) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     """Run the benchmark and print its figures."""
-    from drivers.errors import NomadLearnError
 
     ticks = args.ticks if args.ticks is not None else (5000 if args.fast else 200)
     if ticks < 1:
@@ -125,10 +136,6 @@ async def interleaved_comparison(
     and then the same work through :class:`ControlLoop` on the fast clock; the best
     round of each is the figure, and their ratio is the loop's share.
     """
-    from controller.learning.api import Relocate
-    from controller.runtime.clock import FastClock
-    from controller.runtime.loop import ControlLoop
-    from sim.driver import SimDriver
 
     def bare() -> float:
         drv = SimDriver(map_spec, seed=seed)
@@ -174,8 +181,6 @@ class _BackgroundTrainer:
     """A second learner training on its own twin, flat out, in a worker thread."""
 
     def __init__(self, task: str, method: str, seed: int, map_spec: Any) -> None:
-        from controller.learning.api import make_learner
-        from sim.driver import SimDriver
 
         self.learner = make_learner(task, method, seed, map_spec)
         self.driver = SimDriver(map_spec, seed=seed)
@@ -192,7 +197,6 @@ class _BackgroundTrainer:
             await self._task
 
     def _train(self) -> None:
-        from controller.learning.api import Relocate
 
         drv, learner = self.driver, self.learner
         while not self._stop.is_set():
@@ -210,11 +214,8 @@ class TablePolicy:
     state, and a relocation to the next map start on a bumper contact."""
 
     def __init__(self, map_spec: Any, rng: np.random.Generator) -> None:
-        from controller.learning.api import Relocate
-        from drivers.base import Pose
 
         self._relocate = Relocate
-        from controller.perception.model import default_perception
 
         self._state_of = default_perception().state
         self._table = np.linspace(-40.0, 40.0, 9)[rng.integers(0, 9, size=1024)]
@@ -252,11 +253,6 @@ async def bench_loop(
     ``background`` trains a second learner on its own twin in a worker thread meanwhile,
     so the loop also competes with it for the interpreter.
     """
-    from controller.learning.api import make_learner
-    from controller.runtime.clock import Clock, FastClock, RealClock
-    from controller.runtime.loop import ControlLoop, freeze_startup_objects, prefer_the_loop_thread
-    from sim.driver import SimDriver
-    from sim.maps import load_map
 
     map_spec = load_map(map_name)
     learner: Any = None

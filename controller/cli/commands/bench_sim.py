@@ -20,16 +20,19 @@ import logging
 import os
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from controller.perception.model import default_perception
 from drivers.base import Pose
 from drivers.errors import NomadLearnError
-
-if TYPE_CHECKING:
-    from sim.driver import SimDriver
+from sim._kernels import COMPILED
+from sim.driver import SimDriver
+from sim.maps import load_map
+from sim.sonar import RAYS_PER_CONE
+from sim.twin import SUBSTEPS
 
 log = logging.getLogger("controller.bench_sim")
 
@@ -53,7 +56,6 @@ def register(subparsers: Any) -> None:
 
 def _lookup() -> tuple[Callable[[npt.NDArray[np.float64]], int], int, str]:
     """The state lookup to time: the shipped perception model, as every run uses it."""
-    from controller.perception.model import default_perception
 
     perception = default_perception()
     return perception.state, perception.n_states, "controller.perception.model.default_perception"
@@ -67,11 +69,6 @@ def handler(args: argparse.Namespace) -> int:
         raise NomadLearnError(f"--rounds {args.rounds}: give at least 1")
     # Imported here, not at the top: the twin pulls in numba, and every CLI call would
     # pay for it at start-up.
-    from sim._kernels import COMPILED
-    from sim.driver import SimDriver
-    from sim.maps import load_map
-    from sim.sonar import RAYS_PER_CONE
-    from sim.twin import SUBSTEPS
 
     spec = load_map(args.map)
     rng = np.random.default_rng(args.seed)

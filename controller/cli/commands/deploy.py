@@ -23,6 +23,7 @@ from controller.fleet.mqtt_link import (
     unpack,
 )
 from controller.fleet.signing import load_private_key, sign_policy
+from controller.policy.file import PolicyFileError, policy_from_bytes
 from drivers.errors import NomadLearnError
 
 # Exit codes: 0 accepted (or committed with --wait-commit), 1 refused by the robot
@@ -86,7 +87,6 @@ def register(subparsers: Any) -> None:
 
 def _check_policy(data: bytes, path: Path) -> str | None:
     """Refuse a file that is not a policy before it goes anywhere; return its id."""
-    from controller.policy.file import PolicyFileError, policy_from_bytes
 
     try:
         pf = policy_from_bytes(data)

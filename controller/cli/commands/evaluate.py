@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from controller.runtime.training import evaluate_command
+
 
 def register(subparsers: Any) -> None:
     """Add ``evaluate`` to the CLI."""
@@ -28,6 +30,5 @@ def register(subparsers: Any) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     """Evaluate and print the figures."""
-    from controller.runtime.training import evaluate_command
 
     return evaluate_command(args)

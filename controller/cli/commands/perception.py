@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from controller.perception.check import check_command, fit_command
+
 
 def _probability(text: str) -> float:
     value = float(text)
@@ -73,13 +75,11 @@ def register(subparsers: Any) -> None:
 
 def check_handler(args: argparse.Namespace) -> int:
     """Run the perception gate."""
-    from controller.perception.check import check_command
 
     return check_command(args)
 
 
 def fit_handler(args: argparse.Namespace) -> int:
     """Fit a perception model."""
-    from controller.perception.check import fit_command
 
     return fit_command(args)

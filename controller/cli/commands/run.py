@@ -22,17 +22,31 @@ import sys
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from controller.cli import logs
+from controller.cli.bodies import make_driver
 from controller.cli.config import Config, ConfigError, describe, resolve
-from controller.learning.api import ACTIONS_DEG_S
+from controller.fleet.deployment import DeploymentManager, PolicyShape, load_deployed_version
+from controller.fleet.mqtt_link import MqttSettings, RobotLink
+from controller.fleet.signing import load_trusted_keys
+from controller.learning.api import ACTIONS_DEG_S, check_actions, check_progress, default_settings
+from controller.learning.methods import make_learner
+from controller.policy.file import load_policy, policy_to_bytes, save_policy
+from controller.policy.greedy import GreedyPolicy
 from controller.runtime.clock import Clock, FastClock, RealClock
 from controller.runtime.guard import CollisionGuard
-from controller.tasks import followed_wall_side
-
-if TYPE_CHECKING:
-    from controller.runtime.loop import ControlLoop, LoopStats, TickRecord
-    from drivers.base import Driver, Observation
+from controller.runtime.loop import (
+    CheckpointWriter,
+    ControlLoop,
+    LoopStats,
+    TickRecord,
+    freeze_startup_objects,
+    prefer_the_loop_thread,
+)
+from controller.tasks import DoorGeometry, TaskMonitor, followed_wall_side
+from drivers.base import Driver, Observation
+from sim.maps import load_map
 
 log = logging.getLogger("controller.run")
 
@@ -104,7 +118,6 @@ def register(subparsers: Any) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     """Run the loop as configured; returns the exit code."""
-    from controller.cli import logs
 
     logs.configure(verbose=bool(getattr(args, "verbose", False)))
     config = config_from_args(args)
@@ -159,8 +172,6 @@ def check_run_args(config: Config, args: argparse.Namespace) -> None:
 
 
 async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
-    from controller.cli.bodies import make_driver
-    from controller.runtime.loop import ControlLoop, freeze_startup_objects, prefer_the_loop_thread
 
     log.info(
         "starting: %s on %s (config: %s)",
@@ -201,7 +212,6 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
             link = None
             deployment = None
             if config.mqtt.url:
-                from controller.fleet.mqtt_link import MqttSettings, RobotLink
 
                 tls = config.mqtt.tls
                 settings = MqttSettings.from_sources(
@@ -275,7 +285,6 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
         _write_record(Path(args.record), driver)
     wall_s = time.perf_counter() - started
     if stats is None:
-        from controller.runtime.loop import LoopStats
 
         stats = LoopStats(end_reason=f"{received[0]} before the loop started")
     summary = _summary(config, args, stats, learner, checkpoints, wall_s, received)
@@ -293,13 +302,9 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
 
 def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
     """The policy or learner to run, its checkpoint writer and the telemetry reward."""
-    from controller.policy.file import load_policy, policy_to_bytes, save_policy
-    from controller.runtime.loop import CheckpointWriter
-    from controller.tasks import TaskMonitor
 
     map_spec = _map_spec(config)
     if args.learn:
-        from controller.learning.api import make_learner
 
         task = str(config.learn.task)
         out = Path(config.learn.out)
@@ -330,7 +335,6 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
         )
         return learner, learner, writer, None
 
-    from controller.policy.greedy import GreedyPolicy
 
     assert config.robot.policy is not None
     pf = load_policy(config.robot.policy)
@@ -363,13 +367,11 @@ def _make_guard(config: Config, brain: Any) -> CollisionGuard | None:
 
 
 def _map_spec(config: Config) -> Any:
-    from sim.maps import load_map
 
     return load_map(config.sim.map)
 
 
 def _door(map_spec: Any) -> Any:
-    from controller.tasks import DoorGeometry
 
     door = getattr(map_spec, "door", None)
     if door is None:
@@ -387,9 +389,6 @@ def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:
     """The deployment manager for ``nomad/<id>/deploy``, or None (no deployments)."""
     # ---- deployments: the robot checks every envelope against the keys of
     # ``--trust`` / ``[mqtt] trust``; with none, each deployment is rejected and says so.
-    from controller.fleet.deployment import DeploymentManager, PolicyShape, load_deployed_version
-    from controller.fleet.signing import load_trusted_keys
-    from controller.policy.file import load_policy
 
     trusted = load_trusted_keys(tuple(config.mqtt.trust))
     if learner is not None:
@@ -428,7 +427,6 @@ def learner_settings(overrides: Mapping[str, Any], task: str = "wall-following")
 
     Example: ``[learn.settings.cycle] max_robot_s = 3600.0``.
     """
-    from controller.learning.api import check_actions, check_progress, default_settings
 
     settings = _override(default_settings(task), overrides, "[learn.settings]")
     check_actions(settings.actions_deg_s, "[learn.settings] actions_deg_s")

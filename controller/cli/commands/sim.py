@@ -19,6 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from drivers.errors import NomadLearnError
+from sim.maps import load_map
+from sim.twin import Twin
+from sim.virtual_nomad200 import VirtualNomad200, open_pty
 
 log = logging.getLogger(__name__)
 
@@ -77,9 +80,6 @@ def handler(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; returns the exit code."""
     import numpy as np
 
-    from sim.maps import load_map
-    from sim.twin import Twin
-    from sim.virtual_nomad200 import VirtualNomad200, open_pty
 
     map_spec = load_map(args.map)
     if not 0 <= args.start < len(map_spec.starts):

@@ -6,9 +6,8 @@ import argparse
 from typing import Any
 
 from controller.cli.commands.learner_flags import add_learner_flags
-
-TASKS = ("wall-following", "door-traversal")
-TRAIN_METHODS = ("rlga", "ttd", "rlga-no-markov", "rlga-no-qbias", "rlga-no-ga")
+from controller.names import METHODS, TASKS
+from controller.runtime.training import train_command
 
 
 def register(subparsers: Any) -> None:
@@ -17,7 +16,7 @@ def register(subparsers: Any) -> None:
         "train", help="learn wall following or door traversal on the twin"
     )
     parser.add_argument("--task", choices=TASKS, default="wall-following", help="behaviour")
-    parser.add_argument("--method", choices=TRAIN_METHODS, default="rlga", help="learner")
+    parser.add_argument("--method", choices=METHODS, default="rlga", help="learner")
     parser.add_argument(
         "--map", default=None, metavar="M", help="training map (default: the task's own)"
     )
@@ -49,6 +48,5 @@ def register(subparsers: Any) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     """Train and print the summary."""
-    from controller.runtime.training import train_command
 
     return train_command(args)

@@ -14,14 +14,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.learning.api import (
-    ACTIONS_DEG_S,
-    LearnerSettings,
-    OnlineLearner,
-    Relocate,
-    make_learner,
-)
+from controller.learning.api import ACTIONS_DEG_S, LearnerSettings, OnlineLearner, Relocate
 from controller.learning.base import LearnerBase
+from controller.learning.methods import make_learner
 from controller.perception.model import Perception
 from controller.policy.file import PolicyFile, load_policy, policy_to_bytes
 from controller.runtime.training import CHECKPOINT, evaluate_policy, redrive_policy, run_learning
