@@ -20,12 +20,9 @@ from controller.learning.ga import GASettings
 from controller.learning.markov import MarkovSettings
 from controller.learning.ttd import TTDSettings
 from controller.policy.file import PolicyFile
-from controller.tasks import TaskSettings
+from controller.tasks import ACTIONS_DEG_S, TaskSettings
 from drivers.base import MAX_TURN_DEG_S, Observation, Pose
 from drivers.errors import NomadLearnError
-
-# 9 turn rates evenly spaced from -40 to +40 deg/s (positive = counter-clockwise).
-ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
 
 
 class SettingsError(NomadLearnError):

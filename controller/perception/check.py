@@ -26,10 +26,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.learning.api import ACTIONS_DEG_S
 from controller.names import Task
 from controller.perception.model import Perception, default_perception, fit_perception
-from controller.tasks import DoorGeometry, TaskMonitor, right_wall_distance_m
+from controller.tasks import ACTIONS_DEG_S, DoorGeometry, TaskMonitor, right_wall_distance_m
 from drivers.base import Pose
 from sim.driver import SimDriver
 from sim.maps import MapError, MapSpec, load_map

@@ -46,12 +46,12 @@ from controller.fleet.signing import (
     load_trusted_keys,
     sign_policy,
 )
-from controller.learning.api import ACTIONS_DEG_S
 from controller.perception.model import default_perception
 from controller.policy.file import PolicyFile, policy_from_bytes, policy_to_bytes
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.clock import RealClock
 from controller.runtime.loop import ControlLoop, TickRecord
+from controller.tasks import ACTIONS_DEG_S
 from drivers.base import Pose
 from drivers.errors import NomadLearnError
 from sim.driver import SimDriver

@@ -30,7 +30,7 @@ from controller.cli.config import Config, ConfigError, describe, resolve
 from controller.fleet.deployment import DeploymentManager, PolicyShape, load_deployed_version
 from controller.fleet.mqtt_link import MqttSettings, RobotLink
 from controller.fleet.signing import load_trusted_keys
-from controller.learning.api import ACTIONS_DEG_S, check_actions, check_progress, default_settings
+from controller.learning.api import check_actions, check_progress, default_settings
 from controller.learning.methods import make_learner
 from controller.policy.file import load_policy, policy_to_bytes, save_policy
 from controller.policy.greedy import GreedyPolicy
@@ -44,7 +44,7 @@ from controller.runtime.loop import (
     freeze_startup_objects,
     prefer_the_loop_thread,
 )
-from controller.tasks import DoorGeometry, TaskMonitor, followed_wall_side
+from controller.tasks import ACTIONS_DEG_S, DoorGeometry, TaskMonitor, followed_wall_side
 from drivers.base import Driver, Observation
 from sim.maps import load_map
 

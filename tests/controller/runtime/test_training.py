@@ -14,12 +14,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.learning.api import ACTIONS_DEG_S, LearnerSettings, OnlineLearner, Relocate
+from controller.learning.api import LearnerSettings, OnlineLearner, Relocate
 from controller.learning.base import LearnerBase
 from controller.learning.methods import make_learner
 from controller.perception.model import Perception
 from controller.policy.file import PolicyFile, load_policy, policy_to_bytes
 from controller.runtime.training import CHECKPOINT, evaluate_policy, redrive_policy, run_learning
+from controller.tasks import ACTIONS_DEG_S
 from drivers.base import Pose
 from sim.driver import SimDriver
 from sim.maps import ROBOT_RADIUS_M, MapSpec, load_map
