@@ -216,3 +216,13 @@ class TaskMonitor:
         return Outcome(
             reward=r, failed=failed, succeeded=succeeded and not failed, streak=self.streak
         )
+
+
+def default_map(task: str) -> str:
+    """The built-in map a task is learnt in."""
+    return "door" if task == Task.DOOR_TRAVERSAL else "training"
+
+
+def default_test_map(task: str) -> str:
+    """The built-in map a task's policies are tested in (one they never saw, for walls)."""
+    return "door" if task == Task.DOOR_TRAVERSAL else "test"

@@ -15,7 +15,7 @@ import abc
 import math
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -146,6 +146,15 @@ class Driver(abc.ABC):
         """Teleport the robot to ``pose`` (only where ``capabilities.place``)."""
         raise DriverError(f"{type(self).__name__} cannot place the robot; retrace instead")
 
+    @property
+    def link_up(self) -> bool:
+        """False while the link to the robot is down: the last observation is stale.
+
+        A body whose link cannot fail (the twin) is always up; the Nomad 200's serial
+        driver says when its line is lost and when it is back.
+        """
+        return True
+
     async def __aenter__(self) -> Self:
         await self.connect()
         return self
@@ -160,6 +169,23 @@ class Driver(abc.ABC):
             await self.stop()
         finally:
             await self.close()
+
+
+@runtime_checkable
+class SyncBody(Protocol):
+    """A body that can also be driven without awaiting (the twin on the fast clock).
+
+    Its async methods only call these, so the loop may call them directly and spare
+    two coroutines a tick; in real time every call goes through the async API.
+    """
+
+    def observe_sync(self) -> Observation:
+        """This tick's sensor readings."""
+        ...
+
+    def command_sync(self, turn_deg_s: float, *, speed_m_s: float = LINEAR_SPEED_M_S) -> None:
+        """Drive one tick (see :meth:`Driver.command`)."""
+        ...
 
 
 def clip_turn(turn_deg_s: float) -> float:

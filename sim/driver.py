@@ -35,6 +35,8 @@ class SimDriver(Driver):
         start: start pose; default the map's first start.
         rng: the generator to use instead of one seeded from ``seed``.
         noise: False gives noise-free sonar readings.
+        record: keep every command in :attr:`commands` (``run --record``, tests); off,
+            a long run keeps nothing per tick.
     """
 
     capabilities = Capabilities(place=True, ground_truth=True)
@@ -47,10 +49,13 @@ class SimDriver(Driver):
         *,
         rng: np.random.Generator | None = None,
         noise: bool = True,
+        record: bool = False,
     ) -> None:
         self.map_spec = map_spec if isinstance(map_spec, MapSpec) else load_map(map_spec)
         self.rng = rng if rng is not None else np.random.default_rng(seed)
         self.twin = Twin(self.map_spec, self.rng, noise=noise)
+        self.record = record
+        #: Every command received when recording (turn deg/s, None = stop).
         self.commands: list[float | None] = []
         # The linear speed of each command that was not the fixed one: (index into
         # ``commands``, m/s). Kept apart so the common tick records nothing extra.
@@ -60,6 +65,8 @@ class SimDriver(Driver):
         if start is None:
             x, y, h = self.map_spec.starts[0]
             start = Pose.from_deg(x, y, h)
+        #: Where the robot was put when the driver was made.
+        self.start = start
         self.twin.place(start.x, start.y, start.heading)
 
     # -- synchronous core ------------------------------------------------------------
@@ -92,18 +99,21 @@ class SimDriver(Driver):
                 self.stop_sync()
                 return
             v = clip_speed(v)
-            self.speeds.append((len(self.commands), v))
-            self.commands.append(w)
+            if self.record:
+                self.speeds.append((len(self.commands), v))
+                self.commands.append(w)
             self._stopped = False
             self.twin.step(w, speed_m_s=v)
             return
-        self.commands.append(w)
+        if self.record:
+            self.commands.append(w)
         self._stopped = False
         self.twin.step(w)
 
     def stop_sync(self) -> None:
         """Stop at once; time does not advance."""
-        self.commands.append(None)
+        if self.record:
+            self.commands.append(None)
         self._stopped = True
         self.twin.halt()
 

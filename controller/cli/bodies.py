@@ -5,9 +5,9 @@ from __future__ import annotations
 from dataclasses import replace
 
 from controller.cli.config import PROJECT_MASK, Config, ConfigError
+from controller.runtime.evaluation import twin_for_drive
 from drivers.base import Driver
 from drivers.nomad200.serial import Nomad200Driver
-from sim.driver import SimDriver
 from sim.maps import load_map
 
 
@@ -20,7 +20,8 @@ def make_driver(config: Config) -> Driver:
     kind = config.driver.kind
     if kind == "sim":
 
-        driver = SimDriver(load_map(config.sim.map), seed=config.sim.seed, noise=config.sim.noise)
+        # The twin ``evaluate --seed`` drives: the same start and sonar noise.
+        driver = twin_for_drive(load_map(config.sim.map), config.sim.seed, noise=config.sim.noise)
         if not config.sim.place:
             # A twin that cannot be teleported stands in for a real robot: the learner's
             # relocations are driven back by odometry, as on a Nomad 200.

@@ -2,10 +2,10 @@
 
 Every run goes through :func:`controller.runtime.training.run_learning` (the code path of
 ``nomad-learn train``) and every converged policy through
-:func:`controller.runtime.training.evaluate_policy` in the task's test map for 10 minutes.
+:func:`controller.runtime.evaluation.evaluate_policy` in the task's test map for 10 minutes.
 Runs that hit the robot-time cap count as not converged and stay in the table. Each
 converged policy is also driven again from where its convergence window began, with
-fresh sonar noise (:func:`controller.runtime.training.redrive_policy`): the share of those
+fresh sonar noise (:func:`controller.runtime.evaluation.redrive_policy`): the share of those
 windows it passes says how much of a learning time is the policy and how much the draw.
 """
 
@@ -29,15 +29,10 @@ from controller.atomic_file import save_bytes_atomic
 from controller.learning.api import LearnerSettings, parse_actions
 from controller.names import METHODS
 from controller.perception.model import Perception, default_perception
+from controller.runtime.evaluation import evaluate_policy, redrive_policy
 from controller.runtime.guard import GuardSettings
-from controller.runtime.training import (
-    default_map,
-    default_test_map,
-    evaluate_policy,
-    learner_settings_from_flags,
-    redrive_policy,
-    run_learning,
-)
+from controller.runtime.training import learner_settings_from_flags, run_learning
+from controller.tasks import default_map, default_test_map
 from drivers.errors import NomadLearnError
 from sim.maps import load_map
 

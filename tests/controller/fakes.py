@@ -102,6 +102,7 @@ class ConstantPolicy:
     """Always turns at the same rate."""
 
     policy_id = "const"
+    last_state: int | None = None
 
     def __init__(self, turn_deg_s: float = 10.0) -> None:
         self.turn_deg_s = turn_deg_s

@@ -13,7 +13,7 @@ from sim.maps import MapError, load_map
 
 
 async def test_observe_command_cycle_advances_one_tick() -> None:
-    async with SimDriver("training", seed=1) as drv:
+    async with SimDriver("training", seed=1, record=True) as drv:
         obs = await drv.observe()
         assert obs.sonar_m.shape == (N_SONARS,) and obs.sonar_m.dtype == np.float64
         assert obs.bumpers.shape == (N_BUMPERS,) and obs.bumpers.dtype == np.bool_
@@ -27,7 +27,7 @@ async def test_observe_command_cycle_advances_one_tick() -> None:
 
 
 async def test_commands_are_clipped_and_nan_stops() -> None:
-    drv = SimDriver("training", seed=1)
+    drv = SimDriver("training", seed=1, record=True)
     await drv.command(500.0)
     await drv.command(-500.0)
     await drv.command(math.nan)

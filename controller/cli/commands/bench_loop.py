@@ -29,12 +29,14 @@ from controller.learning.api import Relocate
 from controller.learning.methods import make_learner
 from controller.perception.model import default_perception
 from controller.runtime.clock import Clock, FastClock, RealClock
+from controller.runtime.guard import CollisionGuard
 from controller.runtime.loop import (
     ControlLoop,
     TickRecord,
     freeze_startup_objects,
     prefer_the_loop_thread,
 )
+from controller.tasks import ACTIONS_DEG_S
 from drivers.base import Pose
 from drivers.errors import NomadLearnError
 from sim.driver import SimDriver
@@ -126,7 +128,7 @@ class _Timing:
 
 
 async def interleaved_comparison(
-    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 10
+    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 10, guarded: bool = True
 ) -> dict[str, Any]:
     """The loop against ``bench sim``'s bare tick, in alternating rounds.
 
@@ -140,19 +142,23 @@ async def interleaved_comparison(
     def bare() -> float:
         drv = SimDriver(map_spec, seed=seed)
         policy = TablePolicy(map_spec, np.random.default_rng(seed))
+        relocations = 0
         t0 = time.perf_counter()
         for _ in range(ticks_per_round):
-            decision = policy.act(drv.observe_sync())
-            if isinstance(decision, Relocate):
-                drv.place_sync(decision.pose)
+            obs = drv.observe_sync()
+            if obs.bumped:
+                relocations += 1
+                drv.place_sync(policy.starts[relocations % len(policy.starts)])
             else:
-                drv.command_sync(decision)
+                drv.command_sync(policy.decide(obs))
         return time.perf_counter() - t0
 
     async def looped() -> float:
         drv = SimDriver(map_spec, seed=seed)
         policy = TablePolicy(map_spec, np.random.default_rng(seed))
-        loop = ControlLoop(drv, FastClock(), policy, max_ticks=ticks_per_round)
+        # The tick as a robot runs a policy: bumper stop, back-off and the guard.
+        guard = CollisionGuard(ACTIONS_DEG_S) if guarded else None
+        loop = ControlLoop(drv, FastClock(), policy, max_ticks=ticks_per_round, guard=guard)
         t0 = time.perf_counter()
         await loop.run()
         return time.perf_counter() - t0
@@ -210,29 +216,22 @@ class _BackgroundTrainer:
 
 
 class TablePolicy:
-    """``bench sim``'s brain: the shipped perception model's state, a random action per
-    state, and a relocation to the next map start on a bumper contact."""
+    """``bench sim``'s brain as a policy: the shipped perception model's state and a
+    random action per state (what a learnt policy's tick costs)."""
+
+    policy_id = "bench-table"
 
     def __init__(self, map_spec: Any, rng: np.random.Generator) -> None:
-
-        self._relocate = Relocate
-
         self._state_of = default_perception().state
         self._table = np.linspace(-40.0, 40.0, 9)[rng.integers(0, 9, size=1024)]
-        self._starts = [Pose.from_deg(*s) for s in map_spec.starts]
-        self._relocations = 0
+        self.starts = [Pose.from_deg(*s) for s in map_spec.starts]
+        self.last_state: int | None = None
 
-    def act(self, obs: Any) -> Any:
-        """The table's turn, or a relocation after a contact."""
-        if obs.bumped:
-            self._relocations += 1
-            return self._relocate(self._starts[self._relocations % len(self._starts)])
-        return float(self._table[self._state_of(obs.sonar_m)])
-
-    @property
-    def status(self) -> None:
-        """No learner status."""
-        return None
+    def decide(self, obs: Any) -> float:
+        """The table's turn."""
+        state = self._state_of(obs.sonar_m)
+        self.last_state = state
+        return float(self._table[state])
 
 
 async def bench_loop(
@@ -249,7 +248,8 @@ async def bench_loop(
     """Run the loop on the twin; return the figures.
 
     ``brain`` is ``"learner"`` (an online learner, acting and learning each tick) or
-    ``"table"`` (:class:`TablePolicy`, the per-tick work ``bench sim`` times).
+    ``"table"`` (:class:`TablePolicy`, the per-tick work ``bench sim`` times, run as a
+    robot runs a policy: its turns pass the collision guard).
     ``background`` trains a second learner on its own twin in a worker thread meanwhile,
     so the loop also competes with it for the interpreter.
     """
@@ -273,6 +273,7 @@ async def bench_loop(
         sinks=[] if fast else [timing.sink],
         on_tick_start=[] if fast else [timing.on_tick_start],
         max_ticks=ticks,
+        guard=None if learner is not None else CollisionGuard(ACTIONS_DEG_S),
     )
     # Warm up on a throwaway twin first, as bench sim does: the compiled sonar kernels
     # load on first use, and that is not the loop's cost.

@@ -3,9 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import json
+from dataclasses import asdict
 from typing import Any
 
-from controller.runtime.training import evaluate_command
+from controller.policy.file import load_policy
+from controller.runtime.evaluation import evaluate_policy
+from controller.runtime.guard import GuardSettings
+from controller.tasks import default_test_map
+from sim.maps import load_map
+from sim.plot import plot_run
 
 
 def register(subparsers: Any) -> None:
@@ -30,5 +37,48 @@ def register(subparsers: Any) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     """Evaluate and print the figures."""
+    pf = load_policy(args.policy)
+    spec = load_map(args.map or default_test_map(pf.task))
+    poses: list[tuple[float, float, float]] = []
+    hits: list[Any] = []
+    res = evaluate_policy(
+        pf,
+        spec,
+        minutes=float(args.minutes),
+        seed=int(args.seed),
+        record=poses if args.plot else None,
+        hits=hits if args.plot else None,
+        guard=GuardSettings() if args.guard else None,
+    )
+    if args.plot:
 
-    return evaluate_command(args)
+        plot_run(
+            spec,
+            poses,
+            hits[::3],
+            args.plot,
+            contacts=res.contacts,
+            title=f"{pf.task} policy {pf.policy_id} in {spec.name}: "
+            f"{100 * res.fraction_ok:.1f} % clean, {res.collisions} collisions",
+        )
+    if args.json:
+        print(json.dumps(asdict(res)))
+    else:
+        print(
+            f"{spec.name}: {res.ticks} ticks, {100 * res.fraction_ok:.1f} % clean, "
+            f"{res.failures} failures, {res.collisions} collisions, "
+            f"longest run {res.longest_run}"
+            + (
+                f"; the guard bent {res.guard_turns} turns and turned in place on "
+                f"{res.guard_stops} ticks"
+                if res.guarded
+                else ""
+            )
+        )
+        if res.contacts:
+            shown = ", ".join(f"({x:.2f}, {y:.2f})" for x, y in res.contacts[:10])
+            more = f" and {len(res.contacts) - 10} more" if len(res.contacts) > 10 else ""
+            print(f"contacts at (x, y) m: {shown}{more}")
+    return 0
+
+

@@ -32,10 +32,11 @@ from controller.fleet.mqtt_link import MqttSettings, RobotLink
 from controller.fleet.signing import load_trusted_keys
 from controller.learning.api import check_actions, check_progress, default_settings
 from controller.learning.methods import make_learner
-from controller.policy.file import load_policy, policy_to_bytes, save_policy
+from controller.policy.file import PolicyFile, load_policy, policy_to_bytes, save_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.clock import Clock, FastClock, RealClock
-from controller.runtime.guard import CollisionGuard
+from controller.runtime.evaluation import policy_guard, policy_step
+from controller.runtime.guard import CollisionGuard, GuardSettings
 from controller.runtime.loop import (
     CheckpointWriter,
     ControlLoop,
@@ -44,8 +45,9 @@ from controller.runtime.loop import (
     freeze_startup_objects,
     prefer_the_loop_thread,
 )
-from controller.tasks import ACTIONS_DEG_S, DoorGeometry, TaskMonitor, followed_wall_side
-from drivers.base import Driver, Observation
+from controller.runtime.step import TickStep
+from drivers.base import Driver, Pose
+from sim.driver import SimDriver
 from sim.maps import load_map
 
 log = logging.getLogger("controller.run")
@@ -187,9 +189,11 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
 
     clock: Clock = FastClock() if args.fast else RealClock()
     driver = make_driver(config)
+    if args.record and isinstance(driver, SimDriver):
+        driver.record = True
     sinks: list[Callable[[TickRecord], None]] = []
     hooks: list[Any] = []
-    brain, learner, checkpoints, reward_fn = _make_brain(config, args)
+    brain, learner, checkpoints = _make_brain(config, args)
     if checkpoints is not None:
         sinks.append(checkpoints)
     progress = ProgressLog(learner, every_ticks=2000 if args.fast else 100)
@@ -246,10 +250,9 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 sinks=sinks,
                 on_tick_start=hooks,
                 max_ticks=args.ticks,
-                reward_fn=reward_fn,
                 stop_when=stop_when,
                 link_timeout_s=config.driver.link_timeout_s,
-                guard=_make_guard(config, brain),
+                step=_make_step(config, driver, learner),
             )
             if deployment is not None:
                 deployment.attach(loop)
@@ -288,8 +291,11 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
 
         stats = LoopStats(end_reason=f"{received[0]} before the loop started")
     summary = _summary(config, args, stats, learner, checkpoints, wall_s, received)
-    if learner is None:
-        summary["negative_reinforcements"] = progress.negative
+    if learner is None and loop is not None and loop.step.score is not None:
+        score = loop.step.score
+        summary["negative_reinforcements"] = score.negative
+        summary["failures"] = score.failures
+        summary["contacts"] = score.contacts
     log.info(
         "run over: %d ticks in %.1f s (%s)",
         stats.ticks,
@@ -300,8 +306,8 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
     return summary
 
 
-def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
-    """The policy or learner to run, its checkpoint writer and the telemetry reward."""
+def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """The policy or learner to run, and the learner's checkpoint writer."""
 
     map_spec = _map_spec(config)
     if args.learn:
@@ -333,18 +339,11 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
             encode=policy_to_bytes,
             every_ticks=config.learn.checkpoint_every_ticks,
         )
-        return learner, learner, writer, None
+        return learner, learner, writer
 
 
     assert config.robot.policy is not None
     pf = load_policy(config.robot.policy)
-    door = _door(map_spec)
-    # Telemetry only: the reinforcement the policy earns, by the task's own rule.
-    monitor = None if pf.task == "door-traversal" and door is None else TaskMonitor(pf.task, door)
-
-    def reward_fn(obs: Observation) -> float:
-        return float(monitor.step(obs).reward) if monitor is not None else 0.0
-
     log.info(
         "running policy %s (%s, %d states) from %s",
         pf.policy_id,
@@ -353,30 +352,34 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
         config.robot.policy,
         extra={"event": "policy", "policy_id": pf.policy_id},
     )
-    return GreedyPolicy(pf), None, None, reward_fn
+    return GreedyPolicy(pf), None, None
 
 
-def _make_guard(config: Config, brain: Any) -> CollisionGuard | None:
-    """The collision guard for the policy the loop runs (or a deployment swaps in)."""
-    if not config.robot.guard:
-        return None
-    pf = getattr(brain, "policy_file", None)
-    task = pf.task if pf is not None else config.learn.task
-    turns = pf.actions_deg_s if pf is not None else ACTIONS_DEG_S
-    return CollisionGuard(turns, wall_side=None if task is None else followed_wall_side(task))
+def _make_step(config: Config, driver: Driver, learner: Any) -> TickStep:
+    """The tick's safety rules: a policy's scored by its task and guarded, as evaluate's."""
+    if learner is not None:
+        return TickStep(can_place=driver.capabilities.place)
+    assert config.robot.policy is not None
+    pf = load_policy(config.robot.policy)
+    map_spec = _map_spec(config)
+    start = driver.start if isinstance(driver, SimDriver) else Pose(0.0, 0.0, 0.0)
+    return policy_step(
+        pf,
+        map_spec,
+        start=start,
+        can_place=driver.capabilities.place,
+        guard=GuardSettings() if config.robot.guard else None,
+    )
+
+
+def run_guard(config: Config, pf: PolicyFile) -> CollisionGuard | None:
+    """The collision guard ``run`` gives the policy ``pf`` (None with ``[robot] guard = false``)."""
+    return policy_guard(pf, GuardSettings() if config.robot.guard else None)
 
 
 def _map_spec(config: Config) -> Any:
 
     return load_map(config.sim.map)
-
-
-def _door(map_spec: Any) -> Any:
-
-    door = getattr(map_spec, "door", None)
-    if door is None:
-        return None
-    return DoorGeometry(door.a, door.b)
 
 
 def _learner_cap_s(learner: Any) -> float:

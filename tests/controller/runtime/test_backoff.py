@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
+from controller.learning.api import Relocate
 from controller.runtime.backoff import BackOff, Outcome
+from controller.runtime.brain import LearnerBrain
 from controller.runtime.clock import FastClock
 from controller.runtime.loop import ControlLoop, TickRecord
 from drivers.base import LINEAR_SPEED_M_S, Capabilities, Observation, Pose
@@ -28,7 +29,7 @@ def _obs(switches: list[int], heading: float = 0.0, sonar_m: float = 2.0) -> Obs
 
 
 def _blind_twin(start: Pose) -> SimDriver:
-    driver = SimDriver("training", seed=3, start=start)
+    driver = SimDriver("training", seed=3, start=start, record=True)
     driver.capabilities = Capabilities(place=False, ground_truth=True)
     return driver
 
@@ -101,12 +102,6 @@ async def test_the_back_off_frees_the_twin_after_a_head_on_contact() -> None:
     assert max(p[0] for _, p, _ in trace) < WALL_X - ROBOT_RADIUS_M + SINK_M
 
 
-@dataclass(frozen=True)
-class Relocate:
-    pose: Pose
-    path: tuple[Pose, ...]
-
-
 class Rammer:
     """Drives straight until it hits something, then asks to go back to where it began."""
 
@@ -141,7 +136,11 @@ async def test_retrace_with_place_disabled_completes_after_a_collision() -> None
     driver = _blind_twin(Pose(8.6, 3.0, 0.0))
     brain = Rammer()
     loop = ControlLoop(
-        driver, FastClock(), brain, max_ticks=400, stop_when=lambda lp: len(brain.after) >= 1
+        driver,
+        FastClock(),
+        LearnerBrain(brain),
+        max_ticks=400,
+        stop_when=lambda lp: len(brain.after) >= 1,
     )
     async with driver:
         stats = await loop.run()
@@ -157,8 +156,8 @@ async def test_retrace_with_place_disabled_completes_after_a_collision() -> None
 
 
 def test_the_default_command_is_the_fixed_speed_to_the_last_bit() -> None:
-    a = SimDriver("training", seed=5)
-    b = SimDriver("training", seed=5)
+    a = SimDriver("training", seed=5, record=True)
+    b = SimDriver("training", seed=5, record=True)
     for k in range(40):
         w = 30.0 * math.sin(k / 5)
         a.command_sync(w)

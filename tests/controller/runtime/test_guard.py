@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.cli.commands.run import _make_guard
+from controller.cli.commands.run import run_guard
 from controller.cli.config import apply_flags, parse_config
 from controller.learning.api import ACTIONS_DEG_S
 from controller.policy.file import policy_from_bytes
-from controller.policy.greedy import GreedyPolicy
+from controller.runtime.brain import LearnerBrain
 from controller.runtime.clock import FastClock
 from controller.runtime.guard import (
     BODY_RADIUS_M,
@@ -124,11 +124,11 @@ def test_the_run_command_guards_a_policy_by_its_own_task_and_turn_rates() -> Non
     actions = (-40.0, 0.0, 40.0)
     for task, side in (("wall-following", "right"), ("door-traversal", None)):
         pf = policy_from_bytes(turning_policy(perception_model(), 0.0, actions, task))
-        guard = _make_guard(parse_config("", source="x"), GreedyPolicy(pf))
+        guard = run_guard(parse_config("", source="x"), pf)
         assert guard is not None and guard.wall_side == side
         assert list(guard.turns) == list(actions)
     off = parse_config("[robot]\nguard = false\n", source="x")
-    assert _make_guard(off, GreedyPolicy(pf)) is None
+    assert run_guard(off, pf) is None
 
 
 def test_an_edge_lost_inside_the_blanking_distance_is_remembered() -> None:
@@ -220,9 +220,12 @@ async def test_a_learner_is_never_guarded() -> None:
         def act(self, obs: Observation) -> float:
             return 0.0
 
+        def note_retrace_ticks(self, n: int) -> None:
+            pass
+
     driver = SimDriver("training", seed=3, start=Pose(9.0, 3.0, 0.0))
     loop = ControlLoop(
-        driver, FastClock(), Learner(), max_ticks=60, guard=CollisionGuard(ACTIONS_DEG_S)
+        driver, FastClock(), LearnerBrain(Learner()), max_ticks=60, guard=CollisionGuard(ACTIONS_DEG_S)
     )
     async with driver:
         stats = await loop.run()

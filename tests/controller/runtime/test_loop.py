@@ -4,6 +4,8 @@ import asyncio
 
 import pytest
 
+from controller.learning.api import Relocate
+from controller.runtime.brain import LearnerBrain
 from controller.runtime.clock import FakeClock, RealClock
 from controller.runtime.loop import ControlLoop, TickRecord
 from drivers.base import Observation, Pose
@@ -146,18 +148,14 @@ class _Relocating:
         self.seen: list[Pose] = []
 
     def act(self, obs: Observation) -> object:
-        from dataclasses import dataclass
-
-        @dataclass(frozen=True)
-        class Relocate:
-            pose: Pose
-            path: tuple[Pose, ...]
-
         self.n += 1
         self.seen.append(obs.pose)
         if self.n == 3:
             return Relocate(Pose(1.0, 2.0, 0.5), ())
         return 0.0
+
+    def note_retrace_ticks(self, n: int) -> None:
+        pass
 
     @property
     def status(self) -> object:
@@ -174,7 +172,7 @@ async def test_a_relocation_places_a_body_that_can_be_placed() -> None:
     driver = RecordingDriver()
     brain = _Relocating()
     records: list[TickRecord] = []
-    await ControlLoop(driver, FakeClock(), brain, sinks=[records.append], max_ticks=4).run()
+    await ControlLoop(driver, FakeClock(), LearnerBrain(brain), sinks=[records.append], max_ticks=4).run()
     assert driver.placed == [Pose(1.0, 2.0, 0.5)]
     assert brain.seen[3] == Pose(1.0, 2.0, 0.5)  # the next act sees the new pose
     assert driver.commands == [0.0, 0.0, None, 0.0, None]
@@ -210,7 +208,7 @@ async def test_a_lost_link_stops_the_robot_and_ends_the_run_after_its_timeout() 
 
 
 async def test_without_backing_off_a_contact_that_lasts_ends_the_run_as_stuck() -> None:
-    from controller.runtime.loop import RobotStuckError
+    from controller.runtime.step import RobotStuckError
 
     driver = RecordingDriver(bumped_at=set(range(2, 100)))
     loop = ControlLoop(
@@ -271,7 +269,7 @@ async def test_a_rear_contact_while_backing_up_stops_at_once() -> None:
 
 async def test_back_offs_that_leave_the_robot_held_end_the_run_as_stuck() -> None:
     from controller.runtime.backoff import BackOffSettings
-    from controller.runtime.loop import RobotStuckError
+    from controller.runtime.step import RobotStuckError
 
     driver = RecordingDriver(bumped_at=set(range(2, 100)))
     loop = ControlLoop(
@@ -289,7 +287,7 @@ async def test_back_offs_that_leave_the_robot_held_end_the_run_as_stuck() -> Non
 
 
 async def test_a_robot_boxed_in_front_and_behind_ends_the_run_as_stuck() -> None:
-    from controller.runtime.loop import RobotStuckError
+    from controller.runtime.step import RobotStuckError
 
     class Boxed(RecordingDriver):
         async def observe(self) -> Observation:
@@ -312,7 +310,8 @@ async def test_without_place_or_a_recorded_path_the_next_episode_starts_where_it
     driver.capabilities = Capabilities(place=False)
     brain = _Relocating()  # asks for (1, 2) with an empty path on its third tick
     records: list[TickRecord] = []
-    stats = await ControlLoop(driver, FakeClock(), brain, sinks=[records.append], max_ticks=5).run()
+    loop = ControlLoop(driver, FakeClock(), LearnerBrain(brain), sinks=[records.append], max_ticks=5)
+    stats = await loop.run()
     assert driver.placed == [] and stats.retrace_ticks == 0
     assert "start_here" in records[2].events
     assert brain.seen[3] == Pose(0.0, 0.0, 0.0)  # the learner goes on from here

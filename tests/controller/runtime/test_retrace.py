@@ -1,22 +1,17 @@
 """Retrace: a body that cannot be placed drives back to the learner's start by odometry."""
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
+from controller.learning.api import Relocate
+from controller.runtime.brain import LearnerBrain
 from controller.runtime.clock import FastClock
 from controller.runtime.loop import ControlLoop
 from controller.runtime.retrace import Retracer
 from controller.tasks import right_wall_distance_m
 from drivers.base import LINEAR_SPEED_M_S, TICK_S, Capabilities, Observation, Pose
 from sim.driver import SimDriver
-
-
-@dataclass(frozen=True)
-class Relocate:
-    pose: Pose
-    path: tuple[Pose, ...]
 
 
 def wall_follower(obs: Observation) -> float:
@@ -59,11 +54,15 @@ class ScriptedLearner:
 
 
 async def test_retrace_on_the_twin_with_place_disabled_returns_to_the_start() -> None:
-    driver = SimDriver("training", seed=4)
+    driver = SimDriver("training", seed=4, record=True)
     driver.capabilities = Capabilities(place=False, ground_truth=True)
     brain = ScriptedLearner(episode=120)
     loop = ControlLoop(
-        driver, FastClock(), brain, max_ticks=600, stop_when=lambda lp: len(brain.after) >= 2
+        driver,
+        FastClock(),
+        LearnerBrain(brain),
+        max_ticks=600,
+        stop_when=lambda lp: len(brain.after) >= 2,
     )
     async with driver:
         stats = await loop.run()

@@ -19,7 +19,8 @@ from controller.learning.base import LearnerBase
 from controller.learning.methods import make_learner
 from controller.perception.model import Perception
 from controller.policy.file import PolicyFile, load_policy, policy_to_bytes
-from controller.runtime.training import CHECKPOINT, evaluate_policy, redrive_policy, run_learning
+from controller.runtime.evaluation import evaluate_policy, redrive_policy
+from controller.runtime.training import CHECKPOINT, run_learning
 from controller.tasks import ACTIONS_DEG_S
 from drivers.base import Pose
 from sim.driver import SimDriver

@@ -113,6 +113,7 @@ async def test_the_loop_backs_a_robot_on_the_serial_line_off_a_wall() -> None:
 
     class Straight:
         policy_id = "straight"
+        last_state = None
 
         def decide(self, obs: object) -> float:
             return 0.0

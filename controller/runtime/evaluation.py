@@ -1,0 +1,323 @@
+"""Scoring a learnt policy on the twin, through the control loop a robot runs.
+
+``evaluate`` and every bench drive a policy here: the same :class:`ControlLoop` and
+:class:`~controller.runtime.step.TickStep` as ``run`` (bumper stop, back-off, guard),
+on the fast clock, scored by the task's own rules
+(:class:`~controller.runtime.score.TaskScore`). ``run --driver sim --fast`` with the
+same policy, map, seed and ticks reports the same figures.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.names import Task
+from controller.policy.file import PolicyFile, PolicyFileError
+from controller.policy.greedy import GreedyPolicy
+from controller.runtime.backoff import BackOffSettings
+from controller.runtime.guard import CollisionGuard, GuardSettings
+from controller.runtime.loop import ControlLoop, TickRecord
+from controller.runtime.score import TaskScore
+from controller.runtime.step import RobotStuckError, TickStep
+from controller.runtime.training import drive
+from controller.tasks import DoorGeometry, TaskMonitor, followed_wall_side
+from drivers.base import TICK_S, Pose
+from sim.driver import SimDriver
+from sim.maps import MapSpec
+
+
+def door_of(task: str, map_spec: MapSpec) -> DoorGeometry | None:
+    """The door a task scores against in ``map_spec`` (None for wall following).
+
+    Raises:
+        PolicyFileError: a door-traversal policy in a map with no door.
+    """
+    if task != Task.DOOR_TRAVERSAL:
+        return None
+    if map_spec.door is None:
+        raise PolicyFileError(f"map {map_spec.name!r} has no door for a door policy")
+    return DoorGeometry(map_spec.door.a, map_spec.door.b)
+
+
+def next_start(map_spec: MapSpec) -> Callable[[TaskScore], Pose]:
+    """Where a policy's next episode starts after a crossed door: the map's starts in turn."""
+
+    def restart(score: TaskScore) -> Pose:
+        x, y, h = map_spec.starts[(score.failures + score.clean_run) % len(map_spec.starts)]
+        return Pose.from_deg(x, y, h)
+
+    return restart
+
+
+def policy_guard(pf: PolicyFile, settings: GuardSettings | None) -> CollisionGuard | None:
+    """The collision guard for ``pf``: its own turn rates, its task's wall side."""
+    if settings is None:
+        return None
+    return CollisionGuard(pf.actions_deg_s, settings, wall_side=followed_wall_side(pf.task))
+
+
+def policy_step(
+    pf: PolicyFile,
+    map_spec: MapSpec,
+    *,
+    start: Pose,
+    can_place: bool,
+    guard: GuardSettings | None,
+    backoff: bool = True,
+) -> TickStep:
+    """The tick's safety rules for driving ``pf`` in ``map_spec``, scored by its task.
+
+    Args:
+        pf: the policy.
+        map_spec: the map (its door, for door traversal; its starts, after a success).
+        start: where the drive starts (the score's first episode).
+        can_place: the body can be placed (the twin): a crossed door restarts there.
+        guard: the collision guard's settings (None: no guard).
+        backoff: back away from a contact that holds the robot (False: stay stopped).
+    """
+    score = TaskScore(TaskMonitor(pf.task, door_of(pf.task, map_spec)))
+    score.reset(start)
+    return TickStep(
+        can_place=can_place,
+        guard=policy_guard(pf, guard),
+        backoff=BackOffSettings() if backoff else None,
+        stuck_after_ticks=None,
+        score=score,
+        restart=next_start(map_spec) if pf.task == Task.DOOR_TRAVERSAL else None,
+    )
+
+
+@dataclass
+class EvalResult:
+    """A greedy policy driven in a map.
+
+    Attributes:
+        map: map name.
+        ticks: ticks run.
+        negative_reinforcements: ticks with a negative reinforcement.
+        failures: times the failure rule fired (the robot then carries on).
+        collisions: contact onsets counted by the twin.
+        fraction_ok: share of ticks without negative reinforcement.
+        longest_run: longest stretch without a failure, ticks.
+        policy_id: the policy's id.
+        backoffs: times a contact held the robot and it was backed away from it.
+        stuck_ticks: ticks left when the robot could not be backed free (boxed in, or
+            several back-offs in a row left it held: the loop ends such a run); they
+            count as negative.
+        contacts: where the robot's centre was, ``(x, y)`` in metres, at each tick a
+            bumper closed after a tick it was open: the places a policy meets walls.
+        guarded: the collision guard checked every turn.
+        guard_turns: ticks the guard replaced the policy's turn by the nearest clear one.
+        guard_stops: ticks the guard stopped the robot and turned it in place.
+    """
+
+    map: str
+    ticks: int
+    negative_reinforcements: int
+    failures: int
+    collisions: int
+    fraction_ok: float
+    longest_run: int
+    policy_id: str
+    backoffs: int = 0
+    stuck_ticks: int = 0
+    contacts: list[tuple[float, float]] = field(default_factory=list)
+    guarded: bool = False
+    guard_turns: int = 0
+    guard_stops: int = 0
+
+
+def twin_for_drive(map_spec: MapSpec, seed: int, *, noise: bool = True) -> SimDriver:
+    """The twin a policy is driven in with ``--seed``: ``evaluate`` and ``run`` alike.
+
+    The start is the map's start ``seed % len(starts)``; the sonar noise has a stream
+    of its own, apart from the learning runs' (``[seed, 0x7E1]``).
+    """
+    x, y, h = map_spec.starts[seed % len(map_spec.starts)]
+    rng = np.random.default_rng([10_000 + seed, 0x7E1])
+    return SimDriver(map_spec, start=Pose.from_deg(x, y, h), rng=rng, noise=noise)
+
+
+def evaluate_policy(
+    pf: PolicyFile,
+    map_spec: MapSpec,
+    *,
+    minutes: float = 10.0,
+    seed: int = 0,
+    record: list[tuple[float, float, float]] | None = None,
+    hits: list[npt.NDArray[np.float64]] | None = None,
+    backoff: bool = True,
+    guard: GuardSettings | None = None,
+) -> EvalResult:
+    """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
+
+    The robot starts at the map's start ``seed % len(starts)`` and is never placed
+    again but after a crossed door: a failure is counted and the policy carries on,
+    as on a real floor. The drive goes through the control loop a robot runs: a
+    bumper contact stops the robot, a contact that holds it is backed away from
+    (``backoff=False`` leaves it where it is: the policy alone), and with ``guard``
+    every turn passes the collision guard.
+
+    Args:
+        pf: the policy.
+        map_spec: the map.
+        minutes: robot time to drive.
+        seed: the start and the sonar noise (:func:`twin_for_drive`).
+        record: if given, the robot's pose ``(x, y, heading)`` after every tick.
+        hits: if given, the sonar echo points after every tick (for plots).
+        backoff: back away from a contact that holds the robot.
+        guard: the collision guard's settings (None: the policy's turns as chosen).
+    """
+    drv = twin_for_drive(map_spec, seed)
+    x, y, h = map_spec.starts[seed % len(map_spec.starts)]
+    step = policy_step(
+        pf, map_spec, start=Pose.from_deg(x, y, h), can_place=True, guard=guard, backoff=backoff
+    )
+    n = round(minutes * 60.0 / TICK_S)
+    sinks = []
+    if record is not None or hits is not None:
+
+        def trace(_record: TickRecord) -> None:
+            if record is not None:
+                record.append(drv.twin.pose)
+            if hits is not None:
+                hits.append(drv.twin.last_sonar_hits().copy())
+
+        sinks.append(trace)
+    score = step.score
+    assert score is not None
+    try:
+        stats = drive(drv, GreedyPolicy(pf), max_ticks=n, sinks=sinks, step=step)
+        stuck = 0
+    except RobotStuckError:
+        # The loop ends a run the robot cannot be freed from; the ticks it could not
+        # drive count against the policy.
+        stats = step.stats
+        stuck = n - 1 - stats.ticks
+        score.count_lost(stuck)
+    score.finish()
+    return EvalResult(
+        map=map_spec.name,
+        ticks=n,
+        negative_reinforcements=score.negative,
+        failures=score.failures,
+        collisions=int(drv.twin.collisions),
+        fraction_ok=1.0 - score.negative / n,
+        longest_run=score.longest_run,
+        policy_id=pf.policy_id,
+        backoffs=stats.backoffs,
+        stuck_ticks=stuck,
+        contacts=score.contacts,
+        guarded=step.guard is not None,
+        guard_turns=stats.guard_turns,
+        guard_stops=stats.guard_stops,
+    )
+
+
+@dataclass
+class RedriveResult:
+    """A converged policy driven again from where its convergence window began.
+
+    Attributes:
+        windows: re-drives run, each with its own sonar-noise stream.
+        passed: re-drives that ran ``ticks`` ticks without a failure.
+        clean_ticks: ticks before the first failure of each re-drive (at most ``ticks``).
+    """
+
+    windows: int
+    passed: int
+    clean_ticks: list[int]
+
+
+def redrive_policy(
+    pf: PolicyFile,
+    map_spec: MapSpec,
+    start: tuple[float, float, float],
+    *,
+    windows: int = 10,
+    ticks: int = 2000,
+    seed: int = 0,
+    segment_ticks: int = 0,
+) -> RedriveResult:
+    """Drive ``pf``'s greedy policy ``windows`` times from ``start`` with fresh noise.
+
+    The convergence criterion is one window of ``ticks`` failure-free greedy ticks, and
+    the only thing that differs between two drives of one policy from one pose is the
+    sonar noise (about 1 %). How often the converged policy passes that window again
+    tells a policy that holds from one whose window was a lucky draw. A crossed door
+    puts the robot at a start pose, as the learner does, and the window goes on; with
+    ``segment_ticks`` the robot is put at a random start every that many ticks, as a
+    learner with ``window_segment_ticks`` does. The drives go through the control loop
+    with the policy alone (no guard), as the learner's own greedy windows are.
+    """
+    clean: list[int] = []
+    for k in range(windows):
+        # A stream of its own, apart from the learning run's ([seed, 0x7E1]).
+        rng = np.random.default_rng([seed, k, 0x5EED])
+        pose = Pose.from_deg(*start)
+        drv = SimDriver(map_spec, start=pose, rng=rng)
+        window = _Window(map_spec, rng, ticks, segment_ticks)
+        step = policy_step(pf, map_spec, start=pose, can_place=True, guard=None)
+        step.restart = window.restart
+        assert step.score is not None
+        window.score = step.score
+        drive(
+            drv,
+            GreedyPolicy(pf),
+            step=step,
+            stop_when=window.over,
+            sinks=[window],
+            on_tick_start=[window.segment] if segment_ticks > 0 else (),
+        )
+        clean.append(window.clean)
+    return RedriveResult(
+        windows=windows, passed=sum(1 for c in clean if c >= ticks), clean_ticks=clean
+    )
+
+
+class _Window:
+    """One re-drive's window: ends at its first failure or after ``ticks`` clean ticks."""
+
+    def __init__(
+        self, map_spec: MapSpec, rng: np.random.Generator, ticks: int, segment_ticks: int
+    ) -> None:
+        self.map_spec = map_spec
+        self.rng = rng
+        self.ticks = ticks
+        self.segment_ticks = segment_ticks
+        self.score: TaskScore | None = None
+        self.clean = 0
+        self._failed = False
+        self._moved_at = 0
+
+    def restart(self, _score: TaskScore) -> Pose:
+        """A crossed door or a segment's end: a random start of the map."""
+        starts = self.map_spec.starts
+        sx, sy, sh = starts[int(self.rng.integers(len(starts)))]
+        return Pose.from_deg(sx, sy, sh)
+
+    def __call__(self, record: TickRecord) -> None:
+        """After a tick: count it clean, or end the window at a failure."""
+        assert self.score is not None
+        if self.score.failures:
+            self._failed = True
+        elif record.stage == "run" and record.action_deg_s is not None:
+            self.clean += 1
+
+    async def segment(self, loop: ControlLoop) -> None:
+        """At a tick boundary: every ``segment_ticks`` clean ticks, a random start."""
+        if self.clean == 0 or self.clean % self.segment_ticks or self.clean == self._moved_at:
+            return
+        assert self.score is not None
+        self._moved_at = self.clean
+        pose = self.restart(self.score)
+        await loop.driver.place(pose)
+        self.score.reset(pose)
+
+    def over(self, _loop: object) -> bool:
+        """The window failed, or held for its ticks."""
+        return self._failed or self.clean >= self.ticks

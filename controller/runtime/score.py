@@ -1,0 +1,82 @@
+"""How a driven policy is scored, tick by tick, by its task's own rules.
+
+The same score is kept wherever a policy drives (``evaluate``, ``run``, every bench and
+re-drive), from each observation the body reports: the reinforcement
+(:mod:`controller.tasks`), negative ticks, failures (the policy then carries on, as on
+a real floor), the longest stretch without one, and where the robot touched something.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from controller.tasks import Outcome, TaskMonitor
+from drivers.base import Observation, Pose
+
+
+@dataclass(slots=True)
+class TaskScore:
+    """A policy's score in one drive.
+
+    Args:
+        monitor: the task's reinforcement and failure rule (with the door, if any).
+
+    Attributes:
+        ticks: observations scored.
+        negative: ticks with a negative reinforcement.
+        failures: times the failure rule fired.
+        successes: episodes that ended well (a door crossed and left behind).
+        longest_run: the longest stretch of ticks without a failure.
+        contacts: the robot's centre ``(x, y)``, in metres, at each tick a bumper closed
+            after a tick it was open: the places a policy meets walls.
+    """
+
+    monitor: TaskMonitor
+    ticks: int = 0
+    negative: int = 0
+    failures: int = 0
+    successes: int = 0
+    longest_run: int = 0
+    contacts: list[tuple[float, float]] = field(default_factory=list)
+    _run: int = 0
+    _was_bumped: bool = False
+
+    def reset(self, pose: Pose) -> None:
+        """A new episode starts at ``pose`` (the drive's start, or after a success)."""
+        self.monitor.reset(pose)
+        self._was_bumped = False
+
+    def score(self, obs: Observation) -> Outcome:
+        """Score one observation; returns what it meant for the episode."""
+        bumped = obs.bumped
+        if bumped and not self._was_bumped:
+            self.contacts.append((round(obs.pose.x, 3), round(obs.pose.y, 3)))
+        self._was_bumped = bumped
+        out = self.monitor.step(obs)
+        self.ticks += 1
+        if out.reward < 0:
+            self.negative += 1
+        if out.failed:
+            self.failures += 1
+            self.longest_run = max(self.longest_run, self._run)
+            self._run = 0
+            # The failure is counted and the policy drives on: a new streak begins.
+            self.monitor.streak = 0
+        else:
+            self._run += 1
+        if out.succeeded:
+            self.successes += 1
+        return out
+
+    def count_lost(self, ticks: int) -> None:
+        """``ticks`` the drive could not run (the robot stuck): each counts as negative."""
+        self.negative += ticks
+
+    @property
+    def clean_run(self) -> int:
+        """Ticks since the last failure."""
+        return self._run
+
+    def finish(self) -> None:
+        """Close the last stretch into :attr:`longest_run`."""
+        self.longest_run = max(self.longest_run, self._run)
