@@ -1,24 +1,31 @@
 """Gymnasium environments over the twin, so outside RL libraries can drive it.
 
-Importing this module registers:
+Importing this module registers, each with ``max_episode_steps`` of 2,000 ticks (ten
+robot-minutes, the paper's convergence window):
 
 - ``nomad-learn/WallFollowing-v0``: keep the wall on the right between 0.35 and 0.75 m
   (estimated from the sonars, as the robot must), map ``training`` by default.
 - ``nomad-learn/DoorTraversal-v0``: cross the door of map ``door`` from the starts in
-  front of it.
+  front of it, between its posts.
 
-Actions are ``Discrete(9)``: turn rates evenly spaced from -40 to +40 deg/s. The
+Actions are ``Discrete(9)``: the learner's turn rates, -40 to +40 deg/s. The
 observation is a float32 vector of 17: ``0.15 / range`` for each of the 16 sonars (near
 readings get the resolution, 1.0 at the blanking distance) and 1.0 if a bumper is closed.
-Rewards follow METHOD.md: -1 on a negative reinforcement, else 0. ``terminated`` on failure
-(5 negative ticks in a row, or a bumper contact) or, for the door, on success;
-``truncated`` at the episode's tick limit.
+
+The env is the same ground the project's learners stand on: each action is commanded
+through the control loop's tick (:class:`~controller.runtime.step.TickStep`: a bumper
+stops the robot whatever the action), and the reinforcement, failure and success are the
+task's own rules (:class:`~controller.tasks.TaskMonitor`). The reward is the
+reinforcement, -1 or 0, except on a failure (5 negative ticks in a row, or a contact),
+which ends the episode with the value the learners give a failure's successor,
+``-1 / (1 - gamma)``: with a bare -1, ending an episode early on a contact collects fewer
+negative ticks than carrying on, and an outside learner learns to crash. ``terminated``
+on failure or (door) success; ``truncated`` at the tick limit.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
 import gymnasium
@@ -26,36 +33,39 @@ import numpy as np
 import numpy.typing as npt
 from gymnasium import spaces
 
-from controller.names import Task
-from drivers.base import SONAR_MIN_M
+from controller.learning.api import Decision
+from controller.learning.ttd import TTDSettings
+from controller.names import TASKS, Task
+from controller.runtime.evaluation import door_of
+from controller.runtime.step import Command, Move, Place, TickStep
+from controller.tasks import ACTIONS_DEG_S, TaskMonitor, TaskSettings, default_map
+from drivers.base import N_SONARS, SONAR_MIN_M, Observation, Pose
+from sim.driver import SimDriver
 from sim.maps import MapSpec, load_map
-from sim.sensing import right_wall_distance_from_sonar
-from sim.sonar import N_SONARS
-from sim.twin import Twin
 
-ACTIONS_DEG_S = np.linspace(-40.0, 40.0, 9)
 ObsArray = npt.NDArray[np.float32]
+#: Ticks before an episode is truncated: the paper's ten-minute window.
+MAX_EPISODE_TICKS = 2000
 
 
-@dataclass(frozen=True)
-class TaskRules:
-    """The reinforcement and failure constants of METHOD.md.
+class _Action:
+    """The agent's chosen turn, as a brain the tick can drive (never guarded)."""
 
-    Attributes:
-        near_m: right-wall distance below which the robot is too close.
-        far_m: right-wall distance above which it is too far.
-        fail_streak: consecutive negative ticks that make a failure.
-        door_far_m: distance from the door centre, before crossing, that is too far.
-        door_facing_deg: bearing to the door centre beyond which the robot no longer faces it.
-        door_beyond_m: distance past the door line that counts as success.
-    """
+    guarded = False
+    policy_id = ""
+    __slots__ = ("turn_deg_s",)
 
-    near_m: float = 0.35
-    far_m: float = 0.75
-    fail_streak: int = 5
-    door_far_m: float = 2.0
-    door_facing_deg: float = 90.0
-    door_beyond_m: float = 1.0
+    def __init__(self) -> None:
+        self.turn_deg_s = 0.0
+
+    def propose(self, obs: Observation) -> Decision:
+        return self.turn_deg_s
+
+    def report(self) -> tuple[int | None, float | None, str]:
+        return None, None, "gym"
+
+    def note_unseen_ticks(self, n: int) -> None:
+        """The agent keeps its own clock."""
 
 
 class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
@@ -64,9 +74,12 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
     Args:
         task: ``"wall-following"`` or ``"door-traversal"``.
         map_name: a built-in map name or a map file path (default by task).
-        max_episode_ticks: ticks before ``truncated``.
+        max_episode_ticks: ticks before ``truncated`` (for direct use; the registered
+            ids leave it to Gymnasium's ``TimeLimit``).
         noise: sonar noise and drop-outs.
-        rules: reinforcement constants.
+        rules: reinforcement and failure constants (the learners' defaults).
+        gamma: the discount whose ``-1 / (1 - gamma)`` a failure is worth (the
+            learners' TTD discount by default).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - gymnasium's API
@@ -75,27 +88,30 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
         self,
         task: str = Task.WALL_FOLLOWING,
         map_name: str | None = None,
-        max_episode_ticks: int = 2000,
+        max_episode_ticks: int | None = None,
         noise: bool = True,
-        rules: TaskRules | None = None,
+        rules: TaskSettings | None = None,
+        gamma: float = TTDSettings().gamma,
     ) -> None:
-        if task not in (Task.WALL_FOLLOWING, Task.DOOR_TRAVERSAL):
-            raise ValueError(f"unknown task {task!r}: {Task.WALL_FOLLOWING} or {Task.DOOR_TRAVERSAL}")
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}: one of {', '.join(TASKS)}")
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma!r}")
         self.task = task
-        default_map = "training" if task == Task.WALL_FOLLOWING else "door"
-        self.map_spec: MapSpec = load_map(map_name or default_map)
-        if task == Task.DOOR_TRAVERSAL and self.map_spec.door is None:
-            raise ValueError(f"map {self.map_spec.name!r} has no door for {Task.DOOR_TRAVERSAL}")
+        self.map_spec: MapSpec = load_map(map_name or default_map(task))
+        self.door = door_of(task, self.map_spec)
         self.max_episode_ticks = max_episode_ticks
         self.noise = noise
-        self.rules = rules or TaskRules()
+        self.rules = rules or TaskSettings()
+        self.failure_reward = TTDSettings(gamma=gamma).terminal_failure_value
         self.action_space = spaces.Discrete(len(ACTIONS_DEG_S))
         self.observation_space = spaces.Box(0.0, 1.0, shape=(N_SONARS + 1,), dtype=np.float32)
-        self.twin: Twin | None = None
+        self.driver: SimDriver | None = None
+        self._action = _Action()
+        self._step: TickStep | None = None
+        self._monitor: TaskMonitor | None = None
+        self._obs: Observation | None = None
         self._ticks = 0
-        self._streak = 0
-        self._door_side = 0.0
-        self._crossed = False
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -112,88 +128,72 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
             x, y, h = (float(v) for v in options["start"])
         else:
             x, y, h = self.map_spec.starts[int(rng.integers(len(self.map_spec.starts)))]
+        start = Pose(x, y, math.radians(h))
         # A fresh twin per episode: same seed, same episode, whatever came before.
-        self.twin = Twin(self.map_spec, rng, noise=self.noise)
-        self.twin.place(x, y, math.radians(h))
+        self.driver = SimDriver(self.map_spec, start=start, rng=rng, noise=self.noise)
+        self._step = TickStep(can_place=True, backoff=None, stuck_after_ticks=None)
+        self._monitor = TaskMonitor(self.task, self.door, self.rules)
+        self._monitor.reset(start)
         self._ticks = 0
-        self._streak = 0
-        self._crossed = False
-        if self.map_spec.door is not None:
-            self._door_side = math.copysign(1.0, self._door_offset() or 1.0)
-        return self._obs(), self._info(0.0)
+        self._obs = self.driver.observe_sync()
+        return self._observation(self._obs), self._info(0.0)
 
     def step(
         self, action: np.int64 | int
     ) -> tuple[ObsArray, SupportsFloat, bool, bool, dict[str, Any]]:
         """Hold the action's turn rate for one 300 ms tick."""
-        if self.twin is None:
+        if self.driver is None or self._step is None or self._monitor is None:
             raise RuntimeError("call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
-        self.twin.step(float(ACTIONS_DEG_S[int(action)]))
+        assert self._obs is not None
+        self._action.turn_deg_s = ACTIONS_DEG_S[int(action)]
+        result = self._step.tick(self._obs, self._action, self._ticks)
+        if result.fault is not None:
+            raise result.fault
+        for command in result.commands:
+            _apply(self.driver, command)
         self._ticks += 1
-        if self.task == Task.WALL_FOLLOWING:
-            negative, success = self._wall_following(), False
-        else:
-            negative, success = self._door_traversal()
-        self._streak = self._streak + 1 if negative else 0
-        failed = self.twin.bumped or self._streak >= self.rules.fail_streak
-        reward = -1.0 if negative else 0.0
-        terminated = failed or success
-        truncated = not terminated and self._ticks >= self.max_episode_ticks
-        info = self._info(reward)
-        info["failure"] = failed
-        info["success"] = success
-        return self._obs(), reward, terminated, truncated, info
+        self._obs = obs = self.driver.observe_sync()
+        outcome = self._monitor.step(obs)
+        reward = self.failure_reward if outcome.failed else outcome.reward
+        terminated = outcome.failed or outcome.succeeded
+        truncated = (
+            not terminated
+            and self.max_episode_ticks is not None
+            and self._ticks >= self.max_episode_ticks
+        )
+        info = self._info(outcome.reward)
+        info["failure"] = outcome.failed
+        info["success"] = outcome.succeeded
+        return self._observation(obs), reward, terminated, truncated, info
 
-    # -- rewards ---------------------------------------------------------------------
-
-    def _wall_following(self) -> bool:
-        assert self.twin is not None
-        d = right_wall_distance_from_sonar(self.twin.sonar_m())
-        return self.twin.bumped or not (self.rules.near_m <= d <= self.rules.far_m)
-
-    def _door_offset(self) -> float:
-        """Signed distance of the robot's centre from the door line."""
-        assert self.twin is not None and self.map_spec.door is not None
-        (ax, ay), (bx, by) = self.map_spec.door.a, self.map_spec.door.b
-        x, y, _ = self.twin.pose
-        return ((bx - ax) * (y - ay) - (by - ay) * (x - ax)) / math.hypot(bx - ax, by - ay)
-
-    def _door_traversal(self) -> tuple[bool, bool]:
-        assert self.twin is not None and self.map_spec.door is not None
-        rules = self.rules
-        beyond = -self._door_side * self._door_offset()
-        if not self._crossed and beyond > 0.0:
-            self._crossed = True
-        if self._crossed:
-            return self.twin.bumped, beyond >= rules.door_beyond_m
-        cx, cy = self.map_spec.door.centre
-        x, y, h = self.twin.pose
-        bearing = math.degrees(math.atan2(cy - y, cx - x) - h)
-        bearing = (bearing + 180.0) % 360.0 - 180.0
-        too_far = math.hypot(cx - x, cy - y) > rules.door_far_m
-        not_facing = abs(bearing) > rules.door_facing_deg
-        return self.twin.bumped or too_far or not_facing, False
-
-    # -- observation -----------------------------------------------------------------
-
-    def _obs(self) -> ObsArray:
-        assert self.twin is not None
+    def _observation(self, obs: Observation) -> ObsArray:
         out = np.empty(N_SONARS + 1, dtype=np.float32)
-        out[:N_SONARS] = SONAR_MIN_M / np.maximum(self.twin.sonar_m(), SONAR_MIN_M)
-        out[N_SONARS] = 1.0 if self.twin.bumped else 0.0
+        out[:N_SONARS] = SONAR_MIN_M / np.maximum(obs.sonar_m, SONAR_MIN_M)
+        out[N_SONARS] = 1.0 if obs.bumped else 0.0
         return out
 
-    def _info(self, reward: float) -> dict[str, Any]:
-        assert self.twin is not None
-        x, y, h = self.twin.pose
+    def _info(self, reinforcement: float) -> dict[str, Any]:
+        assert self.driver is not None
+        twin = self.driver.twin
+        x, y, h = twin.pose
         return {
             "pose": (x, y, h),
-            "time_s": self.twin.time_s,
-            "collisions": self.twin.collisions,
-            "negative": reward < 0.0,
+            "time_s": twin.time_s,
+            "collisions": twin.collisions,
+            "negative": reinforcement < 0.0,
         }
+
+
+def _apply(driver: SimDriver, command: Command) -> None:
+    """Tell the twin one of the tick's commands."""
+    if type(command) is Move:
+        driver.command_sync(command.turn_deg_s, speed_m_s=command.speed_m_s)
+    elif type(command) is Place:
+        driver.place_sync(command.pose)
+    else:
+        driver.stop_sync()
 
 
 def _register() -> None:
@@ -202,7 +202,12 @@ def _register() -> None:
         ("nomad-learn/DoorTraversal-v0", Task.DOOR_TRAVERSAL),
     ):
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point="controller.runtime.gym_env:NomadEnv", kwargs={"task": task})
+            gymnasium.register(
+                id=env_id,
+                entry_point="controller.runtime.gym_env:NomadEnv",
+                kwargs={"task": str(task)},
+                max_episode_steps=MAX_EPISODE_TICKS,
+            )
 
 
 _register()

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import gymnasium
 import numpy as np
 import pytest
@@ -47,7 +50,7 @@ def test_same_seed_same_episode(env_id: str) -> None:
 def test_wall_following_straight_along_the_wall_is_clean_then_truncates() -> None:
     env = NomadEnv(max_episode_ticks=20, noise=False)
     obs, _ = env.reset(seed=0, options={"start": (1.5, 0.5, 0.0)})
-    straight = int(np.flatnonzero(ACTIONS_DEG_S == 0.0)[0])
+    straight = int(np.flatnonzero(np.asarray(ACTIONS_DEG_S) == 0.0)[0])
     for _k in range(20):
         obs, r, term, trunc, info = env.step(straight)
         assert r == 0.0 and not term
@@ -64,7 +67,9 @@ def test_wall_following_drifting_away_fails_after_five_negatives() -> None:
         rewards.append(r)
         if terminated:
             break
-    assert rewards == [-1.0] * 5 and terminated and info["failure"]
+    # The fifth negative tick is the failure: it carries the learners' terminal value.
+    assert rewards == [-1.0] * 4 + [env.failure_reward] and terminated and info["failure"]
+    assert env.failure_reward == pytest.approx(-1.0 / (1.0 - 0.95))
 
 
 def test_door_traversal_straight_through_the_door_succeeds() -> None:
@@ -84,3 +89,47 @@ def test_door_traversal_turning_away_is_negative() -> None:
     env.reset(seed=0, options={"start": (3.0, 2.0, 200.0)})  # door 110 deg to the right
     _, r, _, _, _ = env.step(4)
     assert r == -1.0
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_the_ids_are_registered_with_the_ten_minute_tick_limit(env_id: str) -> None:
+    assert gymnasium.spec(env_id).max_episode_steps == 2000
+    env = gymnasium.make(env_id)
+    assert env.spec is not None and env.spec.max_episode_steps == 2000
+
+
+def test_a_crossing_beside_the_posts_is_no_success(tmp_path: Path) -> None:
+    # An open door line: the posts stand in a room with no wall between them and the
+    # sides, so the robot can cross the line beside the posts. The task's rule (one
+    # implementation, shared with the learners) counts only a crossing between them.
+    room = {
+        "name": "open-door",
+        "walls": [[0, 0, 6, 0], [6, 0, 6, 7], [6, 7, 0, 7], [0, 7, 0, 0]],
+        "starts": [[3.0, 2.0, 90], [1.8, 3.0, 90]],
+        "door": {"a": [2.5, 3.5], "b": [3.5, 3.5]},
+    }
+    path = tmp_path / "open-door.json"
+    path.write_text(json.dumps(room))
+    straight = int(np.flatnonzero(np.asarray(ACTIONS_DEG_S) == 0.0)[0])
+    outcomes = []
+    for start in room["starts"]:
+        env = NomadEnv(task="door-traversal", map_name=str(path), noise=False)
+        env.reset(seed=0, options={"start": start})
+        for _ in range(60):
+            _, _, term, _, info = env.step(straight)
+            if term:
+                break
+        outcomes.append((info["success"], info["failure"]))
+    assert outcomes == [(True, False), (False, True)]
+
+
+def test_a_contact_stops_the_robot_whatever_the_action() -> None:
+    env = NomadEnv(noise=False, max_episode_ticks=400)
+    env.reset(seed=0, options={"start": (9.6, 3.0, 0.0)})  # 15 cm from the east wall
+    straight = int(np.flatnonzero(np.asarray(ACTIONS_DEG_S) == 0.0)[0])
+    for _ in range(400):
+        _, r, term, _, info = env.step(straight)
+        if term:
+            break
+    assert term and info["failure"] and r == env.failure_reward
+    assert info["collisions"] == 1
