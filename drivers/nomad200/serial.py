@@ -1,9 +1,10 @@
 """A Nomad 200 on a serial line, behind the async :class:`~drivers.base.Driver` interface.
 
-A thin shell around :mod:`drivers.nomad200.protocol`: it owns the port, keeps exactly
-one request in flight, drains stale input before each send and waits up to the reply
-timeout. Everything that can go wrong on a serial line is survived, not raised into the
-control loop:
+The port's shell around :class:`~drivers.nomad200.session.Nomad200Session`: it opens,
+reads, writes and closes the port with pyserial in asyncio, feeds the session the bytes
+read and the time, and does what the session says (which request, when to send it
+again, when to reconnect, what a bumper contact forbids). Everything that can go wrong
+on a serial line is survived, not raised into the control loop:
 
 - a lost or corrupted reply (timeout, framing, checksum) is logged once with the facts
   and retried (at once for a corrupted reply, on the next call for a timeout);
@@ -39,72 +40,26 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Literal
 
-import numpy as np
-
-from drivers.base import (
-    LINEAR_SPEED_M_S,
-    REAR_BUMPERS,
-    Capabilities,
-    Driver,
-    DriverError,
-    Observation,
-    Pose,
-    clip_speed,
-    clip_turn,
-)
+from drivers.base import LINEAR_SPEED_M_S, Capabilities, Driver, DriverError, Observation
 from drivers.nomad200 import protocol as p
+from drivers.nomad200.session import (
+    DEFAULT_FIRING_ORDER,
+    DEFAULT_SONAR_RATE_4MS,
+    LinkDownError,
+    LinkStats,
+    Nomad200Session,
+    ObservationSource,
+    Reply,
+    Request,
+    RobotConfigError,
+    Send,
+    Wait,
+)
+
+__all__ = ["LinkDownError", "Nomad200Driver", "RobotConfigError", "SerialTransport"]
 
 log = logging.getLogger(__name__)
-
-ObservationSource = Literal["gs", "vm-reply"]
-
-ZR_TIMEOUT_S = 120.0
-# After a complete but corrupted reply the robot has nothing more to say: wait this
-# long for anything else before retrying, rather than the whole reply timeout.
-CORRUPT_REPLY_GRACE_S = 0.05
-# Sonar firing: one sonar every rate x 4 ms. 40 ms lets an echo return from 6.5 m
-# (2 x 6.48 m / 343 m/s = 38 ms) before the next sonar fires; the order alternates
-# across the ring so that consecutive pings are far apart (less cross-talk).
-DEFAULT_SONAR_RATE_4MS = 10
-DEFAULT_FIRING_ORDER = (0, 8, 4, 12, 2, 10, 6, 14, 1, 9, 5, 13, 3, 11, 7, 15)
-RECONNECT_BACKOFF_S = (0.25, 8.0)  # first retry after 0.25 s, doubling up to 8 s
-
-
-class LinkDownError(DriverError):
-    """The serial port is gone (unplugged, closed by the other end)."""
-
-
-class RobotConfigError(DriverError):
-    """The robot refused the connection set-up (a wrong model or mask setting)."""
-
-
-@dataclass
-class LinkStats:
-    """Counters of what the serial line did (for logs and tests).
-
-    Attributes:
-        exchanges: requests answered.
-        timeouts: requests with no complete reply in time.
-        corrupted: replies discarded for framing, checksum or end byte errors.
-        unexpected: replies of the wrong TYPE, NAKs, or with a payload of the wrong length.
-        bytes_discarded: bytes dropped by the decoder or drained as stale.
-        reconnects: successful reopenings of the port.
-        bumper_stops: motion commands replaced by ``st`` after a bumper bit.
-        stale_observations: observations that repeated the last one (no fresh state).
-    """
-
-    exchanges: int = 0
-    timeouts: int = 0
-    corrupted: int = 0
-    unexpected: int = 0
-    bytes_discarded: int = 0
-    reconnects: int = 0
-    bumper_stops: int = 0
-    stale_observations: int = 0
-    errors: list[str] = field(default_factory=list)
 
 
 class SerialTransport:
@@ -208,6 +163,9 @@ class Nomad200Driver(Driver):
             ``"vm-reply"`` (the last ``vm`` reply, one exchange, one tick old).
         sonar_rate_4ms: ``conf_sn`` rate (units of 4 ms between firings).
         firing_order: ``conf_sn`` firing order.
+
+    Raises:
+        DriverError: a setting the robot cannot take, naming it.
     """
 
     capabilities = Capabilities(place=False, ground_truth=False)
@@ -227,48 +185,23 @@ class Nomad200Driver(Driver):
     ) -> None:
         if baud not in (4800, 9600, 19200, 38400):
             raise DriverError(f"baud {baud} is not one the Nomad 200 speaks (4800-38400)")
-        if not 1 <= int(watchdog_s) <= 255:
-            raise DriverError(
-                f"watchdog_s {watchdog_s}: conf_tm needs 1-255 whole seconds (1-2 advised)"
-            )
-        if observation not in ("gs", "vm-reply"):
-            raise DriverError(f"observation {observation!r}: choose 'gs' or 'vm-reply'")
-        if bumper_angles_deg is not None and len(bumper_angles_deg) != p.N_BUMPERS:
-            raise DriverError(
-                f"bumper_angles_deg has {len(bumper_angles_deg)} entries, needs {p.N_BUMPERS}"
-            )
-        p.conf_sn(sonar_rate_4ms, firing_order)  # validates both
+        self.session = Nomad200Session(
+            port,
+            scout=scout,
+            watchdog_s=watchdog_s,
+            reply_timeout_s=reply_timeout_s,
+            bumper_angles_deg=bumper_angles_deg,
+            observation=observation,
+            sonar_rate_4ms=sonar_rate_4ms,
+            firing_order=firing_order,
+        )
         self.port = port
         self.baud = baud
-        self.scout = scout
-        self.watchdog_s = int(watchdog_s)
-        self.reply_timeout_s = float(reply_timeout_s)
-        self.bumper_angles_deg = tuple(bumper_angles_deg) if bumper_angles_deg is not None else None
-        self.observation = observation
-        self.sonar_rate_4ms = sonar_rate_4ms
-        self.firing_order = tuple(firing_order)
-        self.mask = p.SCOUT_MASK if scout else p.PROJECT_MASK
-        self.stats = LinkStats()
-
         self._transport: SerialTransport | None = None
-        self._decoder = p.Decoder()
         self._data_ready = asyncio.Event()
         self._lost: LinkDownError | None = None
         self._lock = asyncio.Lock()
-        self._odometry = p.Odometry()
-        self._last_obs: Observation | None = None
-        self._last_state: p.RobotState | None = None
-        self._vm_reply_is_latest = False
-        self._contact_pending = False
         self._closed = False
-        self._next_attempt = 0.0
-        self._backoff_s = RECONNECT_BACKOFF_S[0]
-        self._down_since: float | None = None
-        self._failing: str | None = None  # kind of the current run of failures
-        self._failures_in_run = 0
-        self._drained_total = 0
-        self._noisy = False
-        self._said: set[str] = set()
 
     # ------------------------------------------------------------------ Driver API
 
@@ -276,6 +209,11 @@ class Nomad200Driver(Driver):
     def link_up(self) -> bool:
         """The port is open and the robot has been configured."""
         return self._transport is not None
+
+    @property
+    def stats(self) -> LinkStats:
+        """What the serial line did: exchanges, timeouts, reconnections, ..."""
+        return self.session.stats
 
     async def connect(self) -> None:
         """Open the port, stop the robot, configure it and read a first state.
@@ -289,19 +227,16 @@ class Nomad200Driver(Driver):
 
     async def observe(self) -> Observation:
         """This tick's observation (see the module docstring on timing)."""
-        if self.observation == "vm-reply" and self._vm_reply_is_latest and self._last_obs:
-            self._vm_reply_is_latest = False
-            return self._last_obs
+        request = self.session.observe_request()
+        if request is None:
+            assert self.session.observation is not None
+            return self.session.observation
         if await self._ensure_link():
             with contextlib.suppress(p.ProtocolError, LinkDownError):
-                await self._state_exchange(p.gs(), p.Command.GS)
-                self._vm_reply_is_latest = False
-                assert self._last_obs is not None
-                return self._last_obs
-        if self._last_obs is None:
-            raise LinkDownError(f"no state has been read from {self.port} yet")
-        self.stats.stale_observations += 1
-        return self._last_obs
+                await self._exchange(request)
+                assert self.session.observation is not None
+                return self.session.observation
+        return self.session.stale_observation()
 
     async def command(self, turn_deg_s: float, *, speed_m_s: float = LINEAR_SPEED_M_S) -> None:
         """Drive at ``speed_m_s`` turning at ``turn_deg_s``: ``vm(v, w, w)``.
@@ -325,33 +260,12 @@ class Nomad200Driver(Driver):
             return
         if not await self._ensure_link():
             return
-        trans = (
-            p.LINEAR_SPEED_WIRE
-            if speed_m_s == LINEAR_SPEED_M_S
-            else round(clip_speed(speed_m_s) / p.TENTH_INCH_M)
-        )
-        # A contact blocks what would press on into it: any forward motion, as before,
-        # and backwards motion only while a rear switch is closed. Turning in place
-        # presses a round robot into nothing.
-        if self._contact_pending and (trans > 0 or (trans < 0 and self._rear_contact())):
-            self.stats.bumper_stops += 1
-            log.warning(
-                "nomad200 %s: the last reply showed bumper contact (switches %s): "
-                "sending st instead of vm",
-                self.port,
-                _switch_list(self._last_state),
-            )
-            await self._stop_exchange()
+        request = self.session.motion(turn_deg_s, speed_m_s)
+        if request.command == p.Command.ST:  # the bumper interlock
+            await self._stop_exchange(request)
             return
-        w = round(clip_turn(turn_deg_s) * 10)
         with contextlib.suppress(p.ProtocolError, LinkDownError):
-            await self._state_exchange(p.vm(trans, w, w), p.Command.VM)
-            self._vm_reply_is_latest = True
-
-    def _rear_contact(self) -> bool:
-        """True when the last reply showed a switch of the rear half closed."""
-        state = self._last_state
-        return state is None or bool(state.bumpers[list(REAR_BUMPERS)].any())
+            await self._exchange(request)
 
     async def stop(self) -> None:
         """Send ``st``; never raises for a bad link.
@@ -364,21 +278,21 @@ class Nomad200Driver(Driver):
         the last motion command; that is logged instead.
         """
         if self._closed:
-            self._contact_pending = False
+            self.session.clear_contact()
             return
         if not await self._ensure_link():
-            self._log_once(
+            self.session.log_once(
                 "stop-down",
                 logging.WARNING,
                 f"nomad200 {self.port}: link down, cannot send st; the robot's own watchdog "
-                f"stops it within {self.watchdog_s} s of the last motion command",
+                f"stops it within {self.session.watchdog_s} s of the last motion command",
             )
-            self._contact_pending = False
+            self.session.clear_contact()
             return
-        await self._stop_exchange()
-        # The controller has stopped the robot knowing what the replies said: motion
-        # commands go through again (a new contact in a later reply stops it again).
-        self._contact_pending = False
+        await self._stop_exchange(self.session.stop_request())
+        # The controller has stopped the robot knowing what the replies said (the st
+        # reply's own included): motion commands go through again.
+        self.session.clear_contact()
 
     async def close(self) -> None:
         """Close the port. The robot has been stopped (and conf_tm still watches it)."""
@@ -387,65 +301,35 @@ class Nomad200Driver(Driver):
 
     async def zero(self) -> None:
         """``zr``: zero the position and align steering and turret (up to 120 s)."""
-        await self._state_exchange(p.zr(), p.Command.ZR, timeout_s=ZR_TIMEOUT_S)
-        self._odometry.reset()
+        await self._exchange(self.session.zero_request())
 
     async def define_position(self, x_m: float, y_m: float) -> None:
         """``dp``: tell the robot it is at (x_m, y_m) (odometry frame)."""
-        x = p.clamp_s16(x_m / p.TENTH_INCH_M)
-        y = p.clamp_s16(y_m / p.TENTH_INCH_M)
-        self._odometry.reset()
-        await self._state_exchange(p.dp(x, y), p.Command.DP)
+        await self._exchange(self.session.define_position_request(x_m, y_m))
 
     # ------------------------------------------------------------------ connection
 
     async def _open_and_configure(self) -> None:
         self._drop_transport()
         transport = SerialTransport(self.port, self.baud)
-        loop = asyncio.get_running_loop()
         self._transport = transport
         self._lost = None
-        self._decoder.clear()
         try:
-            loop.add_reader(transport.fd, self._on_readable)
-            # Stop first: the robot may still be moving from before the link broke. Its
-            # reply is laid out by whatever mask it had, so it is not decoded.
-            await self._exchange(p.st(), p.Command.ST, attempts=2)
-            if not self.scout:
-                try:
-                    await self._exchange(p.ct(self.mask), p.Command.CT, attempts=2)
-                except p.NakError as exc:
-                    raise RobotConfigError(
-                        f"the robot on {self.port} refused ct ({exc}): a Scout or N150 has a "
-                        "fixed mask, set scout = true for it"
-                    ) from exc
-            await self._exchange(
-                p.conf_sn(self.sonar_rate_4ms, self.firing_order), p.Command.CONF_SN, attempts=2
-            )
-            await self._exchange(p.conf_tm(self.watchdog_s), p.Command.CONF_TM, attempts=2)
-            try:
-                await self._state_exchange(p.gs(), p.Command.GS, attempts=2)
-            except p.PayloadLengthError as exc:
-                raise RobotConfigError(
-                    f"the robot on {self.port} sends state packets that do not fit the "
-                    f"{'Scout' if self.scout else 'Nomad 200'} mask ({exc}); check the "
-                    "scout setting"
-                ) from exc
-        except (p.ProtocolError, LinkDownError, RobotConfigError):
-            self._drop_transport()
-            raise
+            asyncio.get_running_loop().add_reader(transport.fd, self._on_readable)
+            for request in self.session.setup_requests():
+                await self._exchange(request)
         except BaseException:
             self._drop_transport()
             raise
-        self._backoff_s = RECONNECT_BACKOFF_S[0]
         log.info(
             "nomad200 %s: connected at %d baud (%s mask, conf_tm %d s, observation from %s)",
             self.port,
             self.baud,
-            "Scout fixed" if self.scout else "project",
-            self.watchdog_s,
-            self.observation,
+            "Scout fixed" if self.session.scout else "project",
+            self.session.watchdog_s,
+            self.session.observation_source,
         )
+        self.session.connected(time.monotonic())
 
     async def _ensure_link(self) -> bool:
         """True when the link is up; otherwise try to reopen it if the backoff allows."""
@@ -455,45 +339,17 @@ class Nomad200Driver(Driver):
             return False
         if self._transport is not None:  # lost since the last call
             self._link_lost(self._lost or LinkDownError(f"serial port {self.port} lost"))
-        now = time.monotonic()
-        if now < self._next_attempt:
+        if not self.session.reconnect_due(time.monotonic()):
             return False
-        # Book the next attempt first: an attempt cut short by the loop's watchdog
-        # (a cancellation) must not make every later call retry at once.
-        self._next_attempt = now + self._backoff_s
-        self._backoff_s = min(self._backoff_s * 2, RECONNECT_BACKOFF_S[1])
         try:
             await self._open_and_configure()
         except (LinkDownError, p.ProtocolError, RobotConfigError) as exc:
-            self._log_once(
-                f"reconnect-{type(exc).__name__}",
-                logging.WARNING,
-                f"nomad200 {self.port}: reconnection failed ({exc}); trying again with "
-                f"backoff (next in {self._next_attempt - time.monotonic():.2f} s, at most "
-                f"every {RECONNECT_BACKOFF_S[1]:.0f} s)",
-            )
+            self.session.reconnect_failed(exc, time.monotonic())
             return False
-        down_for = 0.0 if self._down_since is None else time.monotonic() - self._down_since
-        self._down_since = None
-        self.stats.reconnects += 1
-        log.warning(
-            "nomad200 %s: reconnected after %.1f s; sent st, mask, sonar order and conf_tm again",
-            self.port,
-            down_for,
-        )
         return True
 
     def _link_lost(self, exc: LinkDownError) -> None:
-        if self._down_since is None:
-            self._down_since = time.monotonic()
-            self._next_attempt = self._down_since + self._backoff_s
-            log.error(
-                "nomad200 %s: %s; the robot stops by itself within %d s (conf_tm); "
-                "reconnecting with backoff",
-                self.port,
-                exc,
-                self.watchdog_s,
-            )
+        self.session.link_lost(exc, time.monotonic())
         self._drop_transport()
 
     def _drop_transport(self) -> None:
@@ -516,228 +372,58 @@ class Nomad200Driver(Driver):
             with contextlib.suppress(Exception):
                 asyncio.get_running_loop().remove_reader(transport.fd)
         else:
-            self._decoder.feed(data)
+            self.session.receive_data(data)
         self._data_ready.set()
 
     # ------------------------------------------------------------------ exchanges
 
-    async def _stop_exchange(self) -> None:
+    async def _stop_exchange(self, request: Request) -> None:
         with contextlib.suppress(p.ProtocolError, LinkDownError):
-            await self._state_exchange(p.st(), p.Command.ST, attempts=2)
+            await self._exchange(request)
             return
-        self._log_once(
+        self.session.log_once(
             "stop-unanswered",
             logging.ERROR,
             f"nomad200 {self.port}: st went unanswered; the robot's own watchdog stops it "
-            f"within {self.watchdog_s} s",
+            f"within {self.session.watchdog_s} s",
         )
 
-    async def _state_exchange(
-        self,
-        request: bytes,
-        request_type: int,
-        *,
-        timeout_s: float | None = None,
-        attempts: int = 2,
-        retry_timeouts: bool = False,
-    ) -> p.RobotState:
-        packet = await self._exchange(
-            request,
-            request_type,
-            timeout_s=timeout_s,
-            attempts=attempts,
-            retry_timeouts=retry_timeouts,
-            decode=True,
-        )
-        wire = p.decode_state(packet.payload, self.mask, scout=self.scout)
-        self._absorb(wire)
-        assert self._last_state is not None
-        return self._last_state
+    async def _exchange(self, request: Request) -> Reply:
+        """Send ``request`` and do what the session says until it is answered.
 
-    def _absorb(self, wire: p.StateWire) -> None:
-        state = wire.to_si(self.bumper_angles_deg)
-        x, y, heading = self._odometry.update(wire.x or 0, wire.y or 0, wire.steer or 0)
-        time_s = self._odometry.update_time(wire.time_ms)
-        self._last_state = state
-        self._last_obs = Observation(
-            sonar_m=state.sonar_m,
-            bumpers=state.bumpers,
-            pose=Pose(x, y, heading),
-            time_s=time_s,
-        )
-        if state.bumped:
-            self._contact_pending = True
-
-    async def _exchange(
-        self,
-        request: bytes,
-        request_type: int,
-        *,
-        timeout_s: float | None = None,
-        attempts: int = 2,
-        retry_timeouts: bool = False,
-        decode: bool = False,
-    ) -> p.Packet:
-        """Send one request and return its reply, retrying corrupted replies.
-
-        A timeout is retried only with ``retry_timeouts`` (a timed-out call has already
-        spent the tick); corrupted or mis-typed replies are retried at once. The last
-        error is raised when the attempts are spent.
+        Raises:
+            LinkDownError: the port is not open or went away (reconnection is scheduled).
+            ProtocolError: the session gave up on the request (see
+                :meth:`Nomad200Session.next_action`).
+            RobotConfigError: the robot refused the set-up.
         """
-        timeout = self.reply_timeout_s if timeout_s is None else timeout_s
-        last: p.ProtocolError | LinkDownError | None = None
-        for attempt in range(1, attempts + 1):
+        async with self._lock:
             try:
-                async with self._lock:
-                    packet = await self._one_exchange(request, request_type, timeout)
-                    if decode:
-                        # Checked under the lock's attempt so a bad layout is retried too.
-                        p.decode_state(packet.payload, self.mask, scout=self.scout)
+                transport = self._transport
+                if transport is None or self._lost is not None:
+                    raise self._lost or LinkDownError(f"serial port {self.port} is not open")
+                action: Send | Wait | Reply = self.session.send(request, time.monotonic())
+                while not isinstance(action, Reply):
+                    if self._lost is not None:
+                        raise self._lost
+                    if isinstance(action, Send):
+                        self.session.discard_stale(transport.drain_input())
+                        self._data_ready.clear()
+                        transport.write(action.data)
+                    else:
+                        await self._wait_data(action.until - time.monotonic())
+                    action = self.session.next_action(time.monotonic())
             except LinkDownError as exc:
                 self._lost = exc
                 self._link_lost(exc)
                 raise
-            except p.NakError as exc:
-                self._note_failure("nak", exc, request_type, False)
-                raise
-            except p.ReplyTimeout as exc:
-                self.stats.timeouts += 1
-                again = retry_timeouts and attempt < attempts
-                self._note_failure("timeout", exc, request_type, again)
-                last = exc
-                if not again:
-                    raise
-            except p.PayloadLengthError as exc:
-                self.stats.unexpected += 1
-                self._note_failure("payload", exc, request_type, attempt < attempts)
-                last = exc
-            except p.ProtocolError as exc:
-                self.stats.corrupted += 1
-                self._note_failure(type(exc).__name__, exc, request_type, attempt < attempts)
-                last = exc
-            else:
-                self.stats.exchanges += 1
-                self._note_success()
-                return packet
-        assert last is not None
-        raise last
-
-    async def _one_exchange(self, request: bytes, request_type: int, timeout: float) -> p.Packet:
-        transport = self._transport
-        if transport is None or self._lost is not None:
-            raise self._lost or LinkDownError(f"serial port {self.port} is not open")
-        drained = transport.drain_input()
-        stale = drained + self._decoder.clear()
-        self.stats.bytes_discarded = self._decoder.bytes_discarded + self._drained_total
-        if drained:
-            self._drained_total += len(drained)
-            self.stats.bytes_discarded += len(drained)
-        if stale:
-            log.debug("nomad200 %s: drained %d stale bytes", self.port, len(stale))
-        self._data_ready.clear()
-        transport.write(request)
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout
-        first_error: p.ProtocolError | None = None
-        noise: list[p.ProtocolError] = []
-        while True:
-            for event in self._decoder.events():
-                if isinstance(event, p.ProtocolError):
-                    first_error = first_error or event
-                    noise.append(event)
-                    continue
-                try:
-                    reply = p.check_reply(request_type, event)
-                except p.NakError:
-                    raise
-                except p.UnexpectedTypeError as exc:
-                    self.stats.unexpected += 1
-                    first_error = first_error or exc
-                    noise.append(exc)
-                else:
-                    self._note_noise(request_type, noise)
-                    return reply
-            if self._lost is not None:
-                raise self._lost
-            now = loop.time()
-            if first_error is not None and self._decoder.buffered == 0:
-                # A corrupted reply and nothing after it: give it a moment, then retry.
-                wait = min(deadline - now, CORRUPT_REPLY_GRACE_S)
-                if wait <= 0 or not await self._wait_data(wait):
-                    raise first_error
-                continue
-            if now >= deadline:
-                if first_error is not None:
-                    raise first_error
-                raise p.ReplyTimeout(
-                    f"no reply to {p.Command(request_type).name.lower()} within {timeout:.1f} s"
-                    + (
-                        f" ({self._decoder.buffered} bytes of an incomplete packet buffered)"
-                        if self._decoder.buffered
-                        else ""
-                    )
-                )
-            await self._wait_data(deadline - now)
+        return action
 
     async def _wait_data(self, timeout: float) -> bool:
         self._data_ready.clear()
         try:
-            async with asyncio.timeout(timeout):
+            async with asyncio.timeout(max(0.0, timeout)):
                 await self._data_ready.wait()
         except TimeoutError:
             return False
         return True
-
-    # ------------------------------------------------------------------ logging
-
-    def _note_failure(self, kind: str, exc: BaseException, request_type: int, again: bool) -> None:
-        what = p.Command(request_type).name.lower()
-        self.stats.errors.append(f"{what}: {exc}")
-        del self.stats.errors[:-50]
-        self._failures_in_run += 1
-        if self._failing == kind:
-            log.debug("nomad200 %s: %s again: %s", self.port, what, exc)
-            return
-        self._failing = kind
-        then = "retrying" if again else "trying again on the next call"
-        log.warning("nomad200 %s: %s: %s; %s", self.port, what, exc, then)
-
-    def _note_noise(self, request_type: int, noise: list[p.ProtocolError]) -> None:
-        """A good reply came with discarded bytes before it: say so once per noisy run."""
-        if not noise:
-            self._noisy = False
-            return
-        what = p.Command(request_type).name.lower()
-        detail = "; ".join(str(e) for e in noise[:3]) + (" ..." if len(noise) > 3 else "")
-        if self._noisy:
-            log.debug("nomad200 %s: %s: noise again before the reply: %s", self.port, what, detail)
-            return
-        self._noisy = True
-        log.warning(
-            "nomad200 %s: %s: reply recovered from line noise (%s)", self.port, what, detail
-        )
-
-    def _log_once(self, key: str, level: int, message: str) -> None:
-        """Log ``message`` once until the link is good again (then debug only)."""
-        if key in self._said:
-            log.debug("%s (again)", message)
-            return
-        self._said.add(key)
-        log.log(level, message)
-
-    def _note_success(self) -> None:
-        self._said.clear()
-        if self._failing is not None:
-            log.info(
-                "nomad200 %s: replies are good again after %d failed attempts",
-                self.port,
-                self._failures_in_run,
-            )
-        self._failing = None
-        self._failures_in_run = 0
-
-
-def _switch_list(state: p.RobotState | None) -> str:
-    if state is None:
-        return "?"
-    return ",".join(str(i) for i in np.flatnonzero(state.bumpers)) or "none"

@@ -47,7 +47,7 @@ async def test_a_backwards_speed_goes_out_in_sign_magnitude() -> None:
     robot = RecordingRobot(_twin(5.0, 1.0, 0.0))
     with PtyServer(robot) as server:
         async with Nomad200Driver(server.path) as driver:
-            before = driver._last_obs
+            before = driver.session.observation
             await driver.command(-20.0, speed_m_s=-0.1)
             # -0.1 m/s is -39 tenths of an inch per second (0x8027), -20 deg/s is -200
             # tenths of a degree (0x80c8); checksum 0x45.
