@@ -202,7 +202,10 @@ class Nomad200Session:
             raise DriverError(
                 f"bumper_angles_deg has {len(bumper_angles_deg)} entries, needs {N_BUMPERS}"
             )
-        self._conf_sn = p.conf_sn(sonar_rate_4ms, firing_order)  # validates both
+        try:
+            self._conf_sn = p.conf_sn(sonar_rate_4ms, firing_order)
+        except ValueError as exc:
+            raise DriverError(f"conf_sn settings: {exc}") from exc
         self.port = port
         self.scout = scout
         self.watchdog_s = int(watchdog_s)
