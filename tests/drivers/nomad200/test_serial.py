@@ -9,6 +9,7 @@ import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -332,3 +333,22 @@ async def test_a_nan_turn_stops_the_robot(server: PtyServer) -> None:
         assert server.robot.trans == 60
         await driver.command(float("nan"))
         assert server.robot.received[-1] == C.ST and server.robot.trans == 0
+
+
+async def test_each_state_reply_is_decoded_once(
+    server: PtyServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    decoded: list[bytes] = []
+    decode = p.decode_state
+
+    def counting(payload: bytes, *args: Any, **kwargs: Any) -> p.StateWire:
+        decoded.append(payload)
+        return decode(payload, *args, **kwargs)
+
+    monkeypatch.setattr(p, "decode_state", counting)
+    async with Nomad200Driver(server.path) as driver:
+        assert len(decoded) == 1  # the set-up's gs; st, ct and the conf replies are not read
+        await driver.observe()
+        await driver.command(10.0)
+        assert len(decoded) == 3
+        assert driver.stats.exchanges == 7
