@@ -41,6 +41,8 @@ import os
 import time
 from collections.abc import Sequence
 
+import serial  # pyserial
+
 from drivers.base import LINEAR_SPEED_M_S, Capabilities, Driver, DriverError, Observation
 from drivers.nomad200 import protocol as p
 from drivers.nomad200.session import (
@@ -57,6 +59,13 @@ from drivers.nomad200.session import (
     Wait,
 )
 
+try:
+    import termios
+
+    _TERMIOS_ERROR: type[BaseException] = termios.error
+except ImportError:  # pragma: no cover - not on POSIX, where a port raises no termios.error
+    _TERMIOS_ERROR = OSError
+
 __all__ = ["LinkDownError", "Nomad200Driver", "RobotConfigError", "SerialTransport"]
 
 log = logging.getLogger(__name__)
@@ -69,8 +78,6 @@ class SerialTransport:
     """
 
     def __init__(self, port: str, baud: int) -> None:
-        import serial  # pyserial
-
         try:
             self._serial = serial.Serial(
                 port,
@@ -112,8 +119,6 @@ class SerialTransport:
 
     def write(self, data: bytes) -> None:
         """Write a whole packet; raises LinkDownError when the port has gone."""
-        import serial
-
         try:
             self._serial.write(data)
         except (serial.SerialException, OSError) as exc:
@@ -121,10 +126,8 @@ class SerialTransport:
 
     def drain_input(self) -> bytes:
         """Discard input the OS holds (stale replies); return what was read of it."""
-        import serial
-
         got = bytearray()
-        with contextlib.suppress(serial.SerialException, OSError, termios_error()):
+        with contextlib.suppress(serial.SerialException, OSError, _TERMIOS_ERROR):
             self._serial.reset_input_buffer()
         while chunk := self.read_available():
             got += chunk
@@ -134,16 +137,6 @@ class SerialTransport:
         """Close the port (idempotent)."""
         with contextlib.suppress(Exception):
             self._serial.close()
-
-
-def termios_error() -> type[BaseException]:
-    """termios.error where termios exists (a pty or tty), else a never-raised class."""
-    try:
-        import termios
-
-        return termios.error
-    except ImportError:  # pragma: no cover - not on POSIX
-        return OSError
 
 
 class Nomad200Driver(Driver):
@@ -163,6 +156,9 @@ class Nomad200Driver(Driver):
             ``"vm-reply"`` (the last ``vm`` reply, one exchange, one tick old).
         sonar_rate_4ms: ``conf_sn`` rate (units of 4 ms between firings).
         firing_order: ``conf_sn`` firing order.
+
+    Attributes:
+        session: the conversation with the robot, its last observation and counters.
 
     Raises:
         DriverError: a setting the robot cannot take, naming it.

@@ -124,8 +124,10 @@ class Request:
 
 @dataclass(frozen=True, slots=True)
 class Send:
-    """Drain stale input from the port (to :meth:`Nomad200Session.discard_stale`), then
-    write ``data``."""
+    """Write ``data`` to the port, once its stale input is drained.
+
+    What the port still held goes to :meth:`Nomad200Session.discard_stale`.
+    """
 
     data: bytes
 
@@ -175,6 +177,11 @@ class Nomad200Session:
             ``vm`` reply when it is the newest state, one tick old).
         sonar_rate_4ms: ``conf_sn`` rate (units of 4 ms between firings).
         firing_order: ``conf_sn`` firing order.
+
+    Attributes:
+        observation: the last state read, as the controller sees it (odometry unwrapped
+            across the 16-bit counters, the robot's clock in seconds); None until then.
+        state: the same reply in SI units, field by field.
 
     Raises:
         DriverError: a setting the robot cannot take, naming it.
@@ -321,9 +328,10 @@ class Nomad200Session:
     # ------------------------------------------------------------------ an exchange
 
     def send(self, request: Request, now: float) -> Send:
-        """Start ``request`` (dropping any exchange left unfinished); return its bytes.
+        """Start ``request`` at time ``now``; return the bytes to write.
 
-        Whatever the session holds from before is stale and discarded.
+        An exchange left unfinished (cancelled) is dropped, and whatever bytes the
+        session holds from before are stale: discarded, never read as this reply.
         """
         if request.command == p.Command.DP:
             # The robot's counters restart at the given position: no step across it.
