@@ -29,18 +29,21 @@ It is not part of learning, which stays the paper's: the guard runs where a poli
 driven (``evaluate --guard``; ``run``'s control loop, where ``[robot] guard`` is on by
 default), and the policy alone is always measured beside it. Written here because it is
 a few dozen lines of geometry over this robot's own sonar layout; no kept library does
-this for a ring of 16 transducers.
+this for a ring of 16 transducers. It runs every tick, so its loops are compiled
+(:mod:`controller.guard_kernels`) and its memory is a preallocated ring: the check
+costs a few microseconds, not the tens a vectorised form spends on numpy's per-call
+overhead.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from controller import guard_kernels
 from controller.tasks import SONAR_RING_RADIUS_M
 from drivers.base import (
     LINEAR_SPEED_M_S,
@@ -59,6 +62,15 @@ BODY_RADIUS_M = SONAR_RING_RADIUS_M
 _SONAR_BEARINGS = np.radians(np.arange(N_SONARS) * SONAR_SPACING_DEG)
 _CONE_OFFSETS = np.radians(np.array([-12.5, -6.25, 0.0, 6.25, 12.5]))
 _SUBSTEPS = 3  # positions checked per tick of arc: 5 cm apart at 15.24 cm/s
+# The cones' directions and the transducers' places depend on the ring alone: their
+# cosines and sines are taken once, by the same numpy calls that served every tick.
+_CONE_ANGLES = _SONAR_BEARINGS[:, None] + _CONE_OFFSETS[None, :]
+_CONE_COS = np.cos(_CONE_ANGLES)
+_CONE_SIN = np.sin(_CONE_ANGLES)
+_MOUNTS = np.stack(
+    [BODY_RADIUS_M * np.cos(_SONAR_BEARINGS), BODY_RADIUS_M * np.sin(_SONAR_BEARINGS)], axis=1
+)
+_POINTS_PER_TICK = _CONE_ANGLES.size
 # Readings up to here are the module's least (6 in, whole inches) and stand for "nearer".
 _FLOOR_M = SONAR_MIN_M + 0.0254 / 2
 
@@ -112,17 +124,19 @@ def echo_points(sonar_m: npt.ArrayLike, max_range_m: float) -> FloatArray:
     Returns:
         ``(n, 2)`` points, five across each kept cone.
     """
-    r = np.asarray(sonar_m, dtype=np.float64)
-    near = r < max_range_m
-    # "Within the blanking distance": as near as the rim itself, for all the guard knows.
-    r = np.where(r <= _FLOOR_M, 0.0, r)
-    bearing = _SONAR_BEARINGS[near]
-    ang = bearing[:, None] + _CONE_OFFSETS[None, :]
-    mx = BODY_RADIUS_M * np.cos(bearing)[:, None]
-    my = BODY_RADIUS_M * np.sin(bearing)[:, None]
-    px = mx + r[near, None] * np.cos(ang)
-    py = my + r[near, None] * np.sin(ang)
-    return np.stack([px.ravel(), py.ravel()], axis=1)
+    out = np.empty((_POINTS_PER_TICK, 2))
+    n = guard_kernels.echo_points(
+        _readings(sonar_m), float(max_range_m), _FLOOR_M, _MOUNTS, _CONE_COS, _CONE_SIN, out
+    )
+    return out[:n]
+
+
+def _readings(sonar_m: npt.ArrayLike) -> FloatArray:
+    """The 16 ranges as the kernels take them: contiguous float64."""
+    r = np.ascontiguousarray(sonar_m, dtype=np.float64)
+    if r.shape != (N_SONARS,):
+        raise ValueError(f"sonar readings of shape {r.shape}: expected ({N_SONARS},)")
+    return r
 
 
 def arc_positions(turns_deg_s: FloatArray, ticks: int, speed_m_s: float) -> FloatArray:
@@ -164,15 +178,23 @@ class CollisionGuard:
             raise ValueError(f"guard wall side {wall_side!r}: expected 'right', 'left' or None")
         self.settings = settings or GuardSettings()
         self.wall_side = wall_side
-        self.turns = np.asarray(turns_deg_s, dtype=np.float64)
+        self.turns = np.ascontiguousarray(turns_deg_s, dtype=np.float64)
         self.speed_m_s = speed_m_s
         self._arcs = arc_positions(self.turns, self.settings.horizon_ticks, speed_m_s)
         # Echoes farther than this from the centre are clear of every arc by more than
         # the margin: dropped before the arc distances, which they cannot change.
         reach = float(np.sqrt((self._arcs * self._arcs).sum(axis=2)).max())
         self._near_m = reach + BODY_RADIUS_M + self.settings.margin_m
-        # (odometer reading when heard, world points), newest last.
-        self._memory: deque[tuple[float, FloatArray]] = deque(maxlen=self.settings.memory_ticks + 1)
+        # The echo memory, a ring of slots preallocated for the longest it may hold
+        # (this tick and ``memory_ticks`` earlier ones): world points, the odometer
+        # reading when heard, how many points, and [next slot, slots filled].
+        slots = self.settings.memory_ticks + 1
+        self._world = np.empty((slots, _POINTS_PER_TICK, 2))
+        self._heard = np.zeros(slots)
+        self._counts = np.zeros(slots, dtype=np.int64)
+        self._ring = np.zeros(2, dtype=np.int64)
+        self._local = np.empty((slots * _POINTS_PER_TICK, 2))
+        self._clear = np.empty(len(self.turns), dtype=np.bool_)
         self._odometer_m = 0.0
         self._last_xy: tuple[float, float] | None = None
         self._spin = 0.0
@@ -182,36 +204,46 @@ class CollisionGuard:
 
     def reset(self) -> None:
         """Forget the echoes (after a relocation: odometry no longer joins them)."""
-        self._memory.clear()
+        self._ring[1] = 0
         self._last_xy = None
         self._spin = 0.0
 
     def _points(self, obs: Observation) -> FloatArray:
-        """This tick's echoes and the remembered ones, in the current robot frame."""
-        here = echo_points(obs.sonar_m, self.settings.max_range_m)
-        x, y, h = obs.pose.x, obs.pose.y, obs.pose.heading
+        """This tick's echoes and the remembered ones, in the current robot frame.
+
+        A view of the guard's own buffer, valid until the next tick.
+        """
+        x, y, h = float(obs.pose.x), float(obs.pose.y), float(obs.pose.heading)
         if self._last_xy is not None:
             self._odometer_m += math.hypot(x - self._last_xy[0], y - self._last_xy[1])
         self._last_xy = (x, y)
-        c, s = math.cos(h), math.sin(h)
-        world = np.empty_like(here)
-        world[:, 0] = x + c * here[:, 0] - s * here[:, 1]
-        world[:, 1] = y + s * here[:, 0] + c * here[:, 1]
-        self._memory.append((self._odometer_m, world))
-        since = self._odometer_m - self.settings.memory_m
-        kept = [w for heard, w in self._memory if heard >= since]
-        allp = np.concatenate(kept) if len(kept) > 1 else world
-        dx = allp[:, 0] - x
-        dy = allp[:, 1] - y
-        return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
+        n = guard_kernels.remember(
+            _readings(obs.sonar_m),
+            x,
+            y,
+            math.cos(h),
+            math.sin(h),
+            self._odometer_m,
+            self._odometer_m - self.settings.memory_m,
+            self.settings.max_range_m,
+            _FLOOR_M,
+            _MOUNTS,
+            _CONE_COS,
+            _CONE_SIN,
+            self._world,
+            self._heard,
+            self._counts,
+            self._ring,
+            self._local,
+        )
+        return self._local[:n]
 
     def clearances(self, points: FloatArray) -> FloatArray:
         """Least gap between the body and any point along each turn's arc, metres."""
-        if len(points) == 0:
-            return np.full(len(self.turns), np.inf)
-        d = self._arcs[:, :, None, :] - points[None, None, :, :]
-        gap = np.sqrt((d * d).sum(axis=3)).min(axis=(1, 2)) - BODY_RADIUS_M
-        return np.asarray(gap, dtype=np.float64)
+        gaps = np.empty(len(self.turns))
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+        guard_kernels.arc_gaps(self._arcs, pts, BODY_RADIUS_M, gaps)
+        return gaps
 
     def check(self, obs: Observation, turn_deg_s: float) -> tuple[float, float]:
         """The turn and speed to command for the policy's choice ``turn_deg_s``.
@@ -220,36 +252,35 @@ class CollisionGuard:
             ``(turn_deg_s, speed_m_s)``: the choice at the task's speed when its arc
             is clear; else the nearest clear turn; else a turn in place (speed 0).
         """
-        points = self._points(obs)
-        d2 = (points * points).sum(axis=1)
-        near = d2 <= self._near_m**2
-        points, d2 = points[near], d2[near]
-        gaps = self.clearances(points)
+        n = len(self._points(obs))
         # Clear: never within the margin, or, for a robot already inside it, never
         # nearer than it is now (a turn that leads away is not blocked by what it
-        # leaves behind).
-        now = math.sqrt(d2.min()) - BODY_RADIUS_M if len(points) else math.inf
-        clear = (gaps > self.settings.margin_m) | (gaps >= now)
-        i = int(np.argmin(np.abs(self.turns - turn_deg_s)))
-        if clear[i]:
+        # leaves behind). Echoes beyond the arcs' reach plus the margin are dropped first.
+        pick, nearest_right = guard_kernels.decide(
+            self.turns,
+            self._arcs,
+            float(turn_deg_s),
+            self.settings.margin_m,
+            self._near_m**2,
+            BODY_RADIUS_M,
+            self._local,
+            n,
+            self._clear,
+        )
+        if pick == guard_kernels.CHOSEN:
             self._spin = 0.0
             return float(turn_deg_s), self.speed_m_s
-        if clear.any():
+        if pick != guard_kernels.BLOCKED:
             self._spin = 0.0
             self.bent += 1
-            ok = np.flatnonzero(clear)
-            j = int(ok[np.argmin(np.abs(self.turns[ok] - turn_deg_s))])
-            return float(self.turns[j]), self.speed_m_s
+            return float(self.turns[pick]), self.speed_m_s
         self.spun += 1
         if self._spin == 0.0:
             # Kept until a forward arc clears, so the robot does not rock between two
             # sides. A wall follower turns away from its wall's side (left, for a wall
             # on the right): turned the other way, the wall would end up on the side
             # its states do not look at, and the policy, facing open floor, loses it.
-            if self.wall_side is not None:
-                left = self.wall_side == "right"
-            else:
-                nearest = points[int(np.argmin(d2))]
-                left = bool(nearest[1] <= 0)
+            # Else away from the nearest echo: left, for one on the right or dead ahead.
+            left = self.wall_side == "right" if self.wall_side is not None else nearest_right
             self._spin = self.settings.turn_deg_s if left else -self.settings.turn_deg_s
         return self._spin, 0.0
