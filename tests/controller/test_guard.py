@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 import pytest
@@ -13,6 +14,9 @@ from controller.clock import FastClock
 from controller.commands.run import _make_guard
 from controller.config import apply_flags, parse_config
 from controller.guard import (
+    _CONE_OFFSETS,
+    _FLOOR_M,
+    _SONAR_BEARINGS,
     BODY_RADIUS_M,
     CollisionGuard,
     GuardSettings,
@@ -255,3 +259,175 @@ def test_dropping_far_echoes_changes_no_choice(ranges: list[float], turns: list[
             0.0,
         )
         assert fast.check(obs, turn) == full.check(obs, turn)
+
+
+class ReferenceGuard:
+    """The guard's rule in plain vectorised numpy, every echo and arc at once: an oracle.
+
+    Written from the rule, not from the guard's loops: the compiled guard must remember
+    the same points, measure the same gaps and decide the same (the same turn, the same
+    bends and turns in place), to the last bit.
+    """
+
+    def __init__(self, turns: list[float], settings: GuardSettings, wall_side: str | None) -> None:
+        self.turns = np.asarray(turns, dtype=np.float64)
+        self.settings = settings
+        self.wall_side = wall_side
+        self.arcs = arc_positions(self.turns, settings.horizon_ticks, LINEAR_SPEED_M_S)
+        reach = float(np.sqrt((self.arcs * self.arcs).sum(axis=2)).max())
+        self.near_m = reach + BODY_RADIUS_M + settings.margin_m
+        self.memory: deque[tuple[float, np.ndarray]] = deque(maxlen=settings.memory_ticks + 1)
+        self.odometer_m = 0.0
+        self.last_xy: tuple[float, float] | None = None
+        self.spin = 0.0
+        self.bent = self.spun = 0
+
+    def reset(self) -> None:
+        self.memory.clear()
+        self.last_xy = None
+        self.spin = 0.0
+
+    def points(self, obs: Observation) -> np.ndarray:
+        """Remember this tick's echoes; all those kept, robot frame, oldest first."""
+        r = np.asarray(obs.sonar_m, dtype=np.float64)
+        near = r < self.settings.max_range_m
+        r = np.where(r <= _FLOOR_M, 0.0, r)
+        bearing = _SONAR_BEARINGS[near]
+        ang = bearing[:, None] + _CONE_OFFSETS[None, :]
+        px = BODY_RADIUS_M * np.cos(bearing)[:, None] + r[near, None] * np.cos(ang)
+        py = BODY_RADIUS_M * np.sin(bearing)[:, None] + r[near, None] * np.sin(ang)
+        here = np.stack([px.ravel(), py.ravel()], axis=1)
+        x, y, h = obs.pose.x, obs.pose.y, obs.pose.heading
+        if self.last_xy is not None:
+            self.odometer_m += math.hypot(x - self.last_xy[0], y - self.last_xy[1])
+        self.last_xy = (x, y)
+        c, s = math.cos(h), math.sin(h)
+        world = np.stack(
+            [x + c * here[:, 0] - s * here[:, 1], y + s * here[:, 0] + c * here[:, 1]], axis=1
+        )
+        self.memory.append((self.odometer_m, world))
+        since = self.odometer_m - self.settings.memory_m
+        kept = [w for heard, w in self.memory if heard >= since]
+        allp = np.concatenate(kept) if len(kept) > 1 else world
+        dx, dy = allp[:, 0] - x, allp[:, 1] - y
+        return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
+
+    def gaps(self, points: np.ndarray) -> np.ndarray:
+        """Least gap along each turn's arc to any of ``points``."""
+        if len(points) == 0:
+            return np.full(len(self.turns), np.inf)
+        d = self.arcs[:, :, None, :] - points[None, None, :, :]
+        return np.sqrt((d * d).sum(axis=3)).min(axis=(1, 2)) - BODY_RADIUS_M
+
+    def check(self, obs: Observation, turn_deg_s: float) -> tuple[float, float]:
+        points = self.points(obs)
+        d2 = (points * points).sum(axis=1)
+        near = d2 <= self.near_m**2
+        points, d2 = points[near], d2[near]
+        gaps = self.gaps(points)
+        now = math.sqrt(d2.min()) - BODY_RADIUS_M if len(points) else math.inf
+        clear = (gaps > self.settings.margin_m) | (gaps >= now)
+        i = int(np.argmin(np.abs(self.turns - turn_deg_s)))
+        if clear[i]:
+            self.spin = 0.0
+            return float(turn_deg_s), LINEAR_SPEED_M_S
+        if clear.any():
+            self.spin = 0.0
+            self.bent += 1
+            ok = np.flatnonzero(clear)
+            j = int(ok[np.argmin(np.abs(self.turns[ok] - turn_deg_s))])
+            return float(self.turns[j]), LINEAR_SPEED_M_S
+        self.spun += 1
+        if self.spin == 0.0:
+            if self.wall_side is not None:
+                left = self.wall_side == "right"
+            else:
+                left = bool(points[int(np.argmin(d2))][1] <= 0)
+            self.spin = self.settings.turn_deg_s if left else -self.settings.turn_deg_s
+        return self.spin, 0.0
+
+
+# Readings a guard meets: the module's floor and the inch above it, near walls, echoes
+# beyond any range kept, and none at all; a few sonars at a time (the rest read far), so
+# that some arcs are blocked and others clear; whole inches, as the module reports.
+_READING = st.one_of(
+    st.sampled_from([6 * 0.0254, 7 * 0.0254, FAR_M, math.inf]),
+    st.integers(6, 24).map(lambda inches: inches * 0.0254),
+    st.floats(0.1524, 1.2),
+)
+_TICKS = st.lists(
+    st.tuples(
+        st.dictionaries(st.integers(0, 15), _READING, max_size=10),
+        st.floats(0.0, 0.06),  # metres driven since the last tick
+        st.floats(-0.5, 0.5),  # heading change, radians
+        st.one_of(st.sampled_from([float(a) for a in ACTIONS_DEG_S]), st.floats(-45.0, 45.0)),
+        st.integers(0, 9).map(lambda k: k == 0),  # relocated before this tick
+    ),
+    min_size=1,
+    max_size=30,
+)
+Tick = tuple[dict[int, float], float, float, float, bool]
+# Longer horizons than the default's two ticks spread the arcs apart, so that one is
+# blocked while another is clear often enough to test the bends.
+_SETTINGS = st.builds(
+    GuardSettings,
+    margin_m=st.one_of(st.sampled_from([0.0, 0.08, 0.12]), st.floats(0.0, 0.5)),
+    horizon_ticks=st.integers(1, 12),
+    memory_m=st.floats(0.0, 0.6),
+    memory_ticks=st.integers(0, 25),
+    max_range_m=st.floats(0.2, 6.5),
+)
+
+
+def _drive(ticks: list[Tick]) -> list[tuple[Observation, float, bool]]:
+    """Each tick's observation along the driven path, the policy's turn, and a relocation."""
+    x = y = heading = 0.0
+    out = []
+    for sonar, step_m, dh, chosen, relocated in ticks:
+        heading += dh
+        x += step_m * math.cos(heading)
+        y += step_m * math.sin(heading)
+        out.append((_obs(sonar, Pose(x, y, heading)), chosen, relocated))
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    guard_settings=_SETTINGS,
+    turns=st.one_of(
+        st.just([float(a) for a in ACTIONS_DEG_S]),
+        st.lists(st.floats(-40.0, 40.0), min_size=1, max_size=9, unique=True),
+    ),
+    wall_side=st.sampled_from([None, "right", "left"]),
+    ticks=_TICKS,
+)
+def test_the_guard_decides_exactly_as_the_plain_formulation_of_its_rule(
+    guard_settings: GuardSettings, turns: list[float], wall_side: str | None, ticks: list[Tick]
+) -> None:
+    guard = CollisionGuard(turns, guard_settings, wall_side=wall_side)
+    reference = ReferenceGuard(turns, guard_settings, wall_side)
+    for obs, chosen, relocated in _drive(ticks):
+        if relocated:
+            guard.reset()
+            reference.reset()
+        assert guard.check(obs, chosen) == reference.check(obs, chosen)
+    assert (guard.bent, guard.spun) == (reference.bent, reference.spun)
+
+
+@settings(max_examples=200, deadline=None)
+@given(guard_settings=_SETTINGS, ticks=_TICKS)
+def test_the_guard_remembers_and_measures_bit_for_bit_as_the_plain_formulation(
+    guard_settings: GuardSettings, ticks: list[Tick]
+) -> None:
+    # Not only the same choices: the same remembered points and the same gaps, to the
+    # last bit, so that no input can meet a rounding that flips a choice.
+    guard = CollisionGuard(ACTIONS_DEG_S, guard_settings)
+    reference = ReferenceGuard(list(ACTIONS_DEG_S), guard_settings, None)
+    for obs, _, relocated in _drive(ticks):
+        if relocated:
+            guard.reset()
+            reference.reset()
+        points, expected = guard._points(obs), reference.points(obs)
+        assert points.shape == expected.shape and points.tobytes() == expected.tobytes()
+        gaps = guard.clearances(points)
+        assert gaps.tobytes() == reference.gaps(expected).tobytes()
