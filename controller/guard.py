@@ -63,7 +63,7 @@ _SONAR_BEARINGS = np.radians(np.arange(N_SONARS) * SONAR_SPACING_DEG)
 _CONE_OFFSETS = np.radians(np.array([-12.5, -6.25, 0.0, 6.25, 12.5]))
 _SUBSTEPS = 3  # positions checked per tick of arc: 5 cm apart at 15.24 cm/s
 # The cones' directions and the transducers' places depend on the ring alone: their
-# cosines and sines are taken once, by the same numpy calls that served every tick.
+# cosines and sines are tabulated once, by numpy; the kernels take no trigonometry.
 _CONE_ANGLES = _SONAR_BEARINGS[:, None] + _CONE_OFFSETS[None, :]
 _CONE_COS = np.cos(_CONE_ANGLES)
 _CONE_SIN = np.sin(_CONE_ANGLES)
@@ -280,7 +280,7 @@ class CollisionGuard:
             # sides. A wall follower turns away from its wall's side (left, for a wall
             # on the right): turned the other way, the wall would end up on the side
             # its states do not look at, and the policy, facing open floor, loses it.
-            # Else away from the nearest echo: left, for one on the right or dead ahead.
+            # Else away from the nearest echo: left, for one on the right or on the axis.
             left = self.wall_side == "right" if self.wall_side is not None else nearest_right
             self._spin = self.settings.turn_deg_s if left else -self.settings.turn_deg_s
         return self._spin, 0.0

@@ -2,26 +2,27 @@
 
 The guard's check is a few hundred point-to-arc distances over the echoes of the last
 couple of dozen ticks: at that size numpy's per-call overhead, not arithmetic, sets the
-cost (the vectorised form spends ~40 array operations a tick), and no kept library does
-this check (a minimum distance from a handful of unicycle arcs to remembered sonar cone
-points, with the guard's own rule for "clear"). So it is written as plain loops, compiled
-by numba like :mod:`sim._kernels`, and the echo memory is a preallocated ring instead of
-a queue of fresh arrays.
+cost (the vectorised form spends some forty array operations a tick), and no kept
+library does this check (the least distance from a handful of unicycle arcs to
+remembered sonar cone points, with the guard's own rule for "clear"). So it is written
+as plain loops, compiled by numba as :mod:`sim._kernels` is, over a preallocated ring of
+echoes instead of fresh arrays every tick.
 
 Every float operation is the one the vectorised form does, in the same order (sums of
 two squares, one rotation each way, no fused multiply-add: numba does not contract
-without ``fastmath``), so the guard decides bit for bit what the numpy formulation in
-its tests decides. Two rewrites are exact, not approximate: the least distance is taken
-as the square root of the least squared distance (the square root is correctly rounded,
-hence monotonic), and a turn's scan stops once its arc is certainly blocked (the least
-gap only falls as points are added). The trigonometry of the tick (the heading's cosine
-and sine, the odometer's ``hypot``) stays in Python, whose ``math`` the guard has always
-used.
+without ``fastmath``), so the guard decides bit for bit what the plain numpy
+formulation of its rule decides (the tests hold the two to each other). Two rewrites
+are exact, not approximate: the least distance is taken as the square root of the least
+squared distance (the square root is correctly rounded, hence monotonic), and a turn's
+scan stops once its arc is certainly blocked (the least gap only falls as points are
+added). The tick's trigonometry (the heading's cosine and sine, the odometer's
+``hypot``) is left to Python's ``math``, and the cones' directions are tabulated once by
+numpy: compiled ``cos`` and ``hypot`` need not round the same way.
 
 The ring of remembered echoes: ``world`` ``(slots, points, 2)`` world-frame points,
 ``heard`` the odometer reading of each slot, ``counts`` its number of points, and
-``ring`` ``[next slot, slots filled]``; the oldest filled slot is the one after the
-newest, as in a full ``deque``.
+``ring`` ``[next slot, slots filled]``; slots are written in turn, the oldest
+overwritten, so the filled ones, oldest first, end at the one before ``next slot``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+# One compile rule for every kernel of the project (cached on disk; plain Python
+# without numba), not a copy of it.
 from sim._kernels import _compiled
 
 Array = npt.NDArray[np.float64]
@@ -212,7 +215,7 @@ def decide(
     Returns:
         ``(pick, nearest_right)``: :data:`CHOSEN` when the chosen turn's arc is clear,
         else the index of the nearest clear turn, else :data:`BLOCKED`;
-        ``nearest_right``: the nearest point is on the right or dead ahead.
+        ``nearest_right``: the nearest point is on the right (or on the axis, y = 0).
     """
     m = 0
     nearest = 0
