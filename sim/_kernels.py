@@ -29,7 +29,7 @@ except ImportError:  # pragma: no cover - numba is a dependency; this keeps a br
 COMPILED = _njit is not None
 
 
-def _compiled(f: F) -> F:
+def compiled(f: F) -> F:
     """Compile ``f`` with numba (cached on disk), or leave it as Python without numba."""
     if _njit is None:  # pragma: no cover
         return f
@@ -47,7 +47,7 @@ _T_BACK = 0.02
 _T_CORNER_MAX = 1.0 - 1e-7
 
 
-@_compiled
+@compiled
 def cast_sonar(
     x: float,
     y: float,
@@ -167,7 +167,7 @@ def cast_sonar(
         out[k] = best
 
 
-@_compiled
+@compiled
 def quantise(
     ranges: Array,
     normal: Array,
@@ -190,7 +190,7 @@ def quantise(
         out[k] = min(max(inches, min_in), max_in) * inch
 
 
-@_compiled
+@compiled
 def contacts(
     x: float,
     y: float,
@@ -222,7 +222,7 @@ def contacts(
     return any_closed
 
 
-@_compiled
+@compiled
 def sense(
     x: float,
     y: float,

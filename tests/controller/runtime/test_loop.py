@@ -172,7 +172,9 @@ async def test_a_relocation_places_a_body_that_can_be_placed() -> None:
     driver = RecordingDriver()
     brain = _Relocating()
     records: list[TickRecord] = []
-    await ControlLoop(driver, FakeClock(), LearnerBrain(brain), sinks=[records.append], max_ticks=4).run()
+    await ControlLoop(
+        driver, FakeClock(), LearnerBrain(brain), sinks=[records.append], max_ticks=4
+    ).run()
     assert driver.placed == [Pose(1.0, 2.0, 0.5)]
     assert brain.seen[3] == Pose(1.0, 2.0, 0.5)  # the next act sees the new pose
     assert driver.commands == [0.0, 0.0, None, 0.0, None]
@@ -310,7 +312,9 @@ async def test_without_place_or_a_recorded_path_the_next_episode_starts_where_it
     driver.capabilities = Capabilities(place=False)
     brain = _Relocating()  # asks for (1, 2) with an empty path on its third tick
     records: list[TickRecord] = []
-    loop = ControlLoop(driver, FakeClock(), LearnerBrain(brain), sinks=[records.append], max_ticks=5)
+    loop = ControlLoop(
+        driver, FakeClock(), LearnerBrain(brain), sinks=[records.append], max_ticks=5
+    )
     stats = await loop.run()
     assert driver.placed == [] and stats.retrace_ticks == 0
     assert "start_here" in records[2].events
