@@ -18,14 +18,13 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.names import TASKS, Task
-from drivers.base import Observation, Pose
+from drivers.base import SONAR_RING_RADIUS_M, Observation, Pose
 
 #: The turn rates a learner chooses among (deg/s, positive counter-clockwise): nine,
 #: evenly spaced within the +-40 deg/s that keeps a 15.24 cm/s robot turning no tighter
 #: than a 22 cm radius.
 ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
 
-SONAR_RING_RADIUS_M = 0.225
 # Sonars 11, 12, 13 look at 247.5, 270 and 292.5 deg: their cones (25 deg each) cover the
 # right-hand normal while the robot is within about 35 deg of parallel to the wall, and
 # the nearest echo in a cone that holds the normal is the perpendicular distance.

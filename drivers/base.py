@@ -22,9 +22,13 @@ import numpy.typing as npt
 
 from drivers.errors import NomadLearnError
 
+# The Nomad 200's constants, for every body and the controller alike (one place).
+ROBOT_RADIUS_M = 0.225  # the round base: 18 in across
 N_SONARS = 16
 N_BUMPERS = 20
 SONAR_SPACING_DEG = 22.5
+SONAR_RING_RADIUS_M = ROBOT_RADIUS_M  # the transducers sit on the body's rim
+SONAR_MAX_M = 6.48  # 255 in: the range byte's limit
 # The Polaroid module's blanking distance: no reading is nearer, so a reading at it (6 in,
 # the least the range byte carries) says only that something is within it.
 SONAR_MIN_M = 0.15

@@ -24,11 +24,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from drivers.base import ROBOT_RADIUS_M
 from drivers.errors import NomadLearnError
 
 BUILTIN_MAPS = ("training", "test", "corridor", "door", "room", "training-joined")
 
-ROBOT_RADIUS_M = 0.225  # Nomad 200 base: 18 in diameter
 # A start closer than this to a wall would overlap the body (radius plus a hair, so a
 # start pressed against a wall is refused rather than counted as a collision at t=0).
 START_CLEARANCE_M = ROBOT_RADIUS_M + 0.01

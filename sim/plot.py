@@ -16,7 +16,8 @@ import numpy as np
 import numpy.typing as npt
 from matplotlib.patches import Circle
 
-from sim.maps import ROBOT_RADIUS_M, MapSpec
+from drivers.base import ROBOT_RADIUS_M
+from sim.maps import MapSpec
 
 # Farther than a tick can drive (4.6 cm) by a wide margin: consecutive poses this far
 # apart were a teleport.

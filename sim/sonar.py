@@ -35,16 +35,13 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from drivers.base import SONAR_MIN_M
+from drivers.base import N_SONARS, SONAR_MAX_M, SONAR_MIN_M, SONAR_SPACING_DEG
+from drivers.base import SONAR_RING_RADIUS_M as SONAR_MOUNT_M
 from sim import _kernels
 
-N_SONARS = 16
-SONAR_SPACING_DEG = 22.5
-SONAR_MOUNT_M = 0.225  # transducers sit on the body's rim
 SONAR_CONE_DEG = 25.0
 RAYS_PER_CONE = 5
 SPECULAR_LIMIT_DEG = 22.5
-SONAR_MAX_M = 6.48  # 255 in: the range byte's limit
 INCH_M = 0.0254
 NOISE_FRACTION = 0.01  # one standard deviation, relative to the range
 DROPOUT_P = 0.002  # chance that a reading is lost (max range) in a tick

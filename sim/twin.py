@@ -24,8 +24,16 @@ import numpy as np
 import numpy.typing as npt
 import pymunk
 
+from drivers.base import (
+    BUMPER_SPACING_DEG,
+    LINEAR_SPEED_M_S,
+    MAX_TURN_DEG_S,
+    N_BUMPERS,
+    ROBOT_RADIUS_M,
+    TICK_S,
+)
 from sim import _kernels
-from sim.maps import ROBOT_RADIUS_M, MapSpec
+from sim.maps import MapSpec
 from sim.sonar import (
     N_SONARS,
     RAY_TABLES,
@@ -38,11 +46,6 @@ from sim.sonar import (
     SonarCaster,
 )
 
-TICK_S = 0.3
-LINEAR_SPEED_M_S = 0.1524
-MAX_TURN_DEG_S = 60.0
-N_BUMPERS = 20
-BUMPER_SPACING_DEG = 360.0 / N_BUMPERS
 # Of the order of a Nomad 200's mass; what matters is its ratio to the joint forces.
 ROBOT_MASS_KG = 60.0
 # Bounded joint forces: enough to reach the commanded velocities within one sub-step,
@@ -56,7 +59,7 @@ SUBSTEPS = 3  # the fewest that keep impacts under 1 cm deep (see the module doc
 # disk resting within a millimetre or so of the surface it presses against.
 BUMPER_TOLERANCE_M = 0.003
 # The right-hand sector in which the true right-wall distance is measured: the span of
-# the cones of the sonars that the estimate of sim.sensing reads (10 to 14).
+# the cones of the sonars that the right-wall estimate of controller.tasks reads (10 to 14).
 RIGHT_SECTOR_HALF_DEG = 2 * SONAR_SPACING_DEG + SONAR_CONE_DEG / 2
 # Sensor noise is drawn this many ticks at a time: one generator call instead of two per
 # tick, and the same stream for the same seed.

@@ -44,12 +44,12 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.runtime import guard_kernels
-from controller.tasks import SONAR_RING_RADIUS_M
 from drivers.base import (
     LINEAR_SPEED_M_S,
     MAX_TURN_DEG_S,
     N_SONARS,
     SONAR_MIN_M,
+    SONAR_RING_RADIUS_M,
     SONAR_SPACING_DEG,
     TICK_S,
     Observation,

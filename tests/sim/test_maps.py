@@ -12,8 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.base import ROBOT_RADIUS_M
 from drivers.errors import NomadLearnError
-from sim.maps import BUILTIN_MAPS, ROBOT_RADIUS_M, MapError, load_map, nearest_wall, parse_map
+from sim.maps import BUILTIN_MAPS, MapError, load_map, nearest_wall, parse_map
 
 GOOD: dict[str, Any] = {
     "name": "box",

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from sim.maps import BUILTIN_MAPS, ROBOT_RADIUS_M, load_map, parse_map
-from sim.sensing import right_wall_distance_from_sonar
+from controller.tasks import right_wall_distance_m as right_wall_distance_from_sonar
+from drivers.base import ROBOT_RADIUS_M
+from sim.maps import BUILTIN_MAPS, load_map, parse_map
 from sim.sonar import (
     N_SONARS,
     SonarCaster,

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.maps import ROBOT_RADIUS_M, MapSpec, load_map, parse_map
+from drivers.base import ROBOT_RADIUS_M
+from sim.maps import MapSpec, load_map, parse_map
 from sim.sonar import INCH_M, SONAR_MAX_M, SONAR_MOUNT_M
 from sim.twin import LINEAR_SPEED_M_S, SUBSTEPS, TICK_S, Twin
 

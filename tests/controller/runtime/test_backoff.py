@@ -12,9 +12,8 @@ from controller.runtime.backoff import BackOff, Outcome
 from controller.runtime.brain import LearnerBrain
 from controller.runtime.clock import FastClock
 from controller.runtime.loop import ControlLoop, TickRecord
-from drivers.base import LINEAR_SPEED_M_S, Capabilities, Observation, Pose
+from drivers.base import LINEAR_SPEED_M_S, ROBOT_RADIUS_M, Capabilities, Observation, Pose
 from sim.driver import SimDriver
-from sim.maps import ROBOT_RADIUS_M
 
 from ..fakes import ConstantPolicy
 

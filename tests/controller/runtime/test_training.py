@@ -22,9 +22,9 @@ from controller.policy.file import PolicyFile, load_policy, policy_to_bytes
 from controller.runtime.evaluation import evaluate_policy, redrive_policy
 from controller.runtime.training import CHECKPOINT, run_learning
 from controller.tasks import ACTIONS_DEG_S
-from drivers.base import Pose
+from drivers.base import ROBOT_RADIUS_M, Pose
 from sim.driver import SimDriver
-from sim.maps import ROBOT_RADIUS_M, MapSpec, load_map
+from sim.maps import MapSpec, load_map
 
 
 def with_cycle(**changes: Any) -> LearnerSettings:
