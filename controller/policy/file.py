@@ -24,6 +24,10 @@ from controller.perception.model import Perception, PerceptionError
 from drivers.errors import NomadLearnError
 
 FORMAT = "nomad-learn/policy"
+#: The learner's checkpoint in a run's directory (``train`` and ``run --learn`` alike).
+CHECKPOINT = "checkpoint.msgpack"
+#: The final policy ``train`` writes beside it.
+POLICY = "policy.msgpack"
 VERSION = 1
 MAX_FILE_BYTES = 64 * 1024 * 1024
 MAX_STATES = 100_000

@@ -29,7 +29,7 @@ from controller.learning.api import (
 from controller.learning.base import LearnerBase
 from controller.learning.methods import make_learner
 from controller.perception.model import Perception
-from controller.policy.file import PolicyFile, save_policy
+from controller.policy.file import CHECKPOINT, POLICY, PolicyFile, save_policy
 from controller.runtime.brain import Brain, Policy
 from controller.runtime.clock import FastClock
 from controller.runtime.loop import ControlLoop, Sink, TickHook, TickRecord
@@ -38,9 +38,6 @@ from controller.tasks import default_map
 from drivers.base import TICK_S, Pose
 from sim.driver import SimDriver
 from sim.maps import load_map
-
-CHECKPOINT = "checkpoint.msgpack"
-POLICY = "policy.msgpack"
 
 
 @dataclass
@@ -274,5 +271,3 @@ def learner_settings_from_flags(
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     return base
-
-

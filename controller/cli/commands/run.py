@@ -32,7 +32,7 @@ from controller.fleet.mqtt_link import MqttSettings, RobotLink
 from controller.fleet.signing import load_trusted_keys
 from controller.learning.api import check_actions, check_progress, default_settings
 from controller.learning.methods import make_learner
-from controller.policy.file import PolicyFile, load_policy, policy_to_bytes, save_policy
+from controller.policy.file import CHECKPOINT, PolicyFile, load_policy, policy_to_bytes, save_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.clock import Clock, FastClock, RealClock
 from controller.runtime.evaluation import policy_guard, policy_step
@@ -52,8 +52,6 @@ from sim.maps import load_map
 
 log = logging.getLogger("controller.run")
 
-#: Name of the learner's checkpoint inside ``--out``.
-CHECKPOINT_NAME = "checkpoint.policy"
 
 
 def register(subparsers: Any) -> None:
@@ -77,7 +75,7 @@ def register(subparsers: Any) -> None:
     what.add_argument("--learn", action="store_true", help="learn online (needs --task)")
     parser.add_argument("--task", choices=("wall-following", "door-traversal"))
     parser.add_argument("--method", choices=("rlga", "ttd"), help="learning method")
-    parser.add_argument("--out", metavar="DIR", help=f"--learn writes DIR/{CHECKPOINT_NAME}")
+    parser.add_argument("--out", metavar="DIR", help=f"--learn writes DIR/{CHECKPOINT}")
     parser.add_argument(
         "--fresh",
         action="store_true",
@@ -314,7 +312,7 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
 
         task = str(config.learn.task)
         out = Path(config.learn.out)
-        path = out / CHECKPOINT_NAME
+        path = out / CHECKPOINT
         resume = None
         if path.exists() and not args.fresh:
             resume = load_policy(path, expect_task=task)

@@ -14,8 +14,8 @@ from controller.learning.api import parse_actions
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS
 from controller.perception.model import Perception
-from controller.policy.file import PolicyFileError, load_policy
-from controller.runtime.training import CHECKPOINT, learner_settings_from_flags, run_learning
+from controller.policy.file import CHECKPOINT, PolicyFileError, load_policy
+from controller.runtime.training import learner_settings_from_flags, run_learning
 
 
 def register(subparsers: Any) -> None:

@@ -49,7 +49,7 @@ def test_learn_fast_on_the_twin_converges_and_leaves_a_loadable_checkpoint(
     assert summary["converged"] is True
     assert summary["end_reason"] == "the run's goal was reached"
     assert summary["overruns"] == 0 and summary["relocations"] > 0
-    pf = load_policy(out / "checkpoint.policy", expect_task="wall-following")
+    pf = load_policy(out / "checkpoint.msgpack", expect_task="wall-following")
     assert pf.n_states > 0 and pf.provenance.get("converged") is True
 
 
@@ -93,7 +93,7 @@ def test_sigterm_in_real_time_stops_the_robot_and_exits_cleanly(tmp_path: Path) 
     commands = json.loads(record.read_text())
     assert 2 <= sum(c is not None for c in commands) <= 8  # about 1.2 s of 0.3 s ticks
     assert commands[-1] is None  # the last thing the body was told: stop
-    assert (tmp_path / "out" / "checkpoint.policy").exists()  # written on the way out
+    assert (tmp_path / "out" / "checkpoint.msgpack").exists()  # written on the way out
 
 
 def test_a_bad_config_key_is_one_clear_line(tmp_path: Path) -> None:
@@ -144,7 +144,7 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     assert summary["retrace_ticks"] > 0
     # A barely learnt policy without the guard hits walls often: each time it backs off
     # and carries on.
-    policy = ["--policy", str(out / "checkpoint.policy"), "--ticks", "2000"]
+    policy = ["--policy", str(out / "checkpoint.msgpack"), "--ticks", "2000"]
     assert main([*common, *policy, "--no-guard"]) == 0
     unguarded = json.loads(capsys.readouterr().out)
     assert unguarded["end_reason"] == "tick budget reached (2000 ticks)"
@@ -168,7 +168,7 @@ def test_learn_takes_turn_rates_from_the_config_and_refuses_bad_ones(
     argv += ["--ticks", "300", "--out", str(out)]
     config.write_text("[learn.settings]\nactions_deg_s = [-40.0, -20.0, 0.0, 20.0, 40.0]\n")
     assert main(argv) == 0
-    pf = load_policy(out / "checkpoint.policy")
+    pf = load_policy(out / "checkpoint.msgpack")
     assert pf.actions_deg_s == (-40.0, -20.0, 0.0, 20.0, 40.0) and pf.q.shape[1] == 5
     capsys.readouterr()
     # Other rates cannot continue that checkpoint's action indices.

@@ -18,9 +18,9 @@ from controller.learning.api import LearnerSettings, OnlineLearner, Relocate
 from controller.learning.base import LearnerBase
 from controller.learning.methods import make_learner
 from controller.perception.model import Perception
-from controller.policy.file import PolicyFile, load_policy, policy_to_bytes
+from controller.policy.file import CHECKPOINT, PolicyFile, load_policy, policy_to_bytes
 from controller.runtime.evaluation import evaluate_policy, redrive_policy
-from controller.runtime.training import CHECKPOINT, run_learning
+from controller.runtime.training import run_learning
 from controller.tasks import ACTIONS_DEG_S
 from drivers.base import ROBOT_RADIUS_M, Pose
 from sim.driver import SimDriver
