@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from controller.cli.config import PROJECT_MASK, Config, ConfigError
+from controller.cli.config import Config, ConfigError
 from controller.runtime.evaluation import twin_for_drive
 from drivers.base import Driver
 from drivers.nomad200.serial import Nomad200Driver
@@ -19,7 +19,6 @@ def make_driver(config: Config) -> Driver:
     """
     kind = config.driver.kind
     if kind == "sim":
-
         # The twin ``evaluate --seed`` drives: the same start and sonar noise.
         driver = twin_for_drive(load_map(config.sim.map), config.sim.seed, noise=config.sim.noise)
         if not config.sim.place:
@@ -34,12 +33,6 @@ def make_driver(config: Config) -> Driver:
                 "[driver] port is required for a Nomad 200 (for example /dev/ttyUSB0); "
                 "give it in the config file or with --port"
             )
-        if d.mask != PROJECT_MASK:
-            raise ConfigError(
-                f"[driver] mask {d.mask!r} is not supported: the Nomad 200 driver reads the "
-                f"state packet laid out by the project mask {PROJECT_MASK!r}"
-            )
-
         return Nomad200Driver(
             d.port,
             baud=d.baud,

@@ -1,7 +1,7 @@
 """The robot's configuration: one TOML file, command-line flags over it, env over both.
 
 ```toml
-[driver]            # kind = "sim" | "nomad200"; port, baud, mask and the serial options
+[driver]            # kind = "sim" | "nomad200"; port, baud and the serial options
                     # (scout, watchdog_s, reply_timeout_s, bumper_angles_deg, observation,
                     # link_timeout_s)
 [sim]               # map, seed, noise, place (the twin)
@@ -36,8 +36,6 @@ log = logging.getLogger(__name__)
 DRIVER_KINDS = ("sim", "nomad200")
 TASKS = ("wall-following", "door-traversal")
 METHODS = ("rlga", "ttd")
-#: The `ct` sensor mask the Nomad 200 driver programs (sonars, bumpers, odometry, velocities).
-PROJECT_MASK = "00 00 ff ff ff 00 00"
 
 
 class ConfigError(NomadLearnError):
@@ -51,7 +49,6 @@ class DriverConfig:
     kind: str = "sim"
     port: str | None = None
     baud: int = 38400
-    mask: str = PROJECT_MASK
     scout: bool = False
     watchdog_s: int = 2
     reply_timeout_s: float = 1.0
@@ -204,17 +201,6 @@ def _paths(value: Any, where: str, base: Path) -> tuple[Path, ...]:
     return tuple(_path(v, f"{where}[{i}]", base) for i, v in enumerate(value))
 
 
-def _mask(value: Any, where: str, base: Path) -> str:
-    text = _str(value, where, base)
-    try:
-        raw = bytes.fromhex(text)
-    except ValueError:
-        raise _bad(where, "7 bytes in hex, like '00 00 ff ff ff 00 00'", value) from None
-    if len(raw) != 7:
-        raise _bad(where, "7 bytes in hex, like '00 00 ff ff ff 00 00'", value)
-    return raw.hex(" ")
-
-
 def _angles(value: Any, where: str, base: Path) -> tuple[float, ...]:
     if not isinstance(value, list) or len(value) != 20:
         raise _bad(where, "a list of 20 angles in degrees (one per bumper switch)", value)
@@ -234,7 +220,6 @@ _SECTIONS: dict[str, tuple[type[Any], dict[str, Check]]] = {
             "kind": _choice(DRIVER_KINDS),
             "port": _str,
             "baud": _int(300, 1_000_000),
-            "mask": _mask,
             "scout": _bool,
             "watchdog_s": _watchdog,
             "reply_timeout_s": _float(0.01, 60.0),

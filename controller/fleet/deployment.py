@@ -42,6 +42,7 @@ from controller.atomic_file import save_bytes_atomic
 from controller.fleet.signing import EnvelopeError, SignedPolicy, verify_envelope
 from controller.policy.file import policy_from_bytes
 from controller.policy.greedy import GreedyPolicy
+from controller.runtime.loop import TickRecord
 from drivers.errors import NomadLearnError
 
 log = logging.getLogger(__name__)
@@ -396,16 +397,13 @@ class DeploymentManager:
             health_window_s=round(self.health_ticks * float(getattr(loop, "period_s", 0.3)), 3),
         )
 
-    def sink(self, record: Any) -> None:
+    def sink(self, record: TickRecord) -> None:
         """Watch each tick's record during a health window (a loop sink; never raises)."""
         active = self._active
         if active is None or active.failure is not None:
             return
-        try:
-            bumped = bool(getattr(record, "bumped", False))
-            reward = getattr(record, "reward", None)
-        except Exception:
-            return
+        bumped = bool(record.bumped)
+        reward = record.reward
         negative = reward is not None and float(reward) < 0
         active.negative_run = active.negative_run + 1 if negative else 0
         if bumped:

@@ -68,8 +68,6 @@ def parse_actions(text: str) -> tuple[float, ...]:
     return check_actions(text.split(","), f"turn rates {text!r}")
 
 
-
-
 @dataclass(frozen=True)
 class Relocate:
     """Put the robot at ``pose`` before the next tick.

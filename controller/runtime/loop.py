@@ -518,7 +518,7 @@ class CheckpointWriter:
 
     def __call__(self, record: TickRecord) -> None:
         """Sink entry point: snapshot when due."""
-        converged = bool(getattr(self.learner.status, "converged", False))
+        converged = bool(self.learner.status.converged)
         due = (record.tick + 1) % self.every_ticks == 0
         if converged and not self._was_converged:
             due = True

@@ -51,7 +51,6 @@ def handler(args: argparse.Namespace) -> int:
         guard=GuardSettings() if args.guard else None,
     )
     if args.plot:
-
         plot_run(
             spec,
             poses,
@@ -80,5 +79,3 @@ def handler(args: argparse.Namespace) -> int:
             more = f" and {len(res.contacts) - 10} more" if len(res.contacts) > 10 else ""
             print(f"contacts at (x, y) m: {shown}{more}")
     return 0
-
-

@@ -53,7 +53,6 @@ from sim.maps import load_map
 log = logging.getLogger("controller.run")
 
 
-
 def register(subparsers: Any) -> None:
     """Add ``run`` to the CLI."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
@@ -199,11 +198,9 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
 
     stop_when = None
     if learner is not None:
-        cap_s = _learner_cap_s(learner)
 
         def stop_when(_loop: ControlLoop) -> bool:
-            status = learner.status
-            return bool(status.converged) or status.robot_time_s >= cap_s
+            return bool(learner.converged or learner.capped)
 
     started = time.perf_counter()
     loop: ControlLoop | None = None
@@ -214,7 +211,6 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
             link = None
             deployment = None
             if config.mqtt.url:
-
                 tls = config.mqtt.tls
                 settings = MqttSettings.from_sources(
                     config.mqtt.url,
@@ -230,6 +226,9 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 # ---- deployments: end
                 link = RobotLink(settings, config.robot.id, deployment=deployment)
                 await stack.enter_async_context(link)
+                # Before the link goes: a committed policy still being written to disk
+                # is finished, so a restart runs it.
+                stack.push_async_callback(deployment.wait_persisted)
                 sinks.append(link.telemetry_sink)
                 if checkpoints is not None:
                     checkpoints.set_publisher(link.publish_checkpoint)
@@ -286,7 +285,6 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
         _write_record(Path(args.record), driver)
     wall_s = time.perf_counter() - started
     if stats is None:
-
         stats = LoopStats(end_reason=f"{received[0]} before the loop started")
     summary = _summary(config, args, stats, learner, checkpoints, wall_s, received)
     if learner is None and loop is not None and loop.step.score is not None:
@@ -309,7 +307,6 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
 
     map_spec = _map_spec(config)
     if args.learn:
-
         task = str(config.learn.task)
         out = Path(config.learn.out)
         path = out / CHECKPOINT
@@ -338,7 +335,6 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
             every_ticks=config.learn.checkpoint_every_ticks,
         )
         return learner, learner, writer
-
 
     assert config.robot.policy is not None
     pf = load_policy(config.robot.policy)
@@ -378,12 +374,6 @@ def run_guard(config: Config, pf: PolicyFile) -> CollisionGuard | None:
 def _map_spec(config: Config) -> Any:
 
     return load_map(config.sim.map)
-
-
-def _learner_cap_s(learner: Any) -> float:
-    settings = getattr(learner, "settings", None)
-    cycle = getattr(settings, "cycle", None)
-    return float(getattr(cycle, "max_robot_s", float("inf")))
 
 
 def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:

@@ -80,7 +80,6 @@ def handler(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; returns the exit code."""
     import numpy as np
 
-
     map_spec = load_map(args.map)
     if not 0 <= args.start < len(map_spec.starts):
         raise SimCommandError(

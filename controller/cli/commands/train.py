@@ -128,5 +128,3 @@ def handler(args: argparse.Namespace) -> int:
         extra = f" after {lt / 60:.1f} robot-minutes" if lt is not None else ""
         print(f"{args.task} {args.method} seed {seed}: {state}{extra}; policy {result.policy}")
     return 0
-
-

@@ -59,7 +59,8 @@ def test_a_good_config_is_read_with_paths_relative_to_the_file(tmp_path: Path) -
         ("[mqtt]\ntrust = 5\n", ["[mqtt] trust"]),
         ("[mqtt.tls]\ncert = 3\n", ["[mqtt.tls] cert"]),
         ("[learn]\ntask = 'dancing'\n", ["[learn] task", "'dancing'"]),
-        ("[driver]\nmask = 'zz'\n", ["[driver] mask"]),
+        # The driver programs its own sensor mask: there is no option to get wrong.
+        ("[driver]\nmask = '00 00 ff ff ff 00 00'\n", ["[driver]", "unknown key 'mask'"]),
         ("[driver\n", ["not valid TOML"]),
         ("[driver]\nwatchdog_s = 0\n", ["[driver] watchdog_s", "[1, 255]", "got 0"]),
         ("[driver]\nwatchdog_s = 256\n", ["[driver] watchdog_s", "got 256"]),
