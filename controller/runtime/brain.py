@@ -11,9 +11,10 @@ brain say which they are by their class, not by the attributes they happen to ha
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
-from controller.learning.api import Decision, OnlineLearner
+from controller.learning.api import Decision, LearnerStatus, OnlineLearner
 from drivers.base import Observation
 
 
@@ -32,6 +33,24 @@ class Policy(Protocol):
 
     def decide(self, obs: Observation) -> float:
         """The turn rate (deg/s) for this tick."""
+        ...
+
+
+class Learner(Protocol):
+    """What the tick needs of an on-line learner
+    (:class:`~controller.learning.api.OnlineLearner` is one)."""
+
+    def act(self, obs: Observation) -> Decision:
+        """Learn from ``obs`` (the result of the last decision) and decide this tick."""
+        ...
+
+    @property
+    def status(self) -> LearnerStatus | None:
+        """Progress so far (None: a learner that reports none)."""
+        ...
+
+    def note_retrace_ticks(self, n: int) -> None:
+        """Count ``n`` ticks it did not drive as robot time."""
         ...
 
 
@@ -68,17 +87,14 @@ class PolicyBrain:
     """
 
     guarded = True
-    __slots__ = ("decide", "policy", "policy_id")
+    __slots__ = ("policy", "policy_id", "propose")
 
     def __init__(self, policy: Policy) -> None:
         self.policy = policy
         self.policy_id = str(policy.policy_id)
-        # Bound once: the fast twin ticks in tens of microseconds.
-        self.decide = policy.decide
-
-    def propose(self, obs: Observation) -> Decision:
-        """The policy's turn for ``obs``."""
-        return self.decide(obs)
+        #: The policy's turn for an observation: its own ``decide``, bound once (the
+        #: fast twin ticks in tens of microseconds).
+        self.propose: Callable[[Observation], Decision] = policy.decide
 
     def report(self) -> tuple[int | None, float | None, str]:
         """The state the policy saw; the reinforcement comes from the tick's scorer."""
@@ -97,15 +113,13 @@ class LearnerBrain:
 
     guarded = False
     policy_id = ""
-    __slots__ = ("act", "learner")
+    __slots__ = ("learner", "propose")
 
-    def __init__(self, learner: OnlineLearner) -> None:
+    def __init__(self, learner: Learner) -> None:
         self.learner = learner
-        self.act = learner.act
-
-    def propose(self, obs: Observation) -> Decision:
-        """Learn from ``obs`` (the result of the last decision) and decide."""
-        return self.act(obs)
+        #: Learn from an observation (the result of the last decision) and decide: the
+        #: learner's own ``act``, bound once.
+        self.propose: Callable[[Observation], Decision] = learner.act
 
     def report(self) -> tuple[int | None, float | None, str]:
         """The learner's own state, reinforcement and stage."""

@@ -51,7 +51,7 @@ from controller.runtime.step import (
     Place,
     TickStep,
 )
-from drivers.base import TICK_S, Driver, DriverError, SyncBody
+from drivers.base import TICK_S, Driver, DriverError, Pose, SyncBody
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +78,7 @@ class TickRecord(NamedTuple):
         policy_id: the running policy's id ("" while learning).
         lateness_s: how late the tick began against its deadline.
         events: safety events of this tick ("bumper_stop", "overrun_stop", ...).
+        pose: the odometry pose observed (on the twin, the true pose).
     """
 
     tick: int
@@ -91,6 +92,7 @@ class TickRecord(NamedTuple):
     policy_id: str
     lateness_s: float
     events: tuple[str, ...] = ()
+    pose: Pose | None = None
 
 
 class ControlLoop:
@@ -201,7 +203,11 @@ class ControlLoop:
     async def run(self) -> LoopStats:
         """Tick until the budget, a stop request or ``stop_when``; always stop the robot."""
         reason = "error"
-        log.info(
+        # On the fast clock a process drives many short runs (training, evaluation,
+        # benches): their start and end are detail, a robot's are news.
+        level = logging.INFO if self._realtime else logging.DEBUG
+        log.log(
+            level,
             "control loop running: %.0f ms ticks on the %s clock, %s",
             self.period_s * 1000,
             "real" if self._realtime else "fast",
@@ -318,6 +324,7 @@ class ControlLoop:
                 policy_id=brain.policy_id,
                 lateness_s=lateness,
                 events=(Event.LINK_DOWN,),
+                pose=obs.pose,
             )
         if self._link_down_since is not None:
             log.info(
@@ -332,25 +339,27 @@ class ControlLoop:
         if sync is not None and len(commands) == 1 and type(commands[0]) is Move:
             # The common case on the fast clock, inline: a coroutine call is a
             # measurable share of a twin tick.
-            move = commands[0]
-            sync.command_sync(move.turn_deg_s, speed_m_s=move.speed_m_s)
+            turn, speed = commands[0]
+            sync.command_sync(turn, speed_m_s=speed)
         else:
             for command in commands:
                 await self._apply(command)
         if result.fault is not None:
             raise result.fault
+        # In field order, not by keyword: a named tuple builds several times faster so.
         return TickRecord(
-            tick=tick,
-            robot_time_s=tick * self.period_s,
-            state=result.state,
-            action_deg_s=result.action_deg_s,
-            reward=result.reward,
-            stage=result.stage,
-            sonar_m=obs.sonar_m,
-            bumped=obs.bumped,
-            policy_id=brain.policy_id,
-            lateness_s=lateness,
-            events=result.events,
+            tick,
+            tick * self.period_s,
+            result.state,
+            result.action_deg_s,
+            result.reward,
+            result.stage,
+            obs.sonar_m,
+            obs.bumped,
+            brain.policy_id,
+            lateness,
+            result.events,
+            obs.pose,
         )
 
     async def _apply(self, command: Command) -> None:
@@ -409,7 +418,8 @@ class ControlLoop:
                 extra={"event": "stop_failed"},
             )
             raise
-        log.info(
+        log.log(
+            logging.INFO if self._realtime else logging.DEBUG,
             "loop ended after %d ticks (%s): stop commanded; %d overruns, %d missed ticks, "
             "%d bumper stops, max lateness %.1f ms",
             self.stats.ticks,

@@ -38,7 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from controller.learning.api import Relocate
+from controller.learning.api import Decision, Relocate
 from controller.runtime.backoff import BackOff, BackOffSettings, Outcome
 from controller.runtime.brain import Brain
 from controller.runtime.guard import CollisionGuard
@@ -149,6 +149,18 @@ class LoopStats:
     end_reason: str = ""
 
 
+#: One-command tuples of the turns seen so far (a table's few turn rates): a tick that
+#: only drives reuses one instead of building it again.
+_MOVES: dict[float, tuple[Command, ...]] = {}
+
+
+def _remember_move(turn_deg_s: float) -> tuple[Command, ...]:
+    move: tuple[Command, ...] = (Move(turn_deg_s),)
+    if len(_MOVES) < 256:  # a continuous policy's turns are not kept for ever
+        _MOVES[turn_deg_s] = move
+    return move
+
+
 #: The back-off from a contact that holds the robot, unless told otherwise.
 DEFAULT_BACKOFF = BackOffSettings()
 
@@ -208,10 +220,40 @@ class TickStep:
         :attr:`TickResult.fault`, with the commands to apply first (a stop), and the
         loop raises it once they are applied.
         """
+        if not (
+            self._prev_bumped
+            or self._bumper_latched
+            or self._backoff is not None
+            or self._retracer is not None
+            or self.score is not None
+            or (brain.guarded and self.guard is not None)
+            or obs.bumped
+        ):
+            # The common tick with nothing for a safety rule to do, in one pass: the
+            # fast twin ticks in tens of microseconds, and this is most of them.
+            decision = brain.propose(obs)
+            if type(decision) is float and -MAX_TURN_DEG_S <= decision <= MAX_TURN_DEG_S:
+                move = _MOVES.get(decision)
+                if move is None:
+                    move = _remember_move(decision)
+                state, reward, stage = brain.report()
+                return TickResult(move, state, decision, reward, stage, ())
+            return self._proposed(decision, obs, brain, tick)
         commands: list[Command] = []
         events: list[Event] = []
         try:
             return self._decide(obs, brain, tick, commands, events)
+        except (RobotStuckError, BrainError) as exc:
+            return TickResult(tuple(commands), None, None, None, "fault", tuple(events), exc)
+
+    def _proposed(
+        self, decision: Decision, obs: Observation, brain: Brain, tick: int
+    ) -> TickResult:
+        """The rest of a tick whose proposal the fast path could not command as it was."""
+        commands: list[Command] = []
+        events: list[Event] = []
+        try:
+            return self._after_proposal(decision, obs, brain, tick, None, commands, events)
         except (RobotStuckError, BrainError) as exc:
             return TickResult(tuple(commands), None, None, None, "fault", tuple(events), exc)
 
@@ -256,8 +298,21 @@ class TickStep:
             self._finish_retrace(tick, brain)
 
         decision = brain.propose(obs)
+        return self._after_proposal(decision, obs, brain, tick, reward, commands, events)
+
+    def _after_proposal(
+        self,
+        decision: Decision,
+        obs: Observation,
+        brain: Brain,
+        tick: int,
+        reward: float | None,
+        commands: list[Command],
+        events: list[Event],
+    ) -> TickResult:
+        """Rules 4 to 6 on the brain's proposal."""
         state, brain_reward, stage = brain.report()
-        if score is None:
+        if self.score is None:
             reward = brain_reward
         if isinstance(decision, Relocate):
             self._relocate(decision, obs, tick, events, commands)

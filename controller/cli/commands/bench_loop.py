@@ -25,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from controller.learning.api import Relocate
+from controller.learning.api import Decision, Relocate
 from controller.learning.methods import make_learner
 from controller.perception.model import default_perception
+from controller.runtime.brain import Brain, LearnerBrain, PolicyBrain
 from controller.runtime.clock import Clock, FastClock, RealClock
 from controller.runtime.guard import CollisionGuard
 from controller.runtime.loop import (
@@ -71,9 +72,11 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--method", default="rlga", choices=("rlga", "ttd"), help="learning method")
     parser.add_argument(
         "--brain",
-        choices=("learner", "table"),
+        choices=("learner", "policy", "table"),
         help="learner: an online learner acting and learning (default in real time); "
-        "table: bench sim's state-lookup policy (default with --fast)",
+        "policy: a state-lookup policy with the collision guard, the tick of a robot "
+        "running a policy (default with --fast); table: bench sim's tick to the letter "
+        "(a contact relocates, no guard)",
     )
     parser.add_argument(
         "--background",
@@ -91,7 +94,7 @@ def handler(args: argparse.Namespace) -> int:
     ticks = args.ticks if args.ticks is not None else (5000 if args.fast else 200)
     if ticks < 1:
         raise NomadLearnError("--ticks must be at least 1")
-    brain = args.brain or ("table" if args.fast else "learner")
+    brain = args.brain or ("policy" if args.fast else "learner")
     result = asyncio.run(
         bench_loop(
             ticks,
@@ -128,7 +131,7 @@ class _Timing:
 
 
 async def interleaved_comparison(
-    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 10, guarded: bool = True
+    map_spec: Any, seed: int, ticks_per_round: int, rounds: int = 10, brain: str = "table"
 ) -> dict[str, Any]:
     """The loop against ``bench sim``'s bare tick, in alternating rounds.
 
@@ -155,10 +158,8 @@ async def interleaved_comparison(
 
     async def looped() -> float:
         drv = SimDriver(map_spec, seed=seed)
-        policy = TablePolicy(map_spec, np.random.default_rng(seed))
-        # The tick as a robot runs a policy: bumper stop, back-off and the guard.
-        guard = CollisionGuard(ACTIONS_DEG_S) if guarded else None
-        loop = ControlLoop(drv, FastClock(), policy, max_ticks=ticks_per_round, guard=guard)
+        chosen, guard = _brain(brain, map_spec, seed)
+        loop = ControlLoop(drv, FastClock(), chosen, max_ticks=ticks_per_round, guard=guard)
         t0 = time.perf_counter()
         await loop.run()
         return time.perf_counter() - t0
@@ -234,6 +235,41 @@ class TablePolicy:
         return float(self._table[state])
 
 
+class TableLearner(TablePolicy):
+    """``bench sim``'s tick to the letter, as a learner-shaped brain: the table's turn,
+    and a relocation to the next map start on a bumper contact (as a learner's episode
+    ends), so the loop does what ``bench sim`` does and nothing else."""
+
+    def __init__(self, map_spec: Any, rng: np.random.Generator) -> None:
+        super().__init__(map_spec, rng)
+        self._relocations = 0
+
+    def act(self, obs: Any) -> Decision:
+        """The table's turn, or a relocation after a contact."""
+        if obs.bumped:
+            self._relocations += 1
+            return Relocate(self.starts[self._relocations % len(self.starts)])
+        return self.decide(obs)
+
+    @property
+    def status(self) -> None:
+        """No learner status."""
+        return None
+
+    def note_retrace_ticks(self, n: int) -> None:
+        """No robot time to keep."""
+
+
+def _brain(kind: str, map_spec: Any, seed: int) -> tuple[Brain, CollisionGuard | None]:
+    """A table brain of ``kind`` and its guard: ``table`` is ``bench sim``'s tick
+    (a contact relocates, no guard), ``policy`` the tick of a robot running a policy
+    (bumper stop, back-off, the collision guard)."""
+    rng = np.random.default_rng(seed)
+    if kind == "table":
+        return LearnerBrain(TableLearner(map_spec, rng)), None
+    return PolicyBrain(TablePolicy(map_spec, rng)), CollisionGuard(ACTIONS_DEG_S)
+
+
 async def bench_loop(
     ticks: int,
     *,
@@ -256,11 +292,12 @@ async def bench_loop(
 
     map_spec = load_map(map_name)
     learner: Any = None
+    guard: CollisionGuard | None = None
     if brain == "learner":
         learner = make_learner(task, method, seed, map_spec)
         chosen: Any = learner
     else:
-        chosen = TablePolicy(map_spec, np.random.default_rng(seed))
+        chosen, guard = _brain(brain, map_spec, seed)
     driver = SimDriver(map_spec, seed=seed)
     clock: Clock = FastClock() if fast else RealClock()
     timing = _Timing()
@@ -273,14 +310,14 @@ async def bench_loop(
         sinks=[] if fast else [timing.sink],
         on_tick_start=[] if fast else [timing.on_tick_start],
         max_ticks=ticks,
-        guard=None if learner is not None else CollisionGuard(ACTIONS_DEG_S),
+        guard=guard,
     )
     # Warm up on a throwaway twin first, as bench sim does: the compiled sonar kernels
     # load on first use, and that is not the loop's cost.
     warm = SimDriver(map_spec, seed=seed)
-    warm_brain = TablePolicy(map_spec, np.random.default_rng(seed))
     async with warm:
-        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200).run()
+        warm_brain, warm_guard = _brain("policy", map_spec, seed)
+        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200, guard=warm_guard).run()
     if not fast:
         prefer_the_loop_thread()
     freeze_startup_objects()
@@ -300,7 +337,6 @@ async def bench_loop(
     work_ms = np.asarray(timing.work_s or [0.0]) * 1000.0
     result: dict[str, Any] = {
         "clock": "fast" if fast else "real",
-        "brain": brain,
         "ticks": stats.ticks,
         "wall_s": round(wall_s, 3),
         "ticks_per_s": round(stats.ticks / wall_s, 1),
@@ -309,13 +345,15 @@ async def bench_loop(
         "relocations": stats.relocations,
         "map": map_name,
         "seed": seed,
+        "brain": brain,
+        "guarded": guard is not None,
         "load_avg_1m": [round(load_before[0], 2), round(load_after[0], 2)],
         "cpus": os.cpu_count(),
         "python": sys.version.split()[0],
     }
-    if fast and brain == "table":
+    if fast and brain != "learner":
         result["interleaved"] = await interleaved_comparison(
-            map_spec, seed, max(ticks // 10, 200), rounds=10
+            map_spec, seed, max(ticks // 10, 200), rounds=10, brain=brain
         )
     if trainer is not None:
         result["background_ticks"] = trainer.ticks
