@@ -1,6 +1,6 @@
 """Map files: walls as segments, start poses, an optional door.
 
-A map is a JSON object (ARCHITECTURE.md)::
+A map is a JSON object (docs/architecture.md, "Map files")::
 
     {"name": "training",
      "walls": [[x1, y1, x2, y2], ...],

@@ -219,7 +219,7 @@ class LearnerSettings:
         use_ga: run the GA exploration stage (False: greedy stage and TTD only).
         fill_unmet: a policy file gives states never met the action of the nearest
             met state instead of the argmax of their initial random Q-values.
-        actions_deg_s: the turn rates the learner chooses from (METHOD.md: nine, -40 to
+        actions_deg_s: the turn rates the learner chooses from (docs/method.md: nine, -40 to
             +40 deg/s).
     """
 
@@ -235,10 +235,10 @@ class LearnerSettings:
 
 
 def default_settings(task: str) -> LearnerSettings:
-    """A task's default settings: METHOD.md's, and for wall following extended pins
+    """A task's default settings: docs/method.md's, and for wall following extended pins
     (``CycleSettings.extend_pins``) and a solution adopted 0.5 m past its problem
     (``adopt_at_progress``, ``progress_m``), which door traversal does not take (all
-    measured, README)."""
+    measured: docs/experiments/)."""
     s = LearnerSettings()
     if task == "wall-following":
         cycle = dataclasses.replace(

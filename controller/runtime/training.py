@@ -185,7 +185,7 @@ def run_learning(
         seed: seed of the run (learner and twin).
         map_name: training map (default: the task's).
         max_minutes: robot-time cap.
-        settings: named settings (defaults: METHOD.md).
+        settings: named settings (defaults: docs/method.md).
         perception: state model (default: the shipped one).
         out_dir: where checkpoints and the final policy go (None: nowhere).
         resume: a checkpoint to continue from.

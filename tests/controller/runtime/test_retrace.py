@@ -15,7 +15,7 @@ from sim.driver import SimDriver
 
 
 def wall_follower(obs: Observation) -> float:
-    """A crude proportional right-wall follower on the sonars (METHOD.md's prototype)."""
+    """A crude proportional right-wall follower on the sonars (as in docs/method.md)."""
     if min(obs.sonar_m[0], obs.sonar_m[1], obs.sonar_m[15]) < 0.8:
         return 40.0
     d = right_wall_distance_m(obs.sonar_m)

@@ -28,7 +28,7 @@ from sim.maps import MapSpec, load_map
 
 
 def with_cycle(**changes: Any) -> LearnerSettings:
-    """METHOD.md's settings with some cycle settings changed."""
+    """The default settings with some cycle settings changed."""
     base = LearnerSettings()
     return dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **changes))
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from drivers.nomad200 import protocol as p
 
-# Section 8 of NOMAD200_PROTOCOL.md, verbatim.
+# The wire protocol's published test vectors (docs/architecture.md), verbatim.
 VECTORS = [
     (p.vm(60, 0, 0), "01 08 00 05 3c 00 00 00 00 00 4a 5c"),
     (p.vm(60, -150, -150), "01 08 00 05 3c 00 96 80 96 80 76 5c"),

@@ -39,7 +39,7 @@ async def test_the_default_command_sends_the_fixed_speed_unchanged() -> None:
     with PtyServer(robot) as server:
         async with Nomad200Driver(server.path) as driver:
             await driver.command(-15.0)
-    # vm(60, -150, -150), byte for byte as NOMAD200_PROTOCOL.md's table gives it.
+    # vm(60, -150, -150), byte for byte as the protocol's published table gives it.
     assert robot.vm_frames == [bytes.fromhex("01 08 00 05 3c 00 96 80 96 80 76 5c")]
 
 
