@@ -30,3 +30,5 @@ class Method(StrEnum):
 TASKS: tuple[str, ...] = tuple(Task)
 #: Every method name, in the order the CLI lists them.
 METHODS: tuple[str, ...] = tuple(Method)
+#: The methods a robot can learn with on line (``run --learn``): the ablations are for benches.
+ONLINE_METHODS: tuple[str, ...] = (Method.RLGA, Method.TTD)

@@ -29,13 +29,12 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from controller.names import ONLINE_METHODS, TASKS, Method
 from drivers.errors import NomadLearnError
 
 log = logging.getLogger(__name__)
 
 DRIVER_KINDS = ("sim", "nomad200")
-TASKS = ("wall-following", "door-traversal")
-METHODS = ("rlga", "ttd")
 
 
 class ConfigError(NomadLearnError):
@@ -105,7 +104,7 @@ class LearnConfig:
     """``[learn]``: online learning."""
 
     task: str | None = None
-    method: str = "rlga"
+    method: str = Method.RLGA
     out: Path = Path("runs")
     checkpoint_every_ticks: int = 500
     settings: Mapping[str, Any] = field(default_factory=dict)
@@ -247,7 +246,7 @@ _SECTIONS: dict[str, tuple[type[Any], dict[str, Check]]] = {
         LearnConfig,
         {
             "task": _choice(TASKS),
-            "method": _choice(METHODS),
+            "method": _choice(ONLINE_METHODS),
             "out": _path,
             "checkpoint_every_ticks": _int(1, 10**9),
             "settings": _table,
@@ -356,7 +355,7 @@ def apply_flags(config: Config, flags: Mapping[str, Any]) -> Config:
     if given("task") is not None:
         learn = replace(learn, task=_choice(TASKS)(given("task"), "--task", base))
     if given("method") is not None:
-        learn = replace(learn, method=_choice(METHODS)(given("method"), "--method", base))
+        learn = replace(learn, method=_choice(ONLINE_METHODS)(given("method"), "--method", base))
     if given("out") is not None:
         learn = replace(learn, out=_path(given("out"), "--out", base))
     mqtt = config.mqtt

@@ -27,7 +27,7 @@ from typing import Any
 
 from controller.atomic_file import save_bytes_atomic
 from controller.learning.api import LearnerSettings, parse_actions
-from controller.names import METHODS
+from controller.names import METHODS, Method, Task
 from controller.perception.model import Perception, default_perception
 from controller.runtime.evaluation import evaluate_policy, redrive_policy
 from controller.runtime.guard import GuardSettings
@@ -37,8 +37,8 @@ from drivers.errors import NomadLearnError
 from sim.maps import load_map
 
 PAPER = {
-    "wall-following": {"rlga": (19, 25 * 60 + 9), "ttd": (6, 97 * 60 + 30)},
-    "door-traversal": {"rlga": (21, 86 * 60 + 42)},
+    Task.WALL_FOLLOWING: {Method.RLGA: (19, 25 * 60 + 9), Method.TTD: (6, 97 * 60 + 30)},
+    Task.DOOR_TRAVERSAL: {Method.RLGA: (21, 86 * 60 + 42)},
 }
 
 
@@ -308,7 +308,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         for s in seeds
     ]
     # The slow method first, so the workers finish together.
-    jobs.sort(key=lambda j: j[1] != "ttd")
+    jobs.sort(key=lambda j: j[1] != Method.TTD)
     t0 = time.perf_counter()
     done: list[dict[str, Any]] = []
     ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
@@ -354,8 +354,8 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         "progress_m": settings.cycle.progress_m,
         "methods": {m: _stats(rs) for m, rs in by_method.items()},
     }
-    r_mean = result["methods"].get("rlga", {}).get("mean_learning_time_s")
-    t_mean = result["methods"].get("ttd", {}).get("mean_learning_time_s")
+    r_mean = result["methods"].get(Method.RLGA, {}).get("mean_learning_time_s")
+    t_mean = result["methods"].get(Method.TTD, {}).get("mean_learning_time_s")
     result["speedup_mean"] = t_mean / r_mean if r_mean and t_mean else None
     result["runs"] = {
         m: [

@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.atomic_file import save_bytes_atomic
+from controller.names import Task
 from drivers.errors import NomadLearnError
 
 FloatArray = npt.NDArray[np.float64]
@@ -42,7 +43,10 @@ FRONT_SONARS = (2, 1, 0, 15, 14)
 RIGHT_SONARS = (14, 13, 12, 11, 10)
 DEFAULT_MODEL = "perception.msgpack"
 # One shipped model per task, each fitted on scans of that task's training map.
-TASK_MODELS = {"wall-following": DEFAULT_MODEL, "door-traversal": "perception-door.msgpack"}
+TASK_MODELS: dict[str, str] = {
+    Task.WALL_FOLLOWING: DEFAULT_MODEL,
+    Task.DOOR_TRAVERSAL: "perception-door.msgpack",
+}
 
 
 class PerceptionError(NomadLearnError):
@@ -399,7 +403,7 @@ def fit_perception(
 
 
 @functools.cache
-def default_perception(task: str = "wall-following") -> Perception:
+def default_perception(task: str = Task.WALL_FOLLOWING) -> Perception:
     """The fitted model shipped with the package for ``task`` (``controller/models/``)."""
     name = TASK_MODELS.get(task)
     if name is None:

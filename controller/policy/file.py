@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.atomic_file import save_bytes_atomic
+from controller.names import TASKS
 from controller.perception.model import Perception, PerceptionError
 from drivers.errors import NomadLearnError
 
@@ -222,7 +223,7 @@ def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyF
     if version != VERSION:
         raise PolicyFileError(f"policy file version {version}; this program reads {VERSION}")
     task = _require(m, "task", str)
-    if task not in ("wall-following", "door-traversal"):
+    if task not in TASKS:
         raise PolicyFileError(f"field 'task': unknown task {task!r}")
     if expect_task is not None and task != expect_task:
         raise PolicyFileError(f"policy is for {task!r}, not {expect_task!r}")

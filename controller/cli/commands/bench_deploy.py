@@ -46,6 +46,7 @@ from controller.fleet.signing import (
     load_trusted_keys,
     sign_policy,
 )
+from controller.names import Task
 from controller.perception.model import default_perception
 from controller.policy.file import PolicyFile, policy_from_bytes, policy_to_bytes
 from controller.policy.greedy import GreedyPolicy
@@ -152,7 +153,7 @@ def _default_policy() -> bytes:
     actions = tuple(float(a) for a in ACTIONS_DEG_S)
     pf = PolicyFile.constant(
         default_perception(),
-        "wall-following",
+        Task.WALL_FOLLOWING,
         actions,
         int(np.argmax(actions)),
         provenance={"method": "bench-deploy"},

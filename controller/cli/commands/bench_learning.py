@@ -7,6 +7,7 @@ from typing import Any
 
 from controller.cli.commands.learner_flags import add_learner_flags
 from controller.cli.learning_bench import bench_learning_command
+from controller.names import TASKS, Task
 
 
 def register(subparsers: Any) -> None:
@@ -16,8 +17,8 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--task",
-        choices=("wall-following", "door-traversal"),
-        default="wall-following",
+        choices=TASKS,
+        default=Task.WALL_FOLLOWING,
         help="behaviour",
     )
     parser.add_argument("--seeds", type=int, default=19, metavar="N", help="runs per method")

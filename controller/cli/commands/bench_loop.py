@@ -27,6 +27,7 @@ import numpy as np
 
 from controller.learning.api import Decision, Relocate
 from controller.learning.methods import make_learner
+from controller.names import ONLINE_METHODS, TASKS, Method, Task
 from controller.perception.model import default_perception
 from controller.runtime.brain import Brain, LearnerBrain, PolicyBrain
 from controller.runtime.clock import Clock, FastClock, RealClock
@@ -65,11 +66,13 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--map", default="training", metavar="M", help="twin map")
     parser.add_argument(
         "--task",
-        default="wall-following",
-        choices=("wall-following", "door-traversal"),
+        default=Task.WALL_FOLLOWING,
+        choices=TASKS,
         help="learning task",
     )
-    parser.add_argument("--method", default="rlga", choices=("rlga", "ttd"), help="learning method")
+    parser.add_argument(
+        "--method", default=Method.RLGA, choices=ONLINE_METHODS, help="learning method"
+    )
     parser.add_argument(
         "--brain",
         choices=("learner", "policy", "table"),
@@ -275,8 +278,8 @@ async def bench_loop(
     *,
     fast: bool = False,
     map_name: str = "training",
-    task: str = "wall-following",
-    method: str = "rlga",
+    task: str = Task.WALL_FOLLOWING,
+    method: str = Method.RLGA,
     seed: int = 0,
     brain: str = "learner",
     background: bool = False,

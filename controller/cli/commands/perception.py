@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from controller.names import TASKS, Task
 from controller.perception.check import check_command, fit_command
 
 
@@ -58,8 +59,8 @@ def register(subparsers: Any) -> None:
     )
     fit.add_argument(
         "--task",
-        choices=("wall-following", "door-traversal"),
-        default="wall-following",
+        choices=TASKS,
+        default=Task.WALL_FOLLOWING,
         help="whose training map the scans come from",
     )
     fit.add_argument(

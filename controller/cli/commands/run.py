@@ -32,6 +32,7 @@ from controller.fleet.mqtt_link import MqttSettings, RobotLink
 from controller.fleet.signing import load_trusted_keys
 from controller.learning.api import check_actions, check_progress, default_settings
 from controller.learning.methods import make_learner
+from controller.names import ONLINE_METHODS, TASKS, Task
 from controller.policy.file import CHECKPOINT, PolicyFile, load_policy, policy_to_bytes, save_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.clock import Clock, FastClock, RealClock
@@ -72,8 +73,8 @@ def register(subparsers: Any) -> None:
     what = parser.add_mutually_exclusive_group()
     what.add_argument("--policy", metavar="FILE", help="run this policy file")
     what.add_argument("--learn", action="store_true", help="learn online (needs --task)")
-    parser.add_argument("--task", choices=("wall-following", "door-traversal"))
-    parser.add_argument("--method", choices=("rlga", "ttd"), help="learning method")
+    parser.add_argument("--task", choices=TASKS)
+    parser.add_argument("--method", choices=ONLINE_METHODS, help="learning method")
     parser.add_argument("--out", metavar="DIR", help=f"--learn writes DIR/{CHECKPOINT}")
     parser.add_argument(
         "--fresh",
@@ -413,7 +414,7 @@ def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:
     )
 
 
-def learner_settings(overrides: Mapping[str, Any], task: str = "wall-following") -> Any:
+def learner_settings(overrides: Mapping[str, Any], task: str = Task.WALL_FOLLOWING) -> Any:
     """``[learn.settings]`` applied over the task's default settings, every key checked.
 
     Example: ``[learn.settings.cycle] max_robot_s = 3600.0``.

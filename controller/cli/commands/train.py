@@ -12,7 +12,7 @@ from typing import Any
 from controller.cli.commands.learner_flags import add_learner_flags
 from controller.learning.api import parse_actions
 from controller.learning.base import LearnerBase
-from controller.names import METHODS, TASKS
+from controller.names import METHODS, TASKS, Method, Task
 from controller.perception.model import Perception
 from controller.policy.file import CHECKPOINT, PolicyFileError, load_policy
 from controller.runtime.training import learner_settings_from_flags, run_learning
@@ -23,8 +23,8 @@ def register(subparsers: Any) -> None:
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "train", help="learn wall following or door traversal on the twin"
     )
-    parser.add_argument("--task", choices=TASKS, default="wall-following", help="behaviour")
-    parser.add_argument("--method", choices=METHODS, default="rlga", help="learner")
+    parser.add_argument("--task", choices=TASKS, default=Task.WALL_FOLLOWING, help="behaviour")
+    parser.add_argument("--method", choices=METHODS, default=Method.RLGA, help="learner")
     parser.add_argument(
         "--map", default=None, metavar="M", help="training map (default: the task's own)"
     )
