@@ -15,6 +15,7 @@ import argparse
 import functools
 import itertools
 import json
+import logging
 import multiprocessing as mp
 import os
 import platform
@@ -58,6 +59,9 @@ def _job(job: Job) -> dict[str, Any]:
     task, method, seed, max_minutes, perception_path, redrives, map_name, settings = job
     # One core per worker: numpy's own threads would fight the other worker.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # The drives' bumper and back-off notices are a robot's news; across hundreds of
+    # bench drives they would bury the progress lines (the figures count them all).
+    logging.getLogger("controller.runtime").setLevel(logging.ERROR)
 
     perception = _perception(perception_path) if perception_path else None
     res = run_learning(
