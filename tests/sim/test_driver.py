@@ -73,3 +73,14 @@ def test_twin_constants_agree_with_the_driver_interface() -> None:
     assert twin.N_BUMPERS == base.N_BUMPERS
     assert sonar.N_SONARS == base.N_SONARS
     assert sonar.SONAR_SPACING_DEG == base.SONAR_SPACING_DEG
+
+
+def test_a_long_run_keeps_no_command_unless_recording() -> None:
+    # A twin driven for hours must not grow a list a tick; --record and tests ask for it.
+    quiet, recording = SimDriver("training", seed=1), SimDriver("training", seed=1, record=True)
+    for drv in (quiet, recording):
+        for _ in range(50):
+            drv.command_sync(5.0)
+        drv.stop_sync()
+    assert quiet.commands == [] and quiet.speeds == []
+    assert recording.commands == [5.0] * 50 + [None]

@@ -38,6 +38,7 @@ from controller.runtime.loop import (
     freeze_startup_objects,
     prefer_the_loop_thread,
 )
+from controller.runtime.training import drive
 from controller.tasks import ACTIONS_DEG_S
 from drivers.base import Pose
 from drivers.errors import NomadLearnError
@@ -191,7 +192,6 @@ class _BackgroundTrainer:
     """A second learner training on its own twin, flat out, in a worker thread."""
 
     def __init__(self, task: str, method: str, seed: int, map_spec: Any) -> None:
-
         self.learner = make_learner(task, method, seed, map_spec)
         self.driver = SimDriver(map_spec, seed=seed)
         self.ticks = 0
@@ -207,16 +207,16 @@ class _BackgroundTrainer:
             await self._task
 
     def _train(self) -> None:
+        # The loop learning runs through, on the fast clock, in this thread's own event loop.
+        drive(
+            self.driver,
+            self.learner,
+            sinks=[self._count],
+            stop_when=lambda _loop: self._stop.is_set(),
+        )
 
-        drv, learner = self.driver, self.learner
-        while not self._stop.is_set():
-            decision = learner.act(drv.observe_sync())
-            if isinstance(decision, Relocate):
-                drv.place_sync(decision.pose)
-            else:
-                drv.command_sync(decision)
-                drv.commands.clear()
-            self.ticks += 1
+    def _count(self, _record: TickRecord) -> None:
+        self.ticks += 1
 
 
 class TablePolicy:
