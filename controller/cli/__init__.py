@@ -1,0 +1,1 @@
+"""The command line: the entry point, the robot config, one module per subcommand."""

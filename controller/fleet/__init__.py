@@ -1,0 +1,1 @@
+"""The fleet link: MQTT telemetry and checkpoints, signed deployments, the monitor view."""

@@ -1,0 +1,1 @@
+"""Perception: sonar scans to states with two-layer Kohonen maps, and the perception gate."""

@@ -1,0 +1,1 @@
+"""Policy files and the greedy policy that runs one."""
