@@ -27,12 +27,13 @@ from pathlib import Path
 from typing import Any
 
 from controller.atomic_file import save_bytes_atomic
+from controller.cli.commands.learner_flags import learner_settings_from_flags
 from controller.learning.api import LearnerSettings, parse_actions
 from controller.names import METHODS, Method, Task
 from controller.perception.model import Perception, default_perception
 from controller.runtime.evaluation import evaluate_policy, redrive_policy
 from controller.runtime.guard import GuardSettings
-from controller.runtime.training import learner_settings_from_flags, run_learning
+from controller.runtime.training import run_learning
 from controller.tasks import default_map, default_test_map
 from drivers.errors import NomadLearnError
 from sim.maps import load_map

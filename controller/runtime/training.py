@@ -8,22 +8,18 @@ Checkpoints and progress lines are callbacks after each tick, not code in the lo
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from controller.learning.api import (
     LearnerSettings,
     OnlineLearner,
-    SettingsError,
-    check_progress,
     default_settings,
 )
 from controller.learning.base import LearnerBase
@@ -195,7 +191,6 @@ def run_learning(
         stop_after_ticks: stop early (tests of resume).
         keep_policy: put the final policy in ``RunResult.policy_file``.
     """
-    import dataclasses
 
     spec = load_map(map_name or default_map(task))
     base = settings or default_settings(task)
@@ -246,28 +241,3 @@ def _pose_tuple(pose: Pose | None) -> tuple[float, float, float] | None:
     if pose is None:
         return None
     return (pose.x, pose.y, float(np.degrees(pose.heading)))
-
-
-def learner_settings_from_flags(
-    args: argparse.Namespace, actions: tuple[float, ...] | None
-) -> LearnerSettings:
-    """The task's default settings with what the flags ``train`` and ``bench learning``
-    share (:func:`controller.cli.commands.learner_flags.add_learner_flags`) ask; ``actions``
-    are the turn rates already parsed (or a checkpoint's)."""
-    base = default_settings(args.task)
-    cycle: dict[str, Any] = {}
-    if args.extend_pins is not None:
-        cycle["extend_pins"] = bool(args.extend_pins)
-    if args.adopt_at_progress is not None:
-        cycle["adopt_at_progress"] = bool(args.adopt_at_progress)
-    if args.progress is not None:
-        cycle["progress_m"] = check_progress(args.progress, "--progress")
-    if args.window_segment:
-        if args.window_segment < 0:
-            raise SettingsError("--window-segment must be 0 (off) or a number of ticks")
-        cycle["window_segment_ticks"] = int(args.window_segment)
-    if cycle:
-        base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **cycle))
-    if actions is not None:
-        base = dataclasses.replace(base, actions_deg_s=actions)
-    return base

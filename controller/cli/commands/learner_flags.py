@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+from typing import Any
+
+from controller.learning.api import LearnerSettings, SettingsError, check_progress, default_settings
 
 
 def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
@@ -52,3 +56,28 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         help="turn rates, a comma list of deg/s within +-60 such as --actions=-40,0,40 "
         f"(default: nine from -40 to 40{kept})",
     )
+
+
+def learner_settings_from_flags(
+    args: argparse.Namespace, actions: tuple[float, ...] | None
+) -> LearnerSettings:
+    """The task's default settings with what the flags ``train`` and ``bench learning``
+    share (:func:`add_learner_flags`) ask; ``actions``
+    are the turn rates already parsed (or a checkpoint's)."""
+    base = default_settings(args.task)
+    cycle: dict[str, Any] = {}
+    if args.extend_pins is not None:
+        cycle["extend_pins"] = bool(args.extend_pins)
+    if args.adopt_at_progress is not None:
+        cycle["adopt_at_progress"] = bool(args.adopt_at_progress)
+    if args.progress is not None:
+        cycle["progress_m"] = check_progress(args.progress, "--progress")
+    if args.window_segment:
+        if args.window_segment < 0:
+            raise SettingsError("--window-segment must be 0 (off) or a number of ticks")
+        cycle["window_segment_ticks"] = int(args.window_segment)
+    if cycle:
+        base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **cycle))
+    if actions is not None:
+        base = dataclasses.replace(base, actions_deg_s=actions)
+    return base

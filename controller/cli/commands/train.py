@@ -9,13 +9,13 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from controller.cli.commands.learner_flags import add_learner_flags
+from controller.cli.commands.learner_flags import add_learner_flags, learner_settings_from_flags
 from controller.learning.api import parse_actions
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS, Method, Task
 from controller.perception.model import Perception
 from controller.policy.file import CHECKPOINT, PolicyFileError, load_policy
-from controller.runtime.training import learner_settings_from_flags, run_learning
+from controller.runtime.training import run_learning
 
 
 def register(subparsers: Any) -> None:
