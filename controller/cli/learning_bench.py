@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.atomic_file import save_bytes_atomic
-from controller.cli.commands.learner_flags import learner_settings_from_flags
+from controller.cli.learner_flags import learner_settings_from_flags
 from controller.learning.api import LearnerSettings, parse_actions
 from controller.names import METHODS, Method, Task
 from controller.perception.model import Perception, default_perception

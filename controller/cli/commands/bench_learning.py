@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from controller.cli.commands.learner_flags import add_learner_flags
+from controller.cli.learner_flags import add_learner_flags
 from controller.cli.learning_bench import bench_learning_command
 from controller.names import TASKS, Task
 

@@ -9,7 +9,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from controller.cli.commands.learner_flags import add_learner_flags, learner_settings_from_flags
+from controller.cli.learner_flags import add_learner_flags, learner_settings_from_flags
 from controller.learning.api import parse_actions
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS, Method, Task
