@@ -7,14 +7,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only; no display is needed or assumed
-
-import matplotlib.pyplot as plt
 import numpy as np
 import numpy.typing as npt
-from matplotlib.patches import Circle
 
 from drivers.base import ROBOT_RADIUS_M
 from sim.maps import MapSpec
@@ -62,6 +56,14 @@ def plot_run(
     xmin, ymin, xmax, ymax = map_spec.bounds
     width, height = xmax - xmin, ymax - ymin
     scale = 9.0 / max(width, height, 1e-9)
+    # matplotlib is imported here, the one place that draws: it takes a third of a second,
+    # and every command line would pay it at start-up for the one that plots.
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; no display is needed or assumed
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle
+
     fig, ax = plt.subplots(figsize=(max(3.0, width * scale + 1), max(2.5, height * scale + 1)))
     try:
         hits = [np.asarray(h, dtype=float).reshape(-1, 2) for h in sonar_hits]

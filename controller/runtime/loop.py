@@ -258,14 +258,16 @@ class ControlLoop:
             lateness = start.lateness_s
             if lateness > stats.max_lateness_s:
                 stats.max_lateness_s = lateness
-            events: list[str] = []
+            # The loop's own safety event: a stop for an overrun (the tick's others are
+            # the step's).
+            overrun_stop = False
             if start.missed:
                 stats.missed_ticks += start.missed
                 if not self._overrun_latched:
                     # Whole ticks were lost without one of them noticing (the event loop
                     # was blocked between ticks): the last command is stale, stop first.
                     await self._stop_for_overrun(late_by_s=lateness + start.missed * period)
-                    events.append(Event.OVERRUN_STOP)
+                    overrun_stop = True
             self._overrun_latched = False
 
             for hook in self.on_tick_start:
@@ -284,16 +286,18 @@ class ControlLoop:
                 # The watchdog cut a tick stuck in an await (a serial reply that never
                 # came): stop, and let the next tick start afresh.
                 await self._stop_for_overrun(late_by_s=self.clock.now() - start.deadline)
-                events.append(Event.OVERRUN_STOP)
                 self._overrun_latched = True
             else:
                 overran = self.clock.now() > start.deadline + period
                 if overran:
                     await self._stop_for_overrun(late_by_s=self.clock.now() - start.deadline)
-                    events.append(Event.OVERRUN_STOP)
                     self._overrun_latched = True
                 # The record says what the robot was left doing: stopped after an overrun.
-                record = _with_events(work, events, stopped=overran) if events else work
+                record = (
+                    _overrun(work, stopped=overran)
+                    if work is not None and (overran or overrun_stop)
+                    else work
+                )
 
             stats.ticks += 1
             if record is not None and self.sinks:
@@ -302,8 +306,8 @@ class ControlLoop:
                 stats.end_reason = "the run's goal was reached"
                 return
 
-    async def _work(self, lateness: float) -> TickRecord:
-        """Observe, decide, command: the body of a tick."""
+    async def _work(self, lateness: float) -> TickRecord | None:
+        """Observe, decide, command: the body of a tick; its record, if a sink wants it."""
         tick = self.stats.ticks
         sync = self._sync
         obs = sync.observe_sync() if sync is not None else await self.driver.observe()
@@ -346,6 +350,8 @@ class ControlLoop:
                 await self._apply(command)
         if result.fault is not None:
             raise result.fault
+        if not self.sinks:
+            return None  # nobody reads it: a fast run without sinks builds no record
         # In field order, not by keyword: a named tuple builds several times faster so.
         return TickRecord(
             tick,
@@ -355,7 +361,7 @@ class ControlLoop:
             result.reward,
             result.stage,
             obs.sonar_m,
-            obs.bumped,
+            result.bumped,
             brain.policy_id,
             lateness,
             result.events,
@@ -446,9 +452,10 @@ class ControlLoop:
                     )
 
 
-def _with_events(record: TickRecord, events: list[str], *, stopped: bool) -> TickRecord:
+def _overrun(record: TickRecord, *, stopped: bool) -> TickRecord:
+    """``record`` with the loop's overrun stop among its events."""
     return record._replace(
-        events=tuple(dict.fromkeys((*record.events, *events))),
+        events=tuple(dict.fromkeys((*record.events, Event.OVERRUN_STOP))),
         action_deg_s=None if stopped else record.action_deg_s,
     )
 

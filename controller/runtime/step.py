@@ -115,6 +115,7 @@ class TickResult(NamedTuple):
         stage: what drove ("run", a learner's stage, "retrace", "back_off", ...).
         events: the tick's safety events.
         fault: an error that ends the run, raised once ``commands`` are applied.
+        bumped: a bumper switch was closed in the observation (worked out once a tick).
     """
 
     commands: tuple[Command, ...]
@@ -124,6 +125,7 @@ class TickResult(NamedTuple):
     stage: str
     events: tuple[Event, ...]
     fault: NomadLearnError | None = None
+    bumped: bool = False
 
 
 @dataclass(slots=True)
@@ -242,9 +244,10 @@ class TickStep:
         commands: list[Command] = []
         events: list[Event] = []
         try:
-            return self._decide(obs, brain, tick, commands, events)
+            result = self._decide(obs, brain, tick, commands, events)
         except (RobotStuckError, BrainError) as exc:
-            return TickResult(tuple(commands), None, None, None, "fault", tuple(events), exc)
+            result = TickResult(tuple(commands), None, None, None, "fault", tuple(events), exc)
+        return result._replace(bumped=True) if obs.bumped else result
 
     def _proposed(
         self, decision: Decision, obs: Observation, brain: Brain, tick: int
