@@ -23,7 +23,7 @@ from controller.runtime.guard import CollisionGuard, GuardSettings
 from controller.runtime.loop import ControlLoop, TickRecord
 from controller.runtime.score import TaskScore
 from controller.runtime.step import RobotStuckError, TickStep
-from controller.runtime.training import drive
+from controller.runtime.training import drive, twin_noise
 from controller.tasks import DoorGeometry, TaskMonitor, followed_wall_side
 from drivers.base import TICK_S, Pose
 from sim.driver import SimDriver
@@ -135,10 +135,10 @@ def twin_for_drive(map_spec: MapSpec, seed: int, *, noise: bool = True) -> SimDr
     """The twin a policy is driven in with ``--seed``: ``evaluate`` and ``run`` alike.
 
     The start is the map's start ``seed % len(starts)``; the sonar noise has a stream
-    of its own, apart from the learning runs' (``[seed, 0x7E1]``).
+    of its own, apart from the learning runs' (:func:`twin_noise` of ``10_000 + seed``).
     """
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
-    rng = np.random.default_rng([10_000 + seed, 0x7E1])
+    rng = twin_noise(10_000 + seed)
     return SimDriver(map_spec, start=Pose.from_deg(x, y, h), rng=rng, noise=noise)
 
 

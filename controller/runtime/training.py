@@ -74,9 +74,11 @@ class RunResult:
     window_start: tuple[float, float, float] | None = None
 
 
-def _twin_seed(seed: int) -> np.random.Generator:
-    # The twin's noise has its own stream so that learner and world do not interact
-    # through one generator.
+def twin_noise(seed: int) -> np.random.Generator:
+    """The twin's sensor-noise generator for ``seed``.
+
+    A stream of its own, so that learner and world do not interact through one generator.
+    """
     return np.random.default_rng([seed, 0x7E1])
 
 
@@ -199,7 +201,7 @@ def run_learning(
     )
     learner = make_learner(task, method, seed, spec, base, perception=perception, resume=resume)
     assert isinstance(learner, LearnerBase)
-    drv = SimDriver(spec, rng=_twin_seed(seed + (learner.ticks if resume else 0)))
+    drv = SimDriver(spec, rng=twin_noise(seed + (learner.ticks if resume else 0)))
     drv.place_sync(learner.random_start())
     out = Path(out_dir) if out_dir is not None else None
     t0 = time.perf_counter()
