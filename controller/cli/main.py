@@ -13,7 +13,9 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from importlib import metadata
 
+from controller.cli.arguments import OneLineParser
 from drivers.errors import NomadLearnError
 
 # Order is the order of `nomad-learn --help`.
@@ -30,13 +32,25 @@ COMMAND_MODULES = (
 )
 
 
+def _version() -> str:
+    try:
+        return metadata.version("nomad-learn")
+    except metadata.PackageNotFoundError:
+        # Run from a source tree that was never installed: no metadata to read.
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the full argument parser (every subcommand registered)."""
-    parser = argparse.ArgumentParser(
+    # Every subparser takes its parent's class, so every usage error is one line.
+    parser = OneLineParser(
         prog="nomad-learn",
         description="Learn and run Nomad 200 behaviours (wall following, door traversal).",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "--version", action="version", version=f"nomad-learn {_version()}", help="the version"
+    )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(f"controller.cli.commands.{name}").register(subparsers)

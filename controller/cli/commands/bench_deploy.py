@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.cli import arguments
 from controller.cli.commands.deploy import deploy
 from controller.fleet.deployment import DeploymentManager, PolicyShape
 from controller.fleet.mqtt_link import MqttSettings, RobotLink
@@ -89,7 +90,9 @@ def register(subparsers: Any) -> None:
         help="first run N ticks without MQTT and N with telemetry only, to compare the "
         "loop's lateness (0: skip)",
     )
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed of arrival phases")
+    parser.add_argument(
+        "--seed", type=arguments.seed, default=0, metavar="N", help="seed of arrival phases"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
 

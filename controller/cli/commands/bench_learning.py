@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from controller.cli import arguments
 from controller.cli.learner_flags import add_learner_flags
 from controller.cli.learning_bench import bench_learning_command
 from controller.names import TASKS, Task
@@ -21,9 +22,15 @@ def register(subparsers: Any) -> None:
         default=Task.WALL_FOLLOWING,
         help="behaviour",
     )
-    parser.add_argument("--seeds", type=int, default=19, metavar="N", help="runs per method")
     parser.add_argument(
-        "--first-seed", type=int, default=0, metavar="N", help="seeds are first..first+N-1"
+        "--seeds", type=arguments.positive_int, default=19, metavar="N", help="runs per method"
+    )
+    parser.add_argument(
+        "--first-seed",
+        type=arguments.seed,
+        default=0,
+        metavar="N",
+        help="seeds are first..first+N-1",
     )
     parser.add_argument(
         "--methods",
@@ -31,9 +38,15 @@ def register(subparsers: Any) -> None:
         metavar="LIST",
         help="comma list of rlga, ttd, rlga-no-markov, rlga-no-qbias, rlga-no-ga",
     )
-    parser.add_argument("--workers", type=int, default=1, metavar="W", help="processes")
     parser.add_argument(
-        "--max-minutes", type=float, default=300.0, metavar="M", help="robot-time cap per run"
+        "--workers", type=arguments.positive_int, default=1, metavar="W", help="processes"
+    )
+    parser.add_argument(
+        "--max-minutes",
+        type=arguments.robot_minutes,
+        default=300.0,
+        metavar="M",
+        help="robot-time cap per run",
     )
     parser.add_argument(
         "--perception",
@@ -51,7 +64,7 @@ def register(subparsers: Any) -> None:
     add_learner_flags(parser)
     parser.add_argument(
         "--redrives",
-        type=int,
+        type=arguments.non_negative_int,
         default=10,
         metavar="N",
         help="drive each converged policy N more times from its window's start, each with "

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.cli import arguments
 from controller.learning.api import Decision, Relocate
 from controller.learning.methods import make_learner
 from controller.names import ONLINE_METHODS, TASKS, Method, Task
@@ -87,7 +88,7 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="also train a second learner flat out in a worker thread of the same process",
     )
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    parser.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
 

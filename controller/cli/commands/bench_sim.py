@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from controller.cli import arguments
 from controller.perception.model import default_perception
 from drivers.base import Pose
 from drivers.errors import NomadLearnError
@@ -49,7 +50,7 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument("--rounds", type=int, default=5, metavar="R", help="timed rounds")
     parser.add_argument("--map", default="training", metavar="M", help="map name or file")
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    parser.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
 

@@ -7,6 +7,7 @@ import json
 from dataclasses import asdict
 from typing import Any
 
+from controller.cli import arguments
 from controller.policy.file import load_policy
 from controller.runtime.evaluation import evaluate_policy
 from controller.runtime.guard import GuardSettings
@@ -22,8 +23,10 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument("--policy", required=True, metavar="FILE", help="policy file")
     parser.add_argument("--map", default=None, metavar="M", help="map (default: test map)")
-    parser.add_argument("--minutes", type=float, default=10.0, metavar="M", help="robot time")
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    parser.add_argument(
+        "--minutes", type=arguments.robot_minutes, default=10.0, metavar="M", help="robot time"
+    )
+    parser.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
     parser.add_argument("--plot", default=None, metavar="PNG", help="draw the trajectory")
     parser.add_argument(
         "--guard",

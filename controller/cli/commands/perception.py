@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from controller.cli import arguments
 from controller.names import TASKS, Task
 from controller.perception.check import check_command, fit_command
 
@@ -35,12 +36,12 @@ def register(subparsers: Any) -> None:
     )
     check.add_argument("--model", default=None, metavar="FILE", help="perception model file")
     check.add_argument("--ticks", type=int, default=6000, metavar="N", help="ticks per map")
-    check.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    check.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
     check.add_argument("--json", action="store_true", help="print one JSON object")
     check.set_defaults(func=check_handler)
     fit = sub.add_parser("fit", help="gather scans in the training map (or --map) and fit the maps")
     fit.add_argument("--out", required=True, metavar="FILE", help="model file to write")
-    fit.add_argument("--seed", type=int, default=0, metavar="N", help="seed")
+    fit.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
     fit.add_argument("--ticks", type=int, default=30000, metavar="N", help="scans to gather")
     fit.add_argument("--layers", type=int, choices=(1, 2), default=2, help="Kohonen layers")
     fit.add_argument(

@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from controller.cli import logs
+from controller.cli import arguments, logs
 from controller.cli.bodies import make_driver
 from controller.cli.config import Config, ConfigError, describe, resolve
 from controller.fleet.deployment import DeploymentManager, PolicyShape, load_deployed_version
@@ -81,7 +81,9 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="--learn: start over even if DIR holds a checkpoint (default: resume from it)",
     )
-    parser.add_argument("--ticks", type=int, metavar="N", help="end after N ticks")
+    parser.add_argument(
+        "--ticks", type=arguments.positive_int, metavar="N", help="end after N ticks"
+    )
     parser.add_argument("--fast", action="store_true", help="no sleeping between ticks (twin)")
     parser.add_argument(
         "--no-place",
@@ -106,7 +108,9 @@ def register(subparsers: Any) -> None:
         action="extend",
         help="public keys trusted to sign deployments (repeatable)",
     )
-    parser.add_argument("--seed", type=int, metavar="N", help="seed of every random choice")
+    parser.add_argument(
+        "--seed", type=arguments.seed, metavar="N", help="seed of every random choice"
+    )
     parser.add_argument(
         "--record",
         metavar="FILE",

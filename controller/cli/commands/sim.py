@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from controller.cli import arguments
 from drivers.errors import NomadLearnError
 from sim.maps import load_map
 from sim.twin import Twin
@@ -48,7 +49,9 @@ def register(subparsers: Any) -> None:
     serve.add_argument(
         "--map", default="training", metavar="M", help="twin map: a built-in name or a JSON path"
     )
-    serve.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the twin's noise")
+    serve.add_argument(
+        "--seed", type=arguments.seed, default=0, metavar="N", help="seed of the twin's noise"
+    )
     serve.add_argument(
         "--start", type=int, default=0, metavar="K", help="index of the map's start pose"
     )

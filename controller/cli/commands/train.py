@@ -9,6 +9,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from controller.cli import arguments
 from controller.cli.learner_flags import add_learner_flags, learner_settings_from_flags
 from controller.learning.api import parse_actions
 from controller.learning.base import LearnerBase
@@ -28,13 +29,15 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--map", default=None, metavar="M", help="training map (default: the task's own)"
     )
-    parser.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the run")
+    parser.add_argument(
+        "--seed", type=arguments.seed, default=0, metavar="N", help="seed of the run"
+    )
     parser.add_argument(
         "--out", default=None, metavar="DIR", help="run directory (policy.msgpack, checkpoint)"
     )
     parser.add_argument(
         "--max-minutes",
-        type=float,
+        type=arguments.robot_minutes,
         default=300.0,
         metavar="M",
         help="robot-time cap; a capped run is reported as not converged",
