@@ -11,11 +11,55 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.base import ROBOT_RADIUS_M
+from drivers.errors import NomadLearnError
 from sim.maps import MapSpec
 
 # Farther than a tick can drive (4.6 cm) by a wide margin: consecutive poses this far
 # apart were a teleport.
 JUMP_M = 0.3
+
+# The file types every matplotlib this program runs with writes (a test holds them to the
+# installed one): named here so that a path is checked before a long run, without paying
+# matplotlib's import at start-up.
+PLOT_FORMATS = (
+    "png",
+    "pdf",
+    "svg",
+    "svgz",
+    "eps",
+    "ps",
+    "jpg",
+    "jpeg",
+    "tif",
+    "tiff",
+    "webp",
+    "pgf",
+    "raw",
+    "rgba",
+)
+
+
+class PlotError(NomadLearnError):
+    """A figure path matplotlib cannot write."""
+
+
+def check_plot_path(path: str | Path, what: str = "plot") -> Path:
+    """``path`` if its extension is a file type matplotlib writes.
+
+    Args:
+        path: the figure to write.
+        what: how the message names the path (a flag, say ``--plot``).
+
+    Raises:
+        PlotError: naming ``what``, the path and the extensions allowed.
+    """
+    out = Path(path)
+    if out.suffix.lower().lstrip(".") not in PLOT_FORMATS:
+        raise PlotError(
+            f"{what} {out}: matplotlib cannot write {out.suffix or 'a name without an extension'}"
+            f"; end it in one of {', '.join('.' + f for f in PLOT_FORMATS)}"
+        )
+    return out
 
 
 def _xyh(p: Any) -> tuple[float, float, float]:
@@ -51,7 +95,7 @@ def plot_run(
     Returns:
         The path written.
     """
-    out = Path(path)
+    out = check_plot_path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     xmin, ymin, xmax, ymax = map_spec.bounds
     width, height = xmax - xmin, ymax - ymin

@@ -16,6 +16,7 @@ from typing import NoReturn
 
 from drivers.base import TICK_S
 from drivers.errors import NomadLearnError
+from sim.plot import check_plot_path
 
 # The largest seed a config file takes ([sim] seed): one rule on both sides.
 MAX_SEED = 2**63 - 1
@@ -123,6 +124,17 @@ def check_output_dir(path: str | Path, flag: str) -> Path:
     return out
 
 
+def check_plot_file(path: str | Path, flag: str) -> Path:
+    """``path`` as a figure the command can write: a file path
+    :func:`check_output_file` accepts, of a file type matplotlib writes.
+
+    Raises:
+        OutputPathError: naming ``flag`` and what is in the way.
+        sim.plot.PlotError: naming ``flag`` and the extensions allowed.
+    """
+    return check_plot_path(check_output_file(path, flag), flag)
+
+
 __all__ = [
     "MAX_MINUTES",
     "MAX_SEED",
@@ -131,6 +143,7 @@ __all__ = [
     "OutputPathError",
     "check_output_dir",
     "check_output_file",
+    "check_plot_file",
     "non_negative_int",
     "positive_int",
     "robot_minutes",

@@ -6,7 +6,14 @@ import argparse
 import dataclasses
 from typing import Any
 
-from controller.learning.api import LearnerSettings, SettingsError, check_progress, default_settings
+from controller.learning.api import (
+    ActionsError,
+    LearnerSettings,
+    SettingsError,
+    check_actions,
+    check_progress,
+    default_settings,
+)
 
 
 def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
@@ -56,6 +63,24 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         help="turn rates, a comma list of deg/s within +-60 such as --actions=-40,0,40 "
         f"(default: nine from -40 to 40{kept})",
     )
+
+
+def actions_from_flags(args: argparse.Namespace) -> tuple[float, ...] | None:
+    """The turn rates ``--actions`` asks, checked; None when the flag is not given.
+
+    Raises:
+        ActionsError: naming ``--actions`` and what a list must be.
+    """
+    if args.actions is None:
+        return None
+    if not args.actions.strip():
+        # An empty value is a slip (a shell variable that was not set, say), not a
+        # request for the defaults: running on with them would hide it.
+        raise ActionsError(
+            "--actions= is empty: give a comma list of turn rates in deg/s such as "
+            "--actions=-40,0,40, or leave the flag out for the default nine"
+        )
+    return check_actions(args.actions.split(","), f"--actions={args.actions}")
 
 
 def learner_settings_from_flags(

@@ -27,8 +27,9 @@ from pathlib import Path
 from typing import Any
 
 from controller.atomic_file import save_bytes_atomic
-from controller.cli.learner_flags import learner_settings_from_flags
-from controller.learning.api import LearnerSettings, parse_actions
+from controller.cli.arguments import check_output_file, check_plot_file
+from controller.cli.learner_flags import actions_from_flags, learner_settings_from_flags
+from controller.learning.api import LearnerSettings
 from controller.names import METHODS, Method, Task
 from controller.perception.model import Perception, default_perception
 from controller.runtime.evaluation import evaluate_policy, redrive_policy
@@ -286,12 +287,21 @@ def plot_curves(result: dict[str, Any], path: str | Path) -> None:
     ax.set_title(f"{result['task']}: learning curves ({result['seeds']} seeds)")
     ax.legend()
     fig.tight_layout()
+    # As every other output of the program, the figure's folders are made on the way.
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
 def bench_learning_command(args: argparse.Namespace) -> int:
     """Run every method on every seed and print the table."""
+    # Before any run: hours of learning must not end in a result that cannot be written.
+    if args.json:
+        check_output_file(args.json, "--json")
+    if args.markdown:
+        check_output_file(args.markdown, "--markdown")
+    if args.plot:
+        check_plot_file(args.plot, "--plot")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in methods:
         if m not in METHODS:
@@ -304,7 +314,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     # Loaded here first so that a bad file stops the bench before any worker starts.
     train_map = load_map(args.map or default_map(args.task))
     perception = _perception(args.perception) if args.perception else default_perception(args.task)
-    actions = parse_actions(args.actions) if args.actions else None
+    actions = actions_from_flags(args)
     settings = learner_settings_from_flags(args, actions)
     cap = float(args.max_minutes)
     jobs: list[Job] = [

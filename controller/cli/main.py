@@ -57,6 +57,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_name(args: argparse.Namespace) -> str:
+    """``bench learning`` for a nested command (its subparsers' dest is the command's
+    name), ``train`` otherwise: the name a message starts with, as argparse's do."""
+    sub = getattr(args, args.command, None)
+    return f"{args.command} {sub}" if isinstance(sub, str) else str(args.command)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
     parser = build_parser()
@@ -66,13 +73,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    command = _command_name(args)
     try:
         return int(args.func(args))
     except NomadLearnError as exc:
-        print(f"nomad-learn {args.command}: error: {exc}", file=sys.stderr)
+        print(f"nomad-learn {command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"nomad-learn {args.command}: interrupted", file=sys.stderr)
+        print(f"nomad-learn {command}: interrupted", file=sys.stderr)
         return 130
 
 

@@ -40,6 +40,9 @@ def register(subparsers: Any) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     """Evaluate and print the figures."""
+    if args.plot:
+        # Before the drive: a long drive must not end in a figure that cannot be drawn.
+        arguments.check_plot_file(args.plot, "--plot")
     pf = load_policy(args.policy)
     spec = load_map(args.map or default_test_map(pf.task))
     poses: list[tuple[float, float, float]] = []

@@ -4,19 +4,35 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from controller.cli import arguments
-from controller.cli.learner_flags import add_learner_flags, learner_settings_from_flags
-from controller.learning.api import parse_actions
+from controller.cli.learner_flags import (
+    actions_from_flags,
+    add_learner_flags,
+    learner_settings_from_flags,
+)
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS, Method, Task
 from controller.perception.model import Perception
-from controller.policy.file import CHECKPOINT, PolicyFileError, load_policy
+from controller.policy.file import CHECKPOINT, POLICY, PolicyFileError, load_policy
 from controller.runtime.training import run_learning
+from drivers.errors import NomadLearnError
+
+log = logging.getLogger(__name__)
+
+# What a run leaves in its folder, and what save_bytes_atomic's temp files of them are
+# called (.<name>.<random>.tmp) when a kill comes between the write and the rename.
+RUN_FILES = (CHECKPOINT, POLICY)
+TEMP_GLOBS = tuple(f".{name}.*.tmp" for name in RUN_FILES)
+
+
+class RunFolderError(NomadLearnError):
+    """A run folder that already holds another run."""
 
 
 def register(subparsers: Any) -> None:
@@ -46,6 +62,11 @@ def register(subparsers: Any) -> None:
         "--resume", default=None, metavar="DIR", help="continue a killed run from DIR"
     )
     parser.add_argument(
+        "--force",
+        action="store_true",
+        help="start a new run even if --out already holds one (its files are replaced)",
+    )
+    parser.add_argument(
         "--perception",
         default=None,
         metavar="FILE",
@@ -69,10 +90,51 @@ def _progress_line(learner: LearnerBase) -> None:
     )
 
 
+def _same_folder(a: str | Path, b: str | Path) -> bool:
+    return Path(a).resolve() == Path(b).resolve()
+
+
+def _check_run_folder(out_dir: Path, args: argparse.Namespace) -> list[str]:
+    """The run files in ``out_dir`` that this run replaces (``--force``).
+
+    Raises:
+        RunFolderError: ``out_dir`` holds a run that neither ``--resume`` nor ``--force``
+            names.
+    """
+    if args.resume is not None and _same_folder(args.resume, out_dir):
+        return []
+    held = [name for name in RUN_FILES if (out_dir / name).exists()]
+    if held and not args.force:
+        raise RunFolderError(
+            f"{out_dir} already holds a run ({', '.join(held)}); give another --out, "
+            f"--resume {out_dir} to continue it, or --force to replace it"
+        )
+    return held
+
+
+def _clear_run_folder(out_dir: Path, replaced: list[str]) -> None:
+    """Remove the replaced run's files and the temp files a kill left in ``out_dir``."""
+    # A new run's checkpoint beside the old run's policy would pass for one run.
+    for name in replaced:
+        (out_dir / name).unlink(missing_ok=True)
+        log.info("removed %s of the run --force replaces", out_dir / name)
+    for pattern in TEMP_GLOBS:
+        for tmp in sorted(out_dir.glob(pattern)):
+            tmp.unlink(missing_ok=True)
+            log.info("removed %s, left by a write that was interrupted", tmp)
+
+
 def handler(args: argparse.Namespace) -> int:
     """Train and print the summary."""
     resume = None
     out_dir = args.out
+    if out_dir is None and args.resume is None:
+        out_dir = f"runs/{args.task}-{args.method}-{args.seed}"
+    # Before any work: a run must not end in a folder it cannot write or must not touch.
+    out_path = arguments.check_output_dir(
+        out_dir or args.resume, "--out" if out_dir else "--resume"
+    )
+    replaced = _check_run_folder(out_path, args)
     if args.resume:
         ckpt = Path(args.resume) / CHECKPOINT
         resume = load_policy(ckpt, expect_task=args.task)
@@ -81,9 +143,6 @@ def handler(args: argparse.Namespace) -> int:
             raise PolicyFileError(
                 f"{ckpt}: checkpoint of method {prov.get('method')!r}, not {args.method!r}"
             )
-        out_dir = out_dir or args.resume
-    if out_dir is None:
-        out_dir = f"runs/{args.task}-{args.method}-{args.seed}"
     seed = int(resume.provenance.get("seed", args.seed)) if resume else int(args.seed)
     perception = None
     if resume is not None:
@@ -98,7 +157,7 @@ def handler(args: argparse.Namespace) -> int:
             )
     elif args.perception:
         perception = Perception.load(args.perception)
-    actions = parse_actions(args.actions) if args.actions else None
+    actions = actions_from_flags(args)
     if resume is not None:
         # A checkpoint's action indices belong to its own turn rates.
         kept = tuple(float(a) for a in resume.actions_deg_s)
@@ -108,6 +167,7 @@ def handler(args: argparse.Namespace) -> int:
             )
         actions = kept
     settings = learner_settings_from_flags(args, actions)
+    _clear_run_folder(out_path, replaced)
     result = run_learning(
         args.task,
         args.method,
@@ -115,7 +175,7 @@ def handler(args: argparse.Namespace) -> int:
         map_name=args.map,
         max_minutes=float(args.max_minutes),
         settings=settings,
-        out_dir=out_dir,
+        out_dir=out_path,
         resume=resume,
         perception=perception,
         progress=None if args.quiet else _progress_line,
