@@ -135,8 +135,8 @@ def policy(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_evaluate_refuses_a_plot_it_cannot_draw_before_the_drive(
     policy: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    evaluate = ["evaluate", "--policy", str(policy), "--minutes", "1000000"]
-    # A million robot-minutes would not end in a test: the refusal comes first.
+    # Half an hour of robot time to drive: the refusal comes before it.
+    evaluate = ["evaluate", "--policy", str(policy), "--minutes", "30"]
     assert main([*evaluate, "--plot", str(tmp_path / "run.xyz")]) == 2
     line = _one_error_line(capsys)
     assert "--plot" in line and "run.xyz" in line and ".png" in line and ".svg" in line
