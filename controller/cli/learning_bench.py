@@ -306,10 +306,6 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     for m in methods:
         if m not in METHODS:
             raise BenchError(f"unknown method {m!r}; expected some of {', '.join(METHODS)}")
-    if args.seeds < 1 or args.workers < 1:
-        raise BenchError("--seeds and --workers must be at least 1")
-    if args.redrives < 0:
-        raise BenchError("--redrives must be 0 or more")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     # Loaded here first so that a bad file stops the bench before any worker starts.
     train_map = load_map(args.map or default_map(args.task))

@@ -159,8 +159,6 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 def check_run_args(config: Config, args: argparse.Namespace) -> None:
     """Refuse contradictory runs with one clear message."""
-    if args.ticks is not None and args.ticks < 1:
-        raise ConfigError("--ticks must be at least 1")
     if args.fast and config.driver.kind != "sim":
         raise ConfigError("--fast is for the twin only: a real robot lives in real time")
     if args.record and config.driver.kind != "sim":
