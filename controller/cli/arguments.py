@@ -18,7 +18,7 @@ from drivers.base import TICK_S
 from drivers.errors import NomadLearnError
 from sim.plot import check_plot_path
 
-# The largest seed a config file takes ([sim] seed): one rule on both sides.
+# The largest seed, the bound a config file's [sim] seed has too.
 MAX_SEED = 2**63 - 1
 # One tick is the least robot time a drive or a cap can mean.
 MIN_MINUTES = TICK_S / 60.0
