@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from controller.cli import logs
+from controller.cli import arguments, logs
 from controller.cli.bodies import make_driver
 from controller.cli.config import Config, ConfigError, describe, resolve
 from controller.fleet.deployment import DeploymentManager, PolicyShape, load_deployed_version
@@ -81,7 +81,9 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="--learn: start over even if DIR holds a checkpoint (default: resume from it)",
     )
-    parser.add_argument("--ticks", type=int, metavar="N", help="end after N ticks")
+    parser.add_argument(
+        "--ticks", type=arguments.positive_int, metavar="N", help="end after N ticks"
+    )
     parser.add_argument("--fast", action="store_true", help="no sleeping between ticks (twin)")
     parser.add_argument(
         "--no-place",
@@ -106,7 +108,9 @@ def register(subparsers: Any) -> None:
         action="extend",
         help="public keys trusted to sign deployments (repeatable)",
     )
-    parser.add_argument("--seed", type=int, metavar="N", help="seed of every random choice")
+    parser.add_argument(
+        "--seed", type=arguments.seed, metavar="N", help="seed of every random choice"
+    )
     parser.add_argument(
         "--record",
         metavar="FILE",
@@ -155,8 +159,6 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 def check_run_args(config: Config, args: argparse.Namespace) -> None:
     """Refuse contradictory runs with one clear message."""
-    if args.ticks is not None and args.ticks < 1:
-        raise ConfigError("--ticks must be at least 1")
     if args.fast and config.driver.kind != "sim":
         raise ConfigError("--fast is for the twin only: a real robot lives in real time")
     if args.record and config.driver.kind != "sim":
