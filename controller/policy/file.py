@@ -4,8 +4,12 @@ A file holds everything needed to run a learnt policy with no other data: the ta
 turn rates, the Q table and greedy policy, the active and learnt masks, the perception
 model's parameters (so state numbers mean the same thing wherever the file goes) and
 their content hash, the provenance, and optionally the learner's state for ``--resume``.
-Loading checks every field, type and shape; a wrong, truncated or hostile file is refused
-with a :class:`PolicyFileError` and nothing of it is used.
+The file is an envelope around the content: ``format``, ``version``, the content as msgpack
+bytes (``payload``) and the sha256 of exactly those bytes (``sha256``). Loading checks the
+digest before it decodes anything inside, so a damaged file (a flipped bit on an SD card, a
+checkpoint half-overwritten) is refused whole rather than half-applied; then it checks every
+field, type and shape. A wrong, truncated, damaged or hostile file is refused with a
+:class:`PolicyFileError` and nothing of it is used.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy.typing as npt
 from controller.atomic_file import save_bytes_atomic
 from controller.names import TASKS
 from controller.perception.model import Perception, PerceptionError
+from drivers.base import MAX_TURN_DEG_S
 from drivers.errors import NomadLearnError
 
 FORMAT = "nomad-learn/policy"
@@ -29,7 +34,9 @@ FORMAT = "nomad-learn/policy"
 CHECKPOINT = "checkpoint.msgpack"
 #: The final policy ``train`` writes beside it.
 POLICY = "policy.msgpack"
-VERSION = 1
+#: Version 2 added the digest. Version 1 files have none, so nothing shows whether one was
+#: damaged: they are refused rather than driven unchecked.
+VERSION = 2
 MAX_FILE_BYTES = 64 * 1024 * 1024
 MAX_STATES = 100_000
 MAX_ACTIONS = 64
@@ -90,7 +97,6 @@ class PolicyFile:
         perception_hash: content hash of those parameters.
         provenance: seed, method, ticks, robot time, created, converged, ...
         learner_state: optional learner state for resuming a killed run.
-        version: file format version.
     """
 
     task: str
@@ -103,7 +109,6 @@ class PolicyFile:
     perception_hash: str
     provenance: dict[str, Any] = field(default_factory=dict)
     learner_state: dict[str, Any] | None = None
-    version: int = VERSION
 
     @classmethod
     def constant(
@@ -150,10 +155,12 @@ class PolicyFile:
         return h.hexdigest()[:12]
 
 
+#: The envelope's keys; anything else at the top of a file is refused.
+_ENVELOPE_KEYS = frozenset({"format", "version", "sha256", "payload"})
+
+
 def _to_map(pf: PolicyFile) -> dict[str, Any]:
     out: dict[str, Any] = {
-        "format": FORMAT,
-        "version": pf.version,
         "task": pf.task,
         "actions_deg_s": [float(a) for a in pf.actions_deg_s],
         "n_states": pf.n_states,
@@ -178,11 +185,34 @@ def _default(obj: object) -> object:
     raise TypeError(f"cannot serialise {type(obj).__name__}")
 
 
-def policy_to_bytes(pf: PolicyFile) -> bytes:
-    """Serialise a policy file."""
-    data = msgpack.packb(_to_map(pf), use_bin_type=True, default=_default)
+def _pack(obj: object) -> bytes:
+    data = msgpack.packb(obj, use_bin_type=True, default=_default)
     assert isinstance(data, bytes)
     return data
+
+
+def seal_payload(payload: bytes) -> bytes:
+    """Wrap encoded content in the file's envelope, with the sha256 of those exact bytes.
+
+    Args:
+        payload: the content map, msgpack-encoded.
+
+    Returns:
+        The bytes of a policy file.
+    """
+    return _pack(
+        {
+            "format": FORMAT,
+            "version": VERSION,
+            "sha256": hashlib.sha256(payload).hexdigest(),
+            "payload": payload,
+        }
+    )
+
+
+def policy_to_bytes(pf: PolicyFile) -> bytes:
+    """Serialise a policy file: its content encoded once, sealed with that encoding's digest."""
+    return seal_payload(_pack(_to_map(pf)))
 
 
 def _require(m: dict[str, Any], key: str, kind: type | tuple[type, ...]) -> Any:
@@ -194,44 +224,94 @@ def _require(m: dict[str, Any], key: str, kind: type | tuple[type, ...]) -> Any:
     return v
 
 
-def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyFile:
-    """Parse and check a policy file.
+def _check_actions(actions: list[Any]) -> list[float]:
+    if not 1 <= len(actions) <= MAX_ACTIONS:
+        raise PolicyFileError(
+            f"field 'actions_deg_s': {len(actions)} turn rates, expected 1 to {MAX_ACTIONS}"
+        )
+    for i, a in enumerate(actions):
+        if isinstance(a, bool) or not isinstance(a, (int, float)):
+            raise PolicyFileError(f"field 'actions_deg_s'[{i}]: not a number ({type(a).__name__})")
+        # The body would clip a faster rate without a word, so the policy would not do what
+        # its table says: such a file is refused rather than driven differently.
+        if not abs(a) <= MAX_TURN_DEG_S:
+            raise PolicyFileError(
+                f"field 'actions_deg_s'[{i}]: {a} deg/s is beyond the robot's "
+                f"+-{MAX_TURN_DEG_S:g} deg/s"
+            )
+    return [float(a) for a in actions]
 
-    Args:
-        data: the file's bytes.
-        expect_task: refuse a file for another task.
 
-    Raises:
-        PolicyFileError: anything malformed, inconsistent or of another version.
-    """
-    if len(data) > MAX_FILE_BYTES:
-        raise PolicyFileError(f"file of {len(data)} bytes is larger than {MAX_FILE_BYTES}")
+def _unpack(data: bytes, what: str) -> object:
     try:
-        m = msgpack.unpackb(
+        return msgpack.unpackb(
             data,
             raw=False,
             strict_map_key=True,
             max_bin_len=MAX_FILE_BYTES,
         )
     except Exception as exc:  # msgpack raises several unrelated types on bad input
-        raise PolicyFileError(f"not a policy file (msgpack: {exc})") from None
+        raise PolicyFileError(f"{what} (msgpack: {exc})") from None
+
+
+def open_envelope(data: bytes) -> bytes:
+    """Check a policy file's envelope and digest; return the content's encoded bytes.
+
+    Args:
+        data: the file's bytes.
+
+    Returns:
+        The payload, whose sha256 matches the one the file holds.
+
+    Raises:
+        PolicyFileError: not a policy file, another version, or damaged.
+    """
+    if len(data) > MAX_FILE_BYTES:
+        raise PolicyFileError(f"file of {len(data)} bytes is larger than {MAX_FILE_BYTES}")
+    m = _unpack(data, "not a policy file")
     if not isinstance(m, dict):
         raise PolicyFileError("not a policy file: top level is not a map")
     if m.get("format") != FORMAT:
         raise PolicyFileError(f"not a policy file: format {m.get('format')!r}, expected {FORMAT!r}")
     version = _require(m, "version", int)
+    if version == 1:
+        raise PolicyFileError(
+            "policy file version 1 has no digest, so nothing shows it is undamaged; "
+            f"this program reads version {VERSION}: train the policy again"
+        )
     if version != VERSION:
         raise PolicyFileError(f"policy file version {version}; this program reads {VERSION}")
+    extra = sorted(str(k) for k in m if k not in _ENVELOPE_KEYS)
+    if extra:
+        raise PolicyFileError(f"not a policy file: unknown field {extra[0]!r} beside the payload")
+    digest = _require(m, "sha256", str)
+    payload = _require(m, "payload", bytes)
+    if hashlib.sha256(payload).hexdigest() != digest:
+        raise PolicyFileError("damaged: its digest does not match its content")
+    return payload
+
+
+def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyFile:
+    """Parse and check a policy file.
+
+    The digest is checked first: nothing inside a damaged file is decoded.
+
+    Args:
+        data: the file's bytes.
+        expect_task: refuse a file for another task.
+
+    Raises:
+        PolicyFileError: anything malformed, damaged, inconsistent or of another version.
+    """
+    m = _unpack(open_envelope(data), "policy payload is not msgpack")
+    if not isinstance(m, dict):
+        raise PolicyFileError("policy payload is not a map")
     task = _require(m, "task", str)
     if task not in TASKS:
         raise PolicyFileError(f"field 'task': unknown task {task!r}")
     if expect_task is not None and task != expect_task:
         raise PolicyFileError(f"policy is for {task!r}, not {expect_task!r}")
-    actions = _require(m, "actions_deg_s", list)
-    if not 1 <= len(actions) <= MAX_ACTIONS or not all(
-        isinstance(a, (int, float)) and not isinstance(a, bool) and abs(a) <= 360 for a in actions
-    ):
-        raise PolicyFileError("field 'actions_deg_s': expected 1 to 64 turn rates in deg/s")
+    actions = _check_actions(_require(m, "actions_deg_s", list))
     n_states = _require(m, "n_states", int)
     if not 1 <= n_states <= MAX_STATES:
         raise PolicyFileError(f"field 'n_states': {n_states} out of range")
@@ -279,7 +359,6 @@ def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyF
         perception_hash=perception_hash,
         provenance=provenance,
         learner_state=learner_state,
-        version=version,
     )
 
 
