@@ -9,11 +9,15 @@ A map is a JSON object (docs/architecture.md, "Map files")::
 
 Metres and degrees (counter-clockwise from +x). ``door`` is optional. Every problem in a
 file is reported as a :class:`MapError` that names the field, so a user can fix it
-without reading a traceback.
+without reading a traceback. The file's size, the number of walls and starts, and the
+headings are bounded, and a start may not stand inside an obstacle: a closed loop of walls
+other than the map's outline.
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
 import json
 import math
 from dataclasses import dataclass
@@ -35,6 +39,19 @@ START_CLEARANCE_M = ROBOT_RADIUS_M + 0.01
 _KEYS = ("name", "walls", "starts", "door")
 # Coordinates beyond this are a unit mistake (millimetres?), not a building.
 _MAX_ABS = 10_000.0
+# A building's map is a few kilobytes and a few hundred walls; far more is a wrong file, and
+# the bounds keep the obstacle check (quadratic in the walls) and the twin's per-tick cost sane.
+MAX_FILE_BYTES = 4 * 1024 * 1024
+MAX_WALLS = 4096
+MAX_STARTS = 1024
+# A heading is taken in either convention (0..360 or -180..180) and more than one turn is a
+# mistake; headings are normalised to 0 <= h < 360, which leaves the built-ins' unchanged.
+_MAX_HEADING_DEG = 360.0
+# Wall ends closer than this are one point (a loop of walls closes).
+_JOIN_M = 1e-6
+# Where walls meet or cross, counted pair by pair. A building has a few per wall; a file of
+# thousands of walls criss-crossing would make the obstacle check take minutes.
+MAX_MEETINGS = 50_000
 
 
 class MapError(NomadLearnError):
@@ -120,6 +137,12 @@ def load_map(name_or_path: str | Path) -> MapSpec:
             raise MapError(f"map path {str(path)!r} is not a file")
         raise MapError(f"map file {str(path)!r} does not exist")
     try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise MapError(
+                f"map file {str(path)!r} is {size} bytes, more than {MAX_FILE_BYTES}: "
+                "not a map file"
+            )
         text = path.read_text("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise MapError(f"cannot read map file {str(path)!r}: {exc}") from exc
@@ -152,6 +175,8 @@ def parse_map(data: object, source: str = "map") -> MapSpec:
     raw_walls = data["walls"]
     if not isinstance(raw_walls, list) or not raw_walls:
         raise MapError(f"{source}: 'walls' must be a non-empty list of [x1, y1, x2, y2]")
+    if len(raw_walls) > MAX_WALLS:
+        raise MapError(f"{source}: 'walls' has {len(raw_walls)} segments, more than {MAX_WALLS}")
     walls = np.array(
         [
             _numbers(w, 4, f"walls[{i}]", "[x1, y1, x2, y2]", source)
@@ -167,11 +192,19 @@ def parse_map(data: object, source: str = "map") -> MapSpec:
     raw_starts = data["starts"]
     if not isinstance(raw_starts, list) or not raw_starts:
         raise MapError(f"{source}: 'starts' must be a non-empty list of [x, y, heading_deg]")
+    if len(raw_starts) > MAX_STARTS:
+        raise MapError(f"{source}: 'starts' has {len(raw_starts)} poses, more than {MAX_STARTS}")
     xmin, ymin = walls[:, [0, 2]].min(), walls[:, [1, 3]].min()
     xmax, ymax = walls[:, [0, 2]].max(), walls[:, [1, 3]].max()
     starts: list[tuple[float, float, float]] = []
+    obstacles: list[_Loop] | None = None
     for i, s in enumerate(raw_starts):
         x, y, h = _numbers(s, 3, f"starts[{i}]", "[x, y, heading_deg]", source)
+        if not -_MAX_HEADING_DEG <= h <= _MAX_HEADING_DEG:
+            raise MapError(
+                f"{source}: starts[{i}][2] = {h} is not a heading: give degrees, "
+                f"-{_MAX_HEADING_DEG:.0f}..{_MAX_HEADING_DEG:.0f}"
+            )
         if not (xmin < x < xmax and ymin < y < ymax):
             raise MapError(
                 f"{source}: starts[{i}] at ({x}, {y}) is outside the walls' bounds "
@@ -184,7 +217,18 @@ def parse_map(data: object, source: str = "map") -> MapSpec:
                 f"(radius {ROBOT_RADIUS_M} m) would be inside the wall; move it at least "
                 f"{START_CLEARANCE_M:.3f} m away"
             )
-        starts.append((x, y, h))
+        if obstacles is None:
+            try:
+                obstacles = obstacle_loops(walls)
+            except MapError as exc:
+                raise MapError(f"{source}: {exc}") from None
+        for loop in obstacles:
+            if loop.encloses(x, y):
+                raise MapError(
+                    f"{source}: starts[{i}] at ({x}, {y}) is inside the closed loop of "
+                    f"{loop.describe()}: an obstacle, not floor"
+                )
+        starts.append((x, y, _normalise_heading(h)))
 
     door = None
     if "door" in data and data["door"] is not None:
@@ -207,6 +251,185 @@ def nearest_wall(walls: npt.NDArray[np.float64], x: float, y: float) -> tuple[fl
     d = np.hypot(px - s * ex, py - s * ey)
     j = int(np.argmin(d))
     return float(d[j]), j
+
+
+def _normalise_heading(h: float) -> float:
+    out = h % 360.0
+    # A tiny negative heading rounds up to 360 itself under the modulo.
+    return 0.0 if out >= 360.0 else out
+
+
+@dataclass(frozen=True, slots=True)
+class _Loop:
+    """The outer boundary of one connected group of walls, as a closed walk."""
+
+    xy: npt.NDArray[np.float64]  # (K, 2) the walk's points, the last joined to the first
+    walls: tuple[int, ...]  # indices of the walls in the group
+
+    def encloses(self, x: float, y: float) -> bool:
+        """Whether the point is inside the walk (non-zero winding number)."""
+        return _winding(self.xy, x, y) != 0
+
+    def describe(self) -> str:
+        shown = ", ".join(f"walls[{j}]" for j in self.walls[:6])
+        return shown + (f" and {len(self.walls) - 6} more" if len(self.walls) > 6 else "")
+
+
+def _winding(xy: npt.NDArray[np.float64], x: float, y: float) -> int:
+    ax, ay = xy[:, 0], xy[:, 1]
+    bx, by = np.roll(ax, -1), np.roll(ay, -1)
+    side = (bx - ax) * (y - ay) - (x - ax) * (by - ay)
+    up = (ay <= y) & (by > y) & (side > 0)
+    down = (ay > y) & (by <= y) & (side < 0)
+    return int(up.sum() - down.sum())
+
+
+def _split_points(walls: npt.NDArray[np.float64]) -> list[list[tuple[float, float]]]:
+    """Each wall's points, in order along it: its ends and where other walls meet it."""
+    n = len(walls)
+    a, b = walls[:, :2], walls[:, 2:]
+    r = b - a
+    cuts: list[dict[float, tuple[float, float]]] = [{0.0: (a[i, 0], a[i, 1])} for i in range(n)]
+    for i in range(n):
+        cuts[i][1.0] = (b[i, 0], b[i, 1])
+    eps = 1e-9
+    meetings = 0
+    # Rows in blocks: all pairs at once would need gigabytes for the largest maps.
+    for lo in range(0, n, 256):
+        hi = min(n, lo + 256)
+        p, rp = a[lo:hi, None, :], r[lo:hi, None, :]
+        q, sq = a[None, :, :], r[None, :, :]
+        denom = rp[..., 0] * sq[..., 1] - rp[..., 1] * sq[..., 0]
+        qp = q - p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (qp[..., 0] * sq[..., 1] - qp[..., 1] * sq[..., 0]) / denom
+            u = (qp[..., 0] * rp[..., 1] - qp[..., 1] * rp[..., 0]) / denom
+        hit = (np.abs(denom) > eps) & (t > -eps) & (t < 1 + eps) & (u > -eps) & (u < 1 + eps)
+        meetings += int(np.count_nonzero(hit))
+        if meetings > MAX_MEETINGS:
+            raise MapError(f"'walls' meet or cross at more than {MAX_MEETINGS} points")
+        for ii, j in zip(*np.nonzero(hit), strict=True):
+            i = lo + int(ii)
+            ti, uj = float(t[ii, j]), float(u[ii, j])
+            # The same point for both walls, an exact end where the meeting is at an end,
+            # so the two walls share a node.
+            if abs(uj) < 1e-9 or abs(uj - 1) < 1e-9:
+                pt = cuts[int(j)][round(uj)]
+            elif abs(ti) < 1e-9 or abs(ti - 1) < 1e-9:
+                pt = cuts[i][round(ti)]
+            else:
+                pt = (float(a[i, 0] + ti * r[i, 0]), float(a[i, 1] + ti * r[i, 1]))
+            if 1e-9 < ti < 1 - 1e-9:
+                cuts[i][ti] = pt
+    return [[cuts[i][k] for k in sorted(cuts[i])] for i in range(n)]
+
+
+def obstacle_loops(walls: npt.NDArray[np.float64]) -> list[_Loop]:
+    """The closed loops of walls that are obstacles: every group's but the outline's.
+
+    Walls that touch (at an end, where one's end lies on another, or where they cross) form
+    a group; a group's outer boundary is the walk around it keeping it on the right. A point
+    with a non-zero winding number about that walk is enclosed by the group. The outline is
+    the group whose boundary encloses every other wall; every other group that encloses
+    anything is an obstacle, and a start inside one would be shut in a solid block (or a
+    room without a door) rather than on the floor.
+
+    Args:
+        walls: (N, 4) segments.
+
+    Returns:
+        The obstacle groups' outer boundaries (groups of walls without a loop enclose
+        nothing and are left out).
+
+    Raises:
+        MapError: the walls meet or cross at more than :data:`MAX_MEETINGS` points.
+    """
+    node_of: dict[tuple[int, int], int] = {}
+    coords: list[tuple[float, float]] = []
+    neighbours: list[set[int]] = []
+    edge_wall: dict[tuple[int, int], int] = {}
+
+    def node(pt: tuple[float, float]) -> int:
+        key = (round(pt[0] / _JOIN_M), round(pt[1] / _JOIN_M))
+        k = node_of.get(key)
+        if k is None:
+            k = node_of[key] = len(coords)
+            coords.append((float(pt[0]), float(pt[1])))
+            neighbours.append(set())
+        return k
+
+    for i, pts in enumerate(_split_points(walls)):
+        ids = [node(pt) for pt in pts]
+        for u, v in itertools.pairwise(ids):
+            if u != v:
+                neighbours[u].add(v)
+                neighbours[v].add(u)
+                edge_wall.setdefault((min(u, v), max(u, v)), i)
+    xy = np.array(coords, dtype=np.float64)
+    # Neighbours counter-clockwise by angle: the face walk turns by this order.
+    ring = [sorted(nb, key=functools.partial(_angle, xy, u)) for u, nb in enumerate(neighbours)]
+    group = [-1] * len(coords)
+    groups: list[list[int]] = []
+    for start in range(len(coords)):
+        if group[start] >= 0:
+            continue
+        members, todo = [], [start]
+        group[start] = len(groups)
+        while todo:
+            u = todo.pop()
+            members.append(u)
+            for v in ring[u]:
+                if group[v] < 0:
+                    group[v] = len(groups)
+                    todo.append(v)
+        groups.append(members)
+    boundaries = [_outer_walk(xy, ring, members, edge_wall) for members in groups]
+    closed = [k for k, loop in enumerate(boundaries) if abs(_area(loop.xy)) > 0]
+    # One node of each group stands for it: groups do not touch, so one inside is all inside.
+    outline = [
+        k
+        for k in closed
+        if all(
+            g == k or boundaries[k].encloses(*xy[members[0]]) for g, members in enumerate(groups)
+        )
+    ]
+    return [boundaries[k] for k in closed if k not in outline]
+
+
+def _outer_walk(
+    xy: npt.NDArray[np.float64],
+    ring: list[list[int]],
+    members: list[int],
+    edge_wall: dict[tuple[int, int], int],
+) -> _Loop:
+    """The walk around one group of walls' outside, and the walls in the group."""
+    ids = sorted({edge_wall[(min(a, b), max(a, b))] for a in members for b in ring[a]})
+    # The leftmost node (lowest first) is on the group's outer boundary; leaving it along
+    # the edge first counter-clockwise from straight down walks that boundary with the
+    # outside on the right.
+    u0 = min(members, key=lambda k: (xy[k, 0], xy[k, 1]))
+    if not ring[u0]:
+        return _Loop(xy=xy[[u0]], walls=tuple(ids))
+    v0 = min(ring[u0], key=lambda v: (_angle(xy, u0, v) + math.pi / 2) % (2 * math.pi))
+    walk, u, v = [u0], u0, v0
+    # Each half-edge is walked at most once before the walk closes.
+    for _ in range(2 * len(edge_wall) + 2):
+        nb = ring[v]
+        # The next edge is the one just counter-clockwise of the way back.
+        u, v = v, nb[(nb.index(u) + 1) % len(nb)]
+        if (u, v) == (u0, v0):
+            break
+        walk.append(u)
+    return _Loop(xy=xy[walk], walls=tuple(ids))
+
+
+def _angle(xy: npt.NDArray[np.float64], u: int, v: int) -> float:
+    return math.atan2(xy[v, 1] - xy[u, 1], xy[v, 0] - xy[u, 0])
+
+
+def _area(xy: npt.NDArray[np.float64]) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return float(0.5 * (np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
 def _door(raw: object, source: str) -> Door:
@@ -237,6 +460,9 @@ def _numbers(raw: object, n: int, field: str, shape: str, source: str) -> tuple[
     for k, v in enumerate(raw):
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise MapError(f"{source}: {field}[{k}] must be a number, got {_kind(v)}")
+        if isinstance(v, int) and v.bit_length() > 1023:
+            # Too large for a float: isfinite below would raise OverflowError.
+            raise MapError(f"{source}: {field}[{k}] is a number of {len(str(abs(v)))} digits")
         if not math.isfinite(v):
             raise MapError(f"{source}: {field}[{k}] must be a finite number, got {v}")
         if abs(v) > _MAX_ABS and "heading" not in shape:
@@ -254,6 +480,11 @@ def _parse_json(text: str, source: str) -> Any:
         raise MapError(
             f"{source}: not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
         ) from exc
+    except RecursionError:
+        # The decoder recurses once per level: lists nested deeper than the stack.
+        raise MapError(f"{source}: nested too deeply to be a map") from None
+    except ValueError as exc:  # an integer of more digits than Python converts
+        raise MapError(f"{source}: not valid JSON: {exc}") from None
 
 
 def _kind(v: object) -> str:

@@ -14,7 +14,16 @@ from hypothesis import strategies as st
 
 from drivers.base import ROBOT_RADIUS_M
 from drivers.errors import NomadLearnError
-from sim.maps import BUILTIN_MAPS, MapError, load_map, nearest_wall, parse_map
+from sim.maps import (
+    BUILTIN_MAPS,
+    MAX_FILE_BYTES,
+    MAX_WALLS,
+    MapError,
+    load_map,
+    nearest_wall,
+    obstacle_loops,
+    parse_map,
+)
 
 GOOD: dict[str, Any] = {
     "name": "box",
@@ -136,6 +145,11 @@ _DELETE = object()
         (("starts",), "here", "'starts' must be a non-empty list"),
         (("starts", 0), [1, 1], r"starts\[0\] must be \[x, y, heading_deg\]"),
         (("starts", 0, 2), math.nan, r"starts\[0\]\[2\] must be a finite number"),
+        (("starts", 0, 2), 1e308, r"starts\[0\]\[2\] = 1e\+308 is not a heading"),
+        (("starts", 0, 2), -361, r"starts\[0\]\[2\] = -361.0 is not a heading"),
+        (("walls", 0, 1), 10**400, r"walls\[0\]\[1\] is a number of 401 digits"),
+        (("walls",), [[0, 0, 1, 0]] * (MAX_WALLS + 1), f"'walls' has {MAX_WALLS + 1} segments"),
+        (("starts",), [[1, 1, 0]] * 1025, "'starts' has 1025 poses, more than 1024"),
         (("starts", 0), [9, 1, 0], r"starts\[0\] at \(9.0, 1.0\) is outside the walls' bounds"),
         (("starts", 0), [1, 0.1, 0], r"starts\[0\] at \(1.0, 0.1\) is 0.100 m from walls\[0\]"),
         (("door",), [1, 2], "'door' must be an object"),
@@ -196,3 +210,147 @@ def test_the_measured_training_map_variants_load(path: Path) -> None:
     assert spec.name == path.stem
     for x, y, _ in spec.starts:
         assert nearest_wall(spec.walls, x, y)[0] > ROBOT_RADIUS_M
+
+
+def test_a_map_nested_deeper_than_the_stack_is_a_map_error(tmp_path: Path) -> None:
+    path = tmp_path / "deep.json"
+    path.write_text('{"name": "x", "walls": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(MapError, match=r"deep\.json: nested too deeply"):
+        load_map(path)
+
+
+def test_a_huge_map_file_is_refused_before_it_is_read(tmp_path: Path) -> None:
+    path = tmp_path / "huge.json"
+    path.write_bytes(b" " * (MAX_FILE_BYTES + 1))
+    with pytest.raises(MapError, match=r"huge\.json.*more than"):
+        load_map(path)
+
+
+def test_a_number_of_too_many_digits_is_a_map_error(tmp_path: Path) -> None:
+    path = tmp_path / "digits.json"
+    path.write_text('{"name": "x", "walls": [[' + "1" * 5000 + ", 0, 1, 0]]}")
+    with pytest.raises(MapError, match=r"digits\.json: not valid JSON"):
+        load_map(path)
+
+
+@pytest.mark.parametrize(
+    ("given_deg", "kept_deg"), [(0, 0.0), (270, 270.0), (-90, 270.0), (360, 0.0), (-1e-20, 0.0)]
+)
+def test_headings_are_normalised_to_one_turn(given_deg: float, kept_deg: float) -> None:
+    spec = parse_map(_with(("starts", 0, 2), given_deg))
+    assert spec.starts[0][2] == kept_deg
+
+
+def test_builtin_headings_are_unchanged() -> None:
+    # Normalising must not move a built-in start (the measured results start from them).
+    for name in BUILTIN_MAPS:
+        text = json.loads((Path(__file__).parents[2] / "sim" / "maps" / f"{name}.json").read_text())
+        assert [s[2] for s in load_map(name).starts] == [float(s[2]) for s in text["starts"]]
+
+
+def _room(*extra: list[float], start: tuple[float, float] = (1.0, 1.0)) -> dict[str, Any]:
+    return {
+        "name": "room",
+        "walls": [[0, 0, 10, 0], [10, 0, 10, 6], [10, 6, 0, 6], [0, 6, 0, 0], *extra],
+        "starts": [[start[0], start[1], 0]],
+    }
+
+
+_BOX = [[4, 2, 6, 2], [6, 2, 6, 4], [6, 4, 4, 4], [4, 4, 4, 2]]
+
+
+def test_a_start_inside_the_training_box_is_refused() -> None:
+    data = load_map("training").to_dict()
+    data["starts"] = [[5.0, 2.3, 0.0]]
+    with pytest.raises(
+        MapError,
+        match=r"starts\[0\] at \(5.0, 2.3\) is inside the closed loop "
+        r"of walls\[8\], walls\[9\], walls\[10\], walls\[11\]: an obstacle",
+    ):
+        parse_map(data, "m.json")
+
+
+@pytest.mark.parametrize(
+    "obstacle",
+    [
+        pytest.param(_BOX, id="box"),
+        pytest.param(list(reversed(_BOX)), id="box-listed-backwards"),
+        # A hash sign: four walls that cross, their ends sticking out, close a square.
+        pytest.param(
+            [[3.5, 2, 6.5, 2], [3.5, 4, 6.5, 4], [4, 1.5, 4, 4.5], [6, 1.5, 6, 4.5]], id="hash"
+        ),
+        # Ends that land in the middle of another wall (T-junctions) close it too.
+        pytest.param([[4, 2, 7, 2], [6, 1, 6, 4], [6, 4, 4, 4], [4, 4, 4, 1.5]], id="tees"),
+        # A triangle with a dangling wall hanging off one corner.
+        pytest.param([[4, 2, 6, 2], [6, 2, 5, 4], [5, 4, 4, 2], [6, 2, 7, 1]], id="spur"),
+    ],
+)
+def test_a_start_inside_any_closed_obstacle_is_refused(obstacle: list[list[float]]) -> None:
+    with pytest.raises(MapError, match=r"starts\[0\] at \(5.0, 2.8\) is inside the closed loop"):
+        parse_map(_room(*obstacle, start=(5.0, 2.8)), "m.json")
+    # Beside the obstacle, the same room is fine.
+    assert parse_map(_room(*obstacle, start=(1.0, 1.0))).starts[0][:2] == (1.0, 1.0)
+
+
+def test_an_obstacle_without_an_outline_is_still_one() -> None:
+    corridor = {
+        "name": "corridor",
+        "walls": [[0, 0, 10, 0], [0, 6, 10, 6], *_BOX],
+        "starts": [[5.0, 3.0, 0.0], [1.0, 3.0, 0.0]],
+    }
+    with pytest.raises(MapError, match=r"starts\[0\].*inside the closed loop of walls\[2\]"):
+        parse_map(corridor, "m.json")
+    corridor["starts"] = [[1.0, 3.0, 0.0]]
+    assert len(parse_map(corridor).starts) == 1
+
+
+def test_rooms_of_the_outline_are_floor() -> None:
+    # A wall across the room makes two rooms of one outline: both are floor.
+    spec = parse_map({**_room([5, 0, 5, 6]), "starts": [[1.0, 1.0, 0.0], [9.0, 5.0, 90.0]]})
+    assert len(spec.starts) == 2
+    assert obstacle_loops(spec.walls) == []
+
+
+def test_only_the_training_box_is_an_obstacle_in_the_builtins() -> None:
+    found = {
+        name: [loop.walls for loop in obstacle_loops(load_map(name).walls)] for name in BUILTIN_MAPS
+    }
+    assert found == {name: [(8, 9, 10, 11)] if name == "training" else [] for name in BUILTIN_MAPS}
+
+
+_coord = st.floats(-2, 12, allow_nan=False).map(lambda v: round(v, 1))
+_wall = st.lists(_coord, min_size=4, max_size=4)
+_pose = st.tuples(_coord, _coord, st.floats(-400, 400) | st.just(math.nan) | st.just(1e308))
+
+
+@given(
+    walls=st.lists(_wall | _json, min_size=0, max_size=12),
+    starts=st.lists(st.lists(_coord | _json, min_size=3, max_size=3) | _pose.map(list), max_size=4),
+    door=st.none() | st.just({"a": [1.0, 6.0], "b": [2.0, 6.0]}) | _json,
+)
+@settings(max_examples=400, deadline=None)
+def test_any_map_like_value_is_a_map_or_a_map_error(walls: Any, starts: Any, door: Any) -> None:
+    # Near-valid maps reach the geometry checks (bounds, clearance, obstacle loops) too.
+    data: dict[str, Any] = {
+        "name": "fuzz",
+        "walls": [[0, 0, 10, 0], [10, 0, 10, 6], [10, 6, 0, 6], [0, 6, 0, 0], *walls],
+        "starts": starts,
+    }
+    if door is not None:
+        data["door"] = door
+    try:
+        spec = parse_map(data, "fuzz.json")
+    except MapError as exc:
+        assert str(exc).startswith("fuzz.json: ") and "\n" not in str(exc)
+        return
+    for x, y, h in spec.starts:
+        assert 0.0 <= h < 360.0
+        assert not any(loop.encloses(x, y) for loop in obstacle_loops(spec.walls))
+
+
+def test_walls_crossing_without_end_are_refused() -> None:
+    # Two combs of 300 walls each cross at 90,000 points: no building, and minutes of work.
+    walls = [[0.01 * k, 0, 0.01 * k, 6] for k in range(1, 301)]
+    walls += [[0, 0.01 * k, 10, 0.01 * k] for k in range(1, 301)]
+    with pytest.raises(MapError, match=r"m\.json: 'walls' meet or cross at more than 50000"):
+        parse_map(_room(*walls, start=(5.0, 5.0)), "m.json")

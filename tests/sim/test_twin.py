@@ -117,8 +117,11 @@ def test_side_contact_closes_the_right_bumper() -> None:
 
 def _deepest_penetration(substeps: int, ticks: int) -> tuple[float, int]:
     # A 1.2 m box: the robot keeps hitting its walls while turning at the limit.
+    # The box is the whole map: inside a room, a closed box is an obstacle, no place to start.
     box = [[-0.6, -0.6, 0.6, -0.6], [0.6, -0.6, 0.6, 0.6], [0.6, 0.6, -0.6, 0.6]]
-    t = Twin(room(*box, [-0.6, 0.6, -0.6, -0.6]), noise=False, substeps=substeps)
+    walls = [*box, [-0.6, 0.6, -0.6, -0.6]]
+    spec = parse_map({"name": "box", "walls": walls, "starts": [[0.0, 0.0, 0.0]]})
+    t = Twin(spec, noise=False, substeps=substeps)
     t.place(0.0, 0.0, 0.0)
     deepest = 0.0
     for k in range(ticks):
