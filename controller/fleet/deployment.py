@@ -29,7 +29,6 @@ import asyncio
 import hashlib
 import json
 import logging
-import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -155,9 +154,9 @@ def _write_deployed(policy_path: Path, signed: SignedPolicy, policy_id: str) -> 
         "deployment_id": signed.deployment_id,
         "committed_unix_s": round(time.time(), 3),
     }
-    save_bytes_atomic(state_path(policy_path), (json.dumps(state) + "\n").encode())
-    save_bytes_atomic(policy_path, signed.policy)
-    os.chmod(policy_path, 0o644)
+    # Both keep the modes they had: an operator who made the policy private keeps it so.
+    save_bytes_atomic(state_path(policy_path), (json.dumps(state) + "\n").encode(), keep_mode=True)
+    save_bytes_atomic(policy_path, signed.policy, keep_mode=True)
 
 
 def _default_load(data: bytes) -> Any:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import stat
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,7 @@ from controller.fleet.signing import (
     sign_policy,
 )
 from controller.perception.model import Perception
+from controller.policy.file import policy_from_bytes
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.clock import RealClock
 from controller.runtime.loop import ControlLoop, TickRecord
@@ -101,8 +103,6 @@ async def running_robot(
     current_version: int = 0,
     persist_path: Path | None = None,
 ) -> AsyncIterator[Robot]:
-    from controller.policy.file import policy_from_bytes
-
     initial = policy_from_bytes(turning_policy(model, 60.0))
     manager = DeploymentManager(
         "r1",
@@ -258,6 +258,8 @@ async def test_committed_policy_survives_a_restart(
 ) -> None:
     path = tmp_path / "robot.policy"
     path.write_bytes(turning_policy(model, 60.0))
+    # The operator made it private (it may hold a learner's state): the commit keeps it so.
+    path.chmod(0o600)
     new = turning_policy(model, -60.0)
     async with running_robot(
         mosquitto.url, keys, model, health_ticks=3, persist_path=path
@@ -267,6 +269,7 @@ async def test_committed_policy_survives_a_restart(
     # The file the robot starts from is now the committed policy, and version 7 is on
     # record: after a restart an envelope of version 7 or older is still refused.
     assert path.read_bytes() == new
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
     assert load_deployed_version(path) == 7
     async with running_robot(
         mosquitto.url, keys, model, current_version=load_deployed_version(path)
