@@ -278,3 +278,24 @@ async def test_will_passes_the_acl_when_a_robot_process_is_killed(
             for stream in (proc.stdout, proc.stderr):
                 if stream:
                     stream.close()
+
+
+async def test_the_shipped_broker_keeps_a_retained_message_through_a_crash(
+    shipped_mosquitto: Any, mqtt_retained: Any
+) -> None:
+    # A robot's checkpoint, then the broker SIGKILLed (no chance to save on the way out):
+    # the restarted broker must still hand it to a new subscriber.
+    broker = shipped_mosquitto
+    robot = fast(broker.url, username="r1", password="r1-secret")
+    viewer = fast(broker.url, username="viewer", password="v-secret")
+    db = broker.workdir / "persist" / "mosquitto.db"
+    async with robot.client() as client:
+        await client.publish("nomad/r1/checkpoint", pack({"seq": 41}), qos=1, retain=True)
+        acked_ns = time.time_ns()
+    # Promptly means within a couple of seconds; the default (every 30 minutes) never gets here.
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline and not (db.exists() and db.stat().st_mtime_ns >= acked_ns):
+        await asyncio.sleep(0.05)
+    broker.kill()
+    broker.start()
+    assert await mqtt_retained(viewer, "nomad/r1/checkpoint") == {"seq": 41}
