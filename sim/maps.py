@@ -271,6 +271,7 @@ class _Loop:
         return _winding(self.xy, x, y) != 0
 
     def describe(self) -> str:
+        """The group's walls for a message: ``walls[4], walls[5], ...`` (six at most)."""
         shown = ", ".join(f"walls[{j}]" for j in self.walls[:6])
         return shown + (f" and {len(self.walls) - 6} more" if len(self.walls) > 6 else "")
 
