@@ -1,7 +1,7 @@
 """The root of the project's typed errors.
 
-It lives in ``sim`` because ``sim`` is the bottom of the import graph
-(controller -> drivers -> sim): every package can raise and catch it, and the CLI
+It lives in ``drivers`` because ``drivers`` is the bottom of the import graph
+(controller -> sim -> drivers): every package can raise and catch it, and the CLI
 turns any of them into one line on stderr and a non-zero exit.
 """
 
