@@ -12,7 +12,7 @@ import argparse
 import math
 import os
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from drivers.base import TICK_S
 from drivers.errors import NomadLearnError
@@ -31,8 +31,34 @@ class OutputPathError(NomadLearnError):
     """An output path the command could not write."""
 
 
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Help that ends an option's line with its default, where it has one worth saying.
+
+    argparse's own ``ArgumentDefaultsHelpFormatter`` also says ``(default: None)`` of every
+    option that has none, and repeats defaults a help text already gives.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text
+            or default is None
+            or default is False
+            or default is argparse.SUPPRESS
+            or action.option_strings == []
+        ):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 class OneLineParser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line on stderr, as typed errors are."""
+    """An argument parser whose errors are one line on stderr, as typed errors are, and
+    whose ``--help`` shows every option's default."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", DefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         """Print ``<prog>: error: <message>`` and exit with code 2."""
