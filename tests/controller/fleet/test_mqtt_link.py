@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import signal
 import subprocess
@@ -299,3 +300,29 @@ async def test_the_shipped_broker_keeps_a_retained_message_through_a_crash(
     broker.kill()
     broker.start()
     assert await mqtt_retained(viewer, "nomad/r1/checkpoint") == {"seq": 41}
+
+
+async def test_acl_a_denied_subscription_is_granted_but_delivers_nothing(
+    secure_mosquitto: Any,
+) -> None:
+    # What the shipped ACL does with a robot that subscribes to another robot's deploy
+    # topic: the broker grants the subscription and never delivers on it.
+    url = secure_mosquitto.url
+    r1 = fast(url, username="r1", password="r1-secret")
+    operator = fast(url, username="operator", password="op-secret")
+    async with r1.client() as robot:
+        granted = await robot.subscribe("nomad/r2/deploy", qos=1)
+        async with operator.client() as op:
+            await op.publish("nomad/r2/deploy", b"for r2 only", qos=1)
+        delivered: list[bytes] = []
+
+        async def drain() -> None:
+            async for message in robot.messages:
+                delivered.append(bytes(message.payload))  # type: ignore[arg-type]
+
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(drain(), 0.5)
+    # The SUBACK grants what was asked (a client cannot tell it was denied from it) ...
+    assert [int(code.value) for code in granted] == [1]  # type: ignore[union-attr]
+    # ... and the broker filters on delivery: nothing on the denied topic ever arrives.
+    assert delivered == []
