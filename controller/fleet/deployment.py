@@ -294,6 +294,11 @@ class DeploymentManager:
             verified_s=self._clock(),
         )
 
+    def refuse_unread(self, data: bytes, reason: str) -> None:
+        """Answer a deployment "busy" without checking it (a burst pushed it out)."""
+        self.counters.received += 1
+        self._reject(hashlib.sha256(data).hexdigest(), None, "busy", reason)
+
     def _busy_reason(self) -> str:
         if self._active is not None:
             done = self._active.clean_ticks

@@ -46,6 +46,10 @@ STATUS_LOST = "lost"
 ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
+#: Deployments a robot holds received and not yet checked (each is up to the broker's
+#: message size limit); a burst beyond it answers the oldest "busy" without reading it.
+DEPLOY_INBOX = 16
+
 class MqttConfigError(NomadLearnError):
     """The MQTT settings are unusable (bad URL, credentials on the command line, ...)."""
 
@@ -299,6 +303,9 @@ class RobotLink:
         self.stats = LinkStats()
         self._telemetry: deque[bytes] = deque()
         self._results: deque[bytes] = deque(maxlen=64)
+        # Deployments received and not yet checked (see _receive).
+        self._inbox: deque[bytes] = deque()
+        self._inbox_wake = asyncio.Event()
         self._checkpoint: bytes | None = None
         self._wake = asyncio.Event()
         self._stopping = asyncio.Event()
@@ -419,6 +426,7 @@ class RobotLink:
             log.info("MQTT connected to %s as %s", self.settings.url, self.robot_id)
             tasks = [
                 asyncio.create_task(self._receive(client)),
+                asyncio.create_task(self._check_deployments()),
                 asyncio.create_task(self._send(client, self.stats.connections)),
                 asyncio.create_task(self._stopping.wait()),
             ]
@@ -444,16 +452,37 @@ class RobotLink:
 
     async def _receive(self, client: aiomqtt.Client) -> None:
         # Iterating the messages also detects a lost connection: it raises MqttError.
+        # Messages are taken in as fast as they come and checked one by one elsewhere
+        # (_check_deployments): awaiting a check here would let the client's own bounded
+        # queue overflow in a burst and drop deployments unanswered. The inbox keeps the
+        # newest DEPLOY_INBOX; an older one pushed out is answered "busy" unread.
         async for message in client.messages:
             if not message.topic.matches(self.topics.deploy) or self.deployment is None:
                 continue
             self.stats.deploy_messages += 1
             payload = message.payload
             data = bytes(payload) if isinstance(payload, bytes | bytearray) else b""
-            try:
-                await self.deployment.submit(data)
-            except Exception:  # a bug in handling one message must not end the session
-                log.exception("deployment message could not be handled")
+            if len(self._inbox) >= DEPLOY_INBOX:
+                self.deployment.refuse_unread(
+                    self._inbox.popleft(),
+                    f"more than {DEPLOY_INBOX} deployments arrived faster than they can be "
+                    "checked; this one was not read: send it again",
+                )
+            self._inbox.append(data)
+            self._inbox_wake.set()
+
+    async def _check_deployments(self) -> None:
+        """Hand the inbox's deployments, oldest first, to the deployment manager."""
+        assert self.deployment is not None or not self._inbox
+        while True:
+            await self._inbox_wake.wait()
+            self._inbox_wake.clear()
+            while self._inbox and self.deployment is not None:
+                data = self._inbox.popleft()
+                try:
+                    await self.deployment.submit(data)
+                except Exception:  # a bug in handling one message must not end the session
+                    log.exception("deployment message could not be handled")
 
     async def _send(self, client: aiomqtt.Client, session: int) -> None:
         while True:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import math
 import stat
 from collections.abc import AsyncIterator
@@ -316,4 +317,38 @@ async def test_deployments_reach_the_robot_after_a_broker_restart(
         assert robot.link.connected, robot.link.stats
         answer = await robot.send(robot.sign(turning_policy(model, -60.0), 1))
         assert answer["status"] == "accepted", answer
+        robot.healthy()
+
+
+async def test_a_deployment_caught_in_a_burst_is_answered(
+    mosquitto: Any, keys: dict[str, Path], model: Perception, mqtt_recorder: Any
+) -> None:
+    # 300 messages in one burst with a real deployment in the middle and one at the end:
+    # the robot takes them all in, answers the ones a full inbox pushes out "busy" without
+    # reading them, and checks the rest, so every real deployment gets an answer.
+    async with running_robot(mosquitto.url, keys, model) as robot:
+        middle = robot.sign(turning_policy(model, -60.0), 1)
+        last = robot.sign(turning_policy(model, -60.0), 2)
+
+        async def burst(operator: MqttSettings) -> None:
+            rng = np.random.default_rng(3)
+            async with operator.client() as op:
+                for k in range(300):
+                    junk = rng.bytes(int(rng.integers(0, 4000)))
+                    payload = middle if k == 150 else last if k == 299 else junk
+                    await op.publish("nomad/r1/deploy", payload, qos=1)
+
+        async with mqtt_recorder(robot.operator, "nomad/r1/deploy/result") as rec:
+            await asyncio.to_thread(asyncio.run, burst(robot.operator))
+            digests = {hashlib.sha256(e).hexdigest() for e in (middle, last)}
+
+            def answered() -> set[str]:
+                return {v.get("envelope_sha256") for v in rec.values("nomad/r1/deploy/result")}
+
+            await rec.wait_for(lambda _r: digests <= answered(), timeout_s=20)
+        assert robot.manager.counters.received == 300
+        assert robot.link.stats.deploy_messages == 300
+        # Nothing was dropped unread by the client's own queue: every message was answered
+        # or is the one running now.
+        assert robot.manager.counters.by_code.get("busy", 0) > 0
         robot.healthy()
