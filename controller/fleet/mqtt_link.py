@@ -49,6 +49,8 @@ ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 #: Deployments a robot holds received and not yet checked (each is up to the broker's
 #: message size limit); a burst beyond it answers the oldest "busy" without reading it.
 DEPLOY_INBOX = 16
+#: The MQTT client's own bound on messages received and not yet taken in.
+INCOMING_QUEUE = 1024
 
 class MqttConfigError(NomadLearnError):
     """The MQTT settings are unusable (bad URL, credentials on the command line, ...)."""
@@ -413,9 +415,13 @@ class RobotLink:
 
     async def _session(self) -> None:
         will = aiomqtt.Will(self.topics.status, pack(STATUS_LOST), qos=1, retain=True)
-        # A robot only receives deployments, one at a time: a bounded queue keeps a flood
-        # of them from growing the robot's memory.
-        client = self.settings.client(identifier=self._identifier, will=will, max_incoming=16)
+        # The client's queue only has to hold what one read of the socket brings in a
+        # burst (_receive empties it into the inbox at once): a read holds many small
+        # messages but few large ones, so this bound costs little memory, and a burst
+        # of small ones is taken in whole rather than dropped unanswered.
+        client = self.settings.client(
+            identifier=self._identifier, will=will, max_incoming=INCOMING_QUEUE
+        )
         async with client:
             await client.publish(self.topics.status, pack(STATUS_ONLINE), qos=1, retain=True)
             if self.deployment is not None:
