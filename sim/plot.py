@@ -69,6 +69,50 @@ def _xyh(p: Any) -> tuple[float, float, float]:
     return float(x), float(y), float(rest[0]) if rest else 0.0
 
 
+#: The end pose's colour (red marks contacts), and the other trajectories' colours.
+END_COLOUR = "tab:purple"
+OTHER_COLOURS = ("tab:orange", "tab:olive", "tab:cyan")
+#: Ticks between the arrows that show which way the robot drove (every 30 s of robot time).
+ARROW_EVERY_TICKS = 100
+
+
+def _trajectory(
+    ax: Any, poses: Sequence[Any], label: str, colour: str, *, lw: float, alpha: float
+) -> npt.NDArray[np.float64]:
+    """Draw one trajectory, with arrows along it for the direction of travel."""
+    xyh = np.array([_xyh(p) for p in poses], dtype=float).reshape(-1, 3)
+    if not len(xyh):
+        return xyh
+    # A relocation (a new episode's start) is a jump, not a path: break the line.
+    jumps = np.hypot(*np.diff(xyh[:, :2], axis=0).T) > JUMP_M
+    pieces = np.split(xyh[:, :2], np.flatnonzero(jumps) + 1)
+    for i, piece in enumerate(pieces):
+        ax.plot(
+            piece[:, 0],
+            piece[:, 1],
+            "-",
+            color=colour,
+            lw=lw,
+            alpha=alpha,
+            label=label if i == 0 else None,
+        )
+    marks = xyh[ARROW_EVERY_TICKS // 2 :: ARROW_EVERY_TICKS]
+    if len(marks):
+        ax.quiver(
+            marks[:, 0],
+            marks[:, 1],
+            np.cos(marks[:, 2]),
+            np.sin(marks[:, 2]),
+            color=colour,
+            alpha=alpha,
+            angles="xy",
+            scale_units="xy",
+            scale=1 / 0.25,  # 25 cm arrows
+            width=0.004,
+        )
+    return xyh
+
+
 def plot_run(
     map_spec: MapSpec,
     poses: Sequence[Any],
@@ -77,6 +121,8 @@ def plot_run(
     title: str | None = None,
     *,
     contacts: Sequence[tuple[float, float]] = (),
+    label: str = "trajectory",
+    others: Sequence[tuple[str, Sequence[Any]]] = (),
     dpi: int = 120,
 ) -> Path:
     """Write a PNG of a run.
@@ -90,6 +136,9 @@ def plot_run(
         path: the PNG to write (parent folders are created).
         title: the figure's title; default the map's name and the run's length.
         contacts: ``(x, y)`` of the robot's centre at each bumper contact, marked.
+        label: what the legend calls ``poses``' trajectory.
+        others: more trajectories drawn beneath it, each ``(label, poses)``: the same
+            policy driven another way, say.
         dpi: resolution.
 
     Returns:
@@ -120,23 +169,21 @@ def plot_run(
         if map_spec.door is not None:
             (ax_, ay_), (bx, by) = map_spec.door.a, map_spec.door.b
             ax.plot([ax_, bx], [ay_, by], ":", color="tab:green", lw=1.5, label="door")
+        for (other_label, other_poses), colour in zip(others, OTHER_COLOURS, strict=False):
+            _trajectory(ax, other_poses, other_label, colour, lw=0.8, alpha=0.6)
         if len(poses):
-            xyh = np.array([_xyh(p) for p in poses])
-            # A relocation (a new episode's start) is a jump, not a path: break the line.
-            jumps = np.hypot(*np.diff(xyh[:, :2], axis=0).T) > JUMP_M
-            pieces = np.split(xyh[:, :2], np.flatnonzero(jumps) + 1)
-            for i, piece in enumerate(pieces):
-                label = "trajectory" if i == 0 else None
-                ax.plot(piece[:, 0], piece[:, 1], "-", color="tab:blue", lw=1.0, label=label)
+            xyh = _trajectory(ax, poses, label, "tab:blue", lw=1.0, alpha=1.0)
             ax.plot(xyh[0, 0], xyh[0, 1], "o", color="tab:green", ms=5, label="start")
+            # The end pose in a colour of its own: red is the contacts' colour.
             x, y, h = xyh[-1]
-            ax.add_patch(Circle((x, y), ROBOT_RADIUS_M, fill=False, color="tab:red", lw=1.2))
+            ax.add_patch(Circle((x, y), ROBOT_RADIUS_M, fill=False, color=END_COLOUR, lw=1.2))
             ax.plot(
                 [x, x + ROBOT_RADIUS_M * math.cos(h)],
                 [y, y + ROBOT_RADIUS_M * math.sin(h)],
                 "-",
-                color="tab:red",
+                color=END_COLOUR,
                 lw=1.2,
+                label="end (body and heading)",
             )
         if len(contacts):
             cxy = np.asarray(contacts, dtype=float).reshape(-1, 2)

@@ -52,6 +52,7 @@ DEPLOY_INBOX = 16
 #: The MQTT client's own bound on messages received and not yet taken in.
 INCOMING_QUEUE = 1024
 
+
 class MqttConfigError(NomadLearnError):
     """The MQTT settings are unusable (bad URL, credentials on the command line, ...)."""
 

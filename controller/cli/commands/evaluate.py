@@ -57,12 +57,23 @@ def handler(args: argparse.Namespace) -> int:
         guard=GuardSettings() if args.guard else None,
     )
     if args.plot:
+        others: list[tuple[str, list[tuple[float, float, float]]]] = []
+        if args.guard:
+            # The picture puts the guarded drive over the policy alone, from the same
+            # start and noise, so what the guard changed can be seen.
+            alone: list[tuple[float, float, float]] = []
+            evaluate_policy(
+                pf, spec, minutes=float(args.minutes), seed=int(args.seed), record=alone
+            )
+            others.append(("policy alone", alone))
         plot_run(
             spec,
             poses,
             hits[::3],
             args.plot,
             contacts=res.contacts,
+            label="with the guard" if args.guard else "trajectory",
+            others=others,
             title=f"{pf.task} policy {pf.policy_id} in {spec.name}: "
             f"{100 * res.fraction_ok:.1f} % clean, {res.collisions} collisions",
         )

@@ -35,3 +35,15 @@ def test_evaluate_and_a_fast_twin_run_report_the_same_drive(
     else:
         assert evaluated["contacts"] and evaluated["backoffs"] > 0
         assert evaluated["guard_turns"] == evaluated["guard_stops"] == 0
+
+
+def test_a_guarded_evaluation_draws_the_policy_alone_beneath(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    policy = tmp_path / "policy.msgpack"
+    policy.write_bytes(turning_policy(perception_model(), 0.0))
+    picture = tmp_path / "run.png"
+    argv = ["evaluate", "--policy", str(policy), "--map", "test", "--minutes", "1"]
+    assert main([*argv, "--guard", "--plot", str(picture), "--json"]) == 0
+    guarded = json.loads(capsys.readouterr().out)
+    assert guarded["guarded"] and picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
