@@ -298,6 +298,8 @@ class LearnerBase:
                 "seed": self.seed,
                 "method": self.method,
                 "map": self.map_spec.name,
+                # What a resumed run needs to go on as this one would have.
+                "max_robot_s": self.settings.cycle.max_robot_s,
                 "ticks": self.ticks,
                 "robot_time_s": self.robot_time_s,
                 "converged": self.converged,

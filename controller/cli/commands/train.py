@@ -19,9 +19,10 @@ from controller.cli.learner_flags import (
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS, Method, Task
 from controller.perception.model import Perception
-from controller.policy.file import CHECKPOINT, POLICY, PolicyFileError, load_policy
+from controller.policy.file import CHECKPOINT, POLICY, PolicyFile, PolicyFileError, load_policy
 from controller.runtime.training import run_learning
 from drivers.errors import NomadLearnError
+from sim.maps import load_map
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +30,10 @@ log = logging.getLogger(__name__)
 # called (.<name>.<random>.tmp) when a kill comes between the write and the rename.
 RUN_FILES = (CHECKPOINT, POLICY)
 TEMP_GLOBS = tuple(f".{name}.*.tmp" for name in RUN_FILES)
+
+
+#: The robot-time cap of a new run, in minutes (the method's).
+DEFAULT_MAX_MINUTES = 300.0
 
 
 class RunFolderError(NomadLearnError):
@@ -40,10 +45,23 @@ def register(subparsers: Any) -> None:
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "train", help="learn wall following or door traversal on the twin"
     )
-    parser.add_argument("--task", choices=TASKS, default=Task.WALL_FOLLOWING, help="behaviour")
-    parser.add_argument("--method", choices=METHODS, default=Method.RLGA, help="learner")
     parser.add_argument(
-        "--map", default=None, metavar="M", help="training map (default: the task's own)"
+        "--task",
+        choices=TASKS,
+        default=None,
+        help=f"behaviour (default: {Task.WALL_FOLLOWING}, or a resumed run's)",
+    )
+    parser.add_argument(
+        "--method",
+        choices=METHODS,
+        default=None,
+        help=f"learner (default: {Method.RLGA}, or a resumed run's)",
+    )
+    parser.add_argument(
+        "--map",
+        default=None,
+        metavar="M",
+        help="training map (default: the task's own, or a resumed run's)",
     )
     parser.add_argument(
         "--seed", type=arguments.seed, default=0, metavar="N", help="seed of the run"
@@ -54,9 +72,10 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--max-minutes",
         type=arguments.robot_minutes,
-        default=300.0,
+        default=None,
         metavar="M",
-        help="robot-time cap; a capped run is reported as not converged",
+        help=f"robot-time cap; a capped run is reported as not converged (default: "
+        f"{DEFAULT_MAX_MINUTES:g}, or a resumed run's)",
     )
     parser.add_argument(
         "--resume", default=None, metavar="DIR", help="continue a killed run from DIR"
@@ -124,9 +143,60 @@ def _clear_run_folder(out_dir: Path, replaced: list[str]) -> None:
             log.info("removed %s, left by a write that was interrupted", tmp)
 
 
+def _from_checkpoint(
+    given: Any, kept: Any, flag: str, ckpt: Path, *, same: bool | None = None
+) -> Any:
+    """A setting of a resumed run: the checkpoint's, and a flag may only repeat it.
+
+    Raises:
+        PolicyFileError: the flag names something else than the checkpoint holds.
+    """
+    if given is None or kept is None:
+        return kept if given is None else given
+    if not (given == kept if same is None else same):
+        raise PolicyFileError(
+            f"{ckpt}: the checkpoint's run has {flag} {kept}, not {given}: leave {flag} out "
+            "to resume it as it was"
+        )
+    return kept
+
+
+def _resolve(args: argparse.Namespace, resume: PolicyFile | None, ckpt: Path) -> None:
+    """Fill ``args`` in: a resumed run's task, method, map and cap come from its checkpoint
+    (``--max-minutes`` may set a new cap), a new run's from the defaults."""
+    if resume is None:
+        args.task = args.task or Task.WALL_FOLLOWING
+        args.method = args.method or Method.RLGA
+        args.max_minutes = args.max_minutes or DEFAULT_MAX_MINUTES
+        return
+    prov = resume.provenance
+    args.task = _from_checkpoint(args.task, resume.task, "--task", ckpt)
+    args.method = _from_checkpoint(args.method, prov.get("method"), "--method", ckpt)
+    if args.map is not None:
+        # A map file's name is its "name" field, which the checkpoint records.
+        _from_checkpoint(
+            args.map,
+            prov.get("map"),
+            "--map",
+            ckpt,
+            same=load_map(args.map).name == prov.get("map"),
+        )
+    else:
+        args.map = prov.get("map")
+    if args.max_minutes is None:
+        # The cap is a budget, not part of what was learnt: a resumed run keeps its own
+        # unless --max-minutes gives it a new one (to go on past it, say).
+        kept_s = prov.get("max_robot_s")
+        args.max_minutes = DEFAULT_MAX_MINUTES if kept_s is None else float(kept_s) / 60.0
+
+
 def handler(args: argparse.Namespace) -> int:
     """Train and print the summary."""
     resume = None
+    ckpt = Path(args.resume or ".") / CHECKPOINT
+    if args.resume:
+        resume = load_policy(ckpt)
+    _resolve(args, resume, ckpt)
     out_dir = args.out
     if out_dir is None and args.resume is None:
         out_dir = f"runs/{args.task}-{args.method}-{args.seed}"
@@ -135,14 +205,6 @@ def handler(args: argparse.Namespace) -> int:
         out_dir or args.resume, "--out" if out_dir else "--resume"
     )
     replaced = _check_run_folder(out_path, args)
-    if args.resume:
-        ckpt = Path(args.resume) / CHECKPOINT
-        resume = load_policy(ckpt, expect_task=args.task)
-        prov = resume.provenance
-        if prov.get("method") != args.method:
-            raise PolicyFileError(
-                f"{ckpt}: checkpoint of method {prov.get('method')!r}, not {args.method!r}"
-            )
     seed = int(resume.provenance.get("seed", args.seed)) if resume else int(args.seed)
     perception = None
     if resume is not None:

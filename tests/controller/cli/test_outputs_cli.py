@@ -51,8 +51,8 @@ def test_train_resumes_its_own_folder_and_force_replaces_a_run(
 ) -> None:
     run = tmp_path / "run"
     assert _train(run, "--seed", "3") == 0
-    assert main(["train", "--resume", str(run), "--max-minutes", "0.01", "--quiet"]) == 0
-    assert main(["train", "--resume", str(run), "--out", str(run), "--max-minutes", "0.02"]) == 0
+    assert main(["train", "--resume", str(run), "--quiet"]) == 0
+    assert main(["train", "--resume", str(run), "--out", str(run), "--quiet"]) == 0
     assert _train(run, "--seed", "4", "--force") == 0
     assert load_policy(run / POLICY).provenance["seed"] == 4
     assert load_policy(run / CHECKPOINT).provenance["seed"] == 4
@@ -80,7 +80,7 @@ def test_train_removes_the_temp_files_a_kill_left(
     unrelated = run / "notes.tmp"
     unrelated.write_text("mine")
     with caplog.at_level(logging.INFO, logger="controller.cli"):
-        assert main(["train", "--resume", str(run), "--max-minutes", "0.01", "--quiet"]) == 0
+        assert main(["train", "--resume", str(run), "--quiet"]) == 0
     assert not any(tmp.exists() for tmp in left) and unrelated.exists()
     assert all(f"removed {tmp}" in caplog.text for tmp in left), caplog.text
     # A --force run clears them too.
@@ -163,3 +163,26 @@ def test_the_plot_formats_are_ones_matplotlib_writes() -> None:
         assert set(PLOT_FORMATS) <= set(fig.canvas.get_supported_filetypes())
     finally:
         plt.close(fig)
+
+
+def test_resume_takes_the_run_from_its_checkpoint_and_refuses_a_contradiction(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "ttd"
+    assert _train(run, "--method", "ttd", "--map", "training-joined") == 0
+    # The README's own form: --resume alone, for a run of another method and map.
+    capsys.readouterr()
+    assert main(["train", "--resume", str(run), "--quiet", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["method"] == "ttd"
+    assert load_policy(run / CHECKPOINT).provenance["map"] == "training-joined"
+    for flag, value in (
+        ("--method", "rlga"),
+        ("--task", "door-traversal"),
+        ("--map", "training"),
+    ):
+        assert main(["train", "--resume", str(run), flag, value, "--quiet"]) == 2
+        line = _one_error_line(capsys)
+        assert flag in line and "leave" in line
+    # Repeating what the checkpoint holds is no contradiction.
+    assert main(["train", "--resume", str(run), "--method", "ttd", "--quiet"]) == 0

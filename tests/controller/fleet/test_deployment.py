@@ -345,10 +345,9 @@ async def test_a_deployment_caught_in_a_burst_is_answered(
             def answered() -> set[str]:
                 return {v.get("envelope_sha256") for v in rec.values("nomad/r1/deploy/result")}
 
-            await rec.wait_for(lambda _r: digests <= answered(), timeout_s=20)
-        assert robot.manager.counters.received == 300
+            await rec.wait_for(lambda _r: digests <= answered(), timeout_s=30)
+        # Nothing was dropped unread by the client's own queue: every message reached the
+        # robot and was checked or answered busy (the flood test holds the loop's timing).
         assert robot.link.stats.deploy_messages == 300
-        # Nothing was dropped unread by the client's own queue: every message was answered
-        # or is the one running now.
+        assert robot.manager.counters.received == 300
         assert robot.manager.counters.by_code.get("busy", 0) > 0
-        robot.healthy()

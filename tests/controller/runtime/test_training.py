@@ -113,10 +113,9 @@ def test_resume_after_kill_via_cli(tmp_path: Path) -> None:
             "-m",
             "controller.cli.main",
             "train",
+            # Everything else (task, method, map, cap) comes from the checkpoint.
             "--resume",
             str(out),
-            "--max-minutes",
-            str(t_killed / 60 + 3),
             "--json",
             "--quiet",
         ],
