@@ -8,7 +8,7 @@ from typing import Any
 from controller.cli import arguments
 from controller.cli.learner_flags import add_learner_flags
 from controller.cli.learning_bench import bench_learning_command
-from controller.names import TASKS, Task
+from controller.names import METHODS, TASKS, Task
 
 
 def register(subparsers: Any) -> None:
@@ -36,7 +36,7 @@ def register(subparsers: Any) -> None:
         "--methods",
         default="rlga,ttd",
         metavar="LIST",
-        help="comma list of rlga, ttd, rlga-no-markov, rlga-no-qbias, rlga-no-ga",
+        help=f"comma list of {', '.join(METHODS)}",
     )
     parser.add_argument(
         "--workers", type=arguments.positive_int, default=1, metavar="W", help="processes"
