@@ -83,5 +83,6 @@ def check_handler(args: argparse.Namespace) -> int:
 
 def fit_handler(args: argparse.Namespace) -> int:
     """Fit a perception model."""
-
+    # Before the fit: minutes of scans must not end in a file that cannot be written.
+    arguments.check_output_file(args.out, "--out")
     return fit_command(args)

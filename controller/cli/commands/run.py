@@ -163,6 +163,9 @@ def check_run_args(config: Config, args: argparse.Namespace) -> None:
         raise ConfigError("--fast is for the twin only: a real robot lives in real time")
     if args.record and config.driver.kind != "sim":
         raise ConfigError("--record is for the twin only")
+    if args.record:
+        # Before the run: its record must not be lost to a path that cannot be written.
+        arguments.check_output_file(args.record, "--record")
     if args.learn:
         if config.learn.task is None:
             raise ConfigError("--learn needs a task: --task or [learn] task")

@@ -186,3 +186,21 @@ def test_resume_takes_the_run_from_its_checkpoint_and_refuses_a_contradiction(
         assert flag in line and "leave" in line
     # Repeating what the checkpoint holds is no contradiction.
     assert main(["train", "--resume", str(run), "--method", "ttd", "--quiet"]) == 0
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["perception", "fit", "--ticks", "100000"],
+        ["run", "--driver", "sim", "--fast", "--ticks", "100000", "--policy", "missing.msgpack"],
+    ],
+)
+def test_an_output_under_a_file_is_refused_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list[str]
+) -> None:
+    in_the_way = tmp_path / "file"
+    in_the_way.write_text("")
+    flag = "--out" if argv[0] == "perception" else "--record"
+    assert main([*argv, flag, str(in_the_way / "out")]) == 2
+    line = _one_error_line(capsys)
+    assert flag in line and "is a file, not a folder" in line
