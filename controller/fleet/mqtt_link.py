@@ -51,6 +51,10 @@ ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 DEPLOY_INBOX = 16
 #: The MQTT client's own bound on messages received and not yet taken in.
 INCOMING_QUEUE = 1024
+#: Deployment results held for publishing before answers to junk are dropped.
+RESULTS_QUEUE = 256
+#: Refusals of a payload that is no deployment (junk): their answers may be dropped.
+UNSIGNED_CODES = frozenset({"malformed", "bad-signature"})
 
 
 class MqttConfigError(NomadLearnError):
@@ -305,7 +309,8 @@ class RobotLink:
         self.deployment = deployment
         self.stats = LinkStats()
         self._telemetry: deque[bytes] = deque()
-        self._results: deque[bytes] = deque(maxlen=64)
+        # Deployment results not yet published: (payload, junk whose answer may be dropped).
+        self._results: deque[tuple[bytes, bool]] = deque()
         # Deployments received and not yet checked (see _receive).
         self._inbox: deque[bytes] = deque()
         self._inbox_wake = asyncio.Event()
@@ -343,8 +348,20 @@ class RobotLink:
         self._wake.set()
 
     def publish_result(self, result: Mapping[str, Any]) -> None:
-        """Queue a deployment result for ``deploy/result`` (QoS 1)."""
-        self._results.append(pack(dict(result)))
+        """Queue a deployment result for ``deploy/result`` (QoS 1).
+
+        The queue is bounded by dropping, when it is full, the oldest answer to a payload
+        that is not a deployment at all (malformed, or signed by no trusted key): a flood of
+        junk must not push out an answer an operator waits for, which is never dropped.
+        """
+        if len(self._results) >= RESULTS_QUEUE:
+            # Not the first: it may be on its way to the broker (see _flush).
+            for k in range(1, len(self._results)):
+                if self._results[k][1]:
+                    del self._results[k]
+                    break
+        junk = result.get("code") in UNSIGNED_CODES
+        self._results.append((pack(dict(result)), junk))
         self._wake.set()
 
     @property
@@ -503,7 +520,8 @@ class RobotLink:
 
     async def _flush(self, client: aiomqtt.Client) -> None:
         while self._results:
-            await client.publish(self.topics.deploy_result, self._results[0], qos=1, timeout=5.0)
+            payload, _droppable = self._results[0]
+            await client.publish(self.topics.deploy_result, payload, qos=1, timeout=5.0)
             self._results.popleft()
             self.stats.results_sent += 1
         checkpoint = self._checkpoint

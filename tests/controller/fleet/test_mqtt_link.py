@@ -16,7 +16,14 @@ import aiomqtt
 import numpy as np
 import pytest
 
-from controller.fleet.mqtt_link import MqttConfigError, MqttSettings, RobotLink, pack
+from controller.fleet.mqtt_link import (
+    RESULTS_QUEUE,
+    MqttConfigError,
+    MqttSettings,
+    RobotLink,
+    pack,
+    unpack,
+)
 
 
 def record(tick: int) -> SimpleNamespace:
@@ -326,3 +333,15 @@ async def test_acl_a_denied_subscription_is_granted_but_delivers_nothing(
     assert [int(code.value) for code in granted] == [1]  # type: ignore[union-attr]
     # ... and the broker filters on delivery: nothing on the denied topic ever arrives.
     assert delivered == []
+
+
+def test_a_flood_of_junk_answers_never_pushes_out_a_real_deployment_answer() -> None:
+    link = RobotLink(MqttSettings("mqtt://127.0.0.1:1"), "r1")
+    real = {"status": "rejected", "code": "busy", "version": None, "envelope_sha256": "real"}
+    link.publish_result({"status": "rejected", "code": "malformed", "version": None})
+    link.publish_result(real)
+    for k in range(RESULTS_QUEUE * 3):
+        link.publish_result({"status": "rejected", "code": "malformed", "n": k})
+    pending = [unpack(payload) for payload, _junk in link._results]
+    assert len(pending) == RESULTS_QUEUE  # bounded by dropping the oldest junk
+    assert real in pending
