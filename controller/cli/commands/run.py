@@ -255,7 +255,7 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 max_ticks=args.ticks,
                 stop_when=stop_when,
                 link_timeout_s=config.driver.link_timeout_s,
-                step=_make_step(config, driver, learner),
+                step=_make_step(config, driver, brain),
             )
             if deployment is not None:
                 deployment.attach(loop)
@@ -355,17 +355,14 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
     return GreedyPolicy(pf), None, None
 
 
-def _make_step(config: Config, driver: Driver, learner: Any) -> TickStep:
+def _make_step(config: Config, driver: Driver, brain: Any) -> TickStep:
     """The tick's safety rules: a policy's scored by its task and guarded, as evaluate's."""
-    if learner is not None:
+    if not isinstance(brain, GreedyPolicy):
         return TickStep(can_place=driver.capabilities.place)
-    assert config.robot.policy is not None
-    pf = load_policy(config.robot.policy)
-    map_spec = _map_spec(config)
     start = driver.start if isinstance(driver, SimDriver) else Pose(0.0, 0.0, 0.0)
     return policy_step(
-        pf,
-        map_spec,
+        brain.policy_file,
+        _map_spec(config),
         start=start,
         can_place=driver.capabilities.place,
         guard=GuardSettings() if config.robot.guard else None,
@@ -378,7 +375,6 @@ def run_guard(config: Config, pf: PolicyFile) -> CollisionGuard | None:
 
 
 def _map_spec(config: Config) -> Any:
-
     return load_map(config.sim.map)
 
 
@@ -398,8 +394,9 @@ def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:
                 "running a policy (run --policy)"
             ),
         )
-    assert config.robot.policy is not None
-    running = load_policy(config.robot.policy)
+    assert config.robot.policy is not None and isinstance(brain, GreedyPolicy)
+    # The file the brain was loaded from, read once at start-up.
+    running = brain.policy_file
     # A committed deployment replaces the policy file, so a restart runs it; the version
     # recorded beside it keeps older envelopes refused across restarts.
     version = load_deployed_version(Path(config.robot.policy))
