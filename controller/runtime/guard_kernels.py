@@ -1,4 +1,4 @@
-"""Compiled per-tick kernels of the collision guard (:mod:`controller.guard`).
+"""Compiled per-tick kernels of the collision guard (:mod:`controller.runtime.guard`).
 
 The guard's check is a few hundred point-to-arc distances over the echoes of the last
 couple of dozen ticks: at that size numpy's per-call overhead, not arithmetic, sets the

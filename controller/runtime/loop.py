@@ -185,11 +185,6 @@ class ControlLoop:
     def brain(self, brain: Brain | Policy | OnlineLearner) -> None:
         self._brain = as_brain(brain)
 
-    @property
-    def guard(self) -> CollisionGuard | None:
-        """The collision guard a policy's turns pass (None: none)."""
-        return self.step.guard
-
     def request_stop(self, reason: str = "stop requested") -> None:
         """End the run after the current tick (the robot is stopped on the way out)."""
         if self._stop_requested is None:

@@ -151,18 +151,6 @@ class LoopStats:
     end_reason: str = ""
 
 
-#: One-command tuples of the turns seen so far (a table's few turn rates): a tick that
-#: only drives reuses one instead of building it again.
-_MOVES: dict[float, tuple[Command, ...]] = {}
-
-
-def _remember_move(turn_deg_s: float) -> tuple[Command, ...]:
-    move: tuple[Command, ...] = (Move(turn_deg_s),)
-    if len(_MOVES) < 256:  # a continuous policy's turns are not kept for ever
-        _MOVES[turn_deg_s] = move
-    return move
-
-
 #: The back-off from a contact that holds the robot, unless told otherwise.
 DEFAULT_BACKOFF = BackOffSettings()
 
@@ -235,11 +223,8 @@ class TickStep:
             # fast twin ticks in tens of microseconds, and this is most of them.
             decision = brain.propose(obs)
             if type(decision) is float and -MAX_TURN_DEG_S <= decision <= MAX_TURN_DEG_S:
-                move = _MOVES.get(decision)
-                if move is None:
-                    move = _remember_move(decision)
                 state, reward, stage = brain.report()
-                return TickResult(move, state, decision, reward, stage, ())
+                return TickResult((Move(decision),), state, decision, reward, stage, ())
             return self._proposed(decision, obs, brain, tick)
         commands: list[Command] = []
         events: list[Event] = []
