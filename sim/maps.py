@@ -7,6 +7,15 @@ A map is a JSON object (docs/architecture.md, "Map files")::
      "starts": [[x, y, heading_deg], ...],
      "door": {"a": [x, y], "b": [x, y]}}
 
+or a world of several rooms, each a built-in map's name or a map object of its own::
+
+    {"name": "rooms", "rooms": ["training", {"name": "hall", "walls": ..., "starts": ...}]}
+
+A world's rooms are laid out side by side along +x, far enough apart that no sonar sees
+from one into the next (:data:`ROOM_GAP_M`): one twin, one wall set, and a start in any
+room, so a learner's relocations (a new start, a window segment) move it between rooms.
+Each room is checked as a map of its own; a world has no door.
+
 Metres and degrees (counter-clockwise from +x). ``door`` is optional. Every problem in a
 file is reported as a :class:`MapError` that names the field, so a user can fix it
 without reading a traceback. The file's size, the number of walls and starts, and the
@@ -28,15 +37,28 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from drivers.base import ROBOT_RADIUS_M
+from drivers.base import ROBOT_RADIUS_M, SONAR_MAX_M
 from drivers.errors import NomadLearnError
 
-BUILTIN_MAPS = ("training", "test", "corridor", "door", "room", "training-joined")
+BUILTIN_MAPS = (
+    "training",
+    "test",
+    "corridor",
+    "door",
+    "room",
+    "training-joined",
+    "training-rooms",
+)
 
 # A start closer than this to a wall would overlap the body (radius plus a hair, so a
 # start pressed against a wall is refused rather than counted as a collision at t=0).
 START_CLEARANCE_M = ROBOT_RADIUS_M + 0.01
 _KEYS = ("name", "walls", "starts", "door")
+_WORLD_KEYS = ("name", "rooms")
+#: Free floor between a world's rooms: more than a sonar's reach, so no echo crosses.
+ROOM_GAP_M = SONAR_MAX_M + 1.0
+# A world of more rooms than this is a wrong file (each is a whole room to check).
+MAX_ROOMS = 32
 # Coordinates beyond this are a unit mistake (millimetres?), not a building.
 _MAX_ABS = 10_000.0
 # A building's map is a few kilobytes and a few hundred walls; far more is a wrong file, and
@@ -161,6 +183,8 @@ def parse_map(data: object, source: str = "map") -> MapSpec:
     """
     if not isinstance(data, dict):
         raise MapError(f"{source}: a map must be a JSON object, got {_kind(data)}")
+    if "rooms" in data:
+        return _parse_world(data, source)
     for key in data:
         if key not in _KEYS:
             raise MapError(f"{source}: unknown key {key!r} (allowed: {', '.join(_KEYS)})")
@@ -240,6 +264,60 @@ def parse_map(data: object, source: str = "map") -> MapSpec:
                     f"x {xmin}..{xmax}, y {ymin}..{ymax}"
                 )
     return MapSpec(name=name, walls=walls, starts=tuple(starts), door=door)
+
+
+def _parse_world(data: dict[str, Any], source: str) -> MapSpec:
+    """A world: its rooms checked one by one, then laid out side by side along +x."""
+    for key in data:
+        if key not in _WORLD_KEYS:
+            raise MapError(
+                f"{source}: unknown key {key!r} in a world (allowed: {', '.join(_WORLD_KEYS)})"
+            )
+    name = data.get("name")
+    if not isinstance(name, str) or not name.strip():
+        raise MapError(f"{source}: 'name' must be a non-empty string, got {_kind(name)}")
+    raw_rooms = data["rooms"]
+    if not isinstance(raw_rooms, list) or not raw_rooms:
+        raise MapError(f"{source}: 'rooms' must be a non-empty list of map names or map objects")
+    if len(raw_rooms) > MAX_ROOMS:
+        raise MapError(f"{source}: 'rooms' has {len(raw_rooms)} rooms, more than {MAX_ROOMS}")
+    rooms: list[MapSpec] = []
+    for i, raw in enumerate(raw_rooms):
+        where = f"{source}: rooms[{i}]"
+        if isinstance(raw, str):
+            if raw not in BUILTIN_MAPS:
+                raise MapError(
+                    f"{where}: {raw!r} is not a built-in map ({', '.join(BUILTIN_MAPS)}); "
+                    "give other rooms as map objects"
+                )
+            room = load_map(raw)
+        elif isinstance(raw, dict):
+            if "rooms" in raw:
+                raise MapError(f"{where}: a room cannot be a world itself")
+            room = parse_map(raw, where)
+        else:
+            raise MapError(f"{where}: a room is a built-in map's name or a map object")
+        if room.door is not None:
+            raise MapError(f"{where}: a world's rooms have no door (door traversal uses one map)")
+        rooms.append(room)
+    walls: list[npt.NDArray[np.float64]] = []
+    starts: list[tuple[float, float, float]] = []
+    x_next = 0.0
+    for room in rooms:
+        xmin, _, xmax, _ = room.bounds
+        dx = x_next - xmin
+        shifted = room.walls.copy()
+        shifted[:, [0, 2]] += dx
+        walls.append(shifted)
+        starts.extend((x + dx, y, h) for x, y, h in room.starts)
+        x_next = xmax + dx + ROOM_GAP_M
+    all_walls = np.concatenate(walls)
+    if len(all_walls) > MAX_WALLS:
+        raise MapError(f"{source}: the rooms have {len(all_walls)} walls, more than {MAX_WALLS}")
+    if len(starts) > MAX_STARTS:
+        raise MapError(f"{source}: the rooms have {len(starts)} starts, more than {MAX_STARTS}")
+    all_walls.setflags(write=False)
+    return MapSpec(name=name, walls=all_walls, starts=tuple(starts), door=None)
 
 
 def nearest_wall(walls: npt.NDArray[np.float64], x: float, y: float) -> tuple[float, int]:

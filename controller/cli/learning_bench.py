@@ -54,11 +54,17 @@ def _perception(path: str) -> Perception:
     return Perception.load(path)
 
 
-Job = tuple[str, str, int, float, str | None, int, str | None, LearnerSettings | None]
+Job = tuple[
+    str, str, int, float, str | None, int, str | None, LearnerSettings | None, tuple[str, ...]
+]
+
+#: A policy meets the competence bar in a room: 10 minutes with no contact and at least
+#: this share of clean ticks.
+BAR_CLEAN = 0.95
 
 
 def _job(job: Job) -> dict[str, Any]:
-    task, method, seed, max_minutes, perception_path, redrives, map_name, settings = job
+    task, method, seed, max_minutes, perception_path, redrives, map_name, settings, rooms = job
     # One core per worker: numpy's own threads would fight the other worker.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     # The drives' bumper and back-off notices are a robot's news; across hundreds of
@@ -82,7 +88,16 @@ def _job(job: Job) -> dict[str, Any]:
     out["test"] = None
     out["test_guarded"] = None
     out["redrive"] = None
+    out["rooms"] = {}
     if res.converged and pf is not None:
+        for room in rooms:
+            spec = load_map(room)
+            out["rooms"][room] = {
+                "alone": asdict(evaluate_policy(pf, spec, minutes=10.0, seed=seed)),
+                "guarded": asdict(
+                    evaluate_policy(pf, spec, minutes=10.0, seed=seed, guard=GuardSettings())
+                ),
+            }
         test_map = load_map(default_test_map(task))
         ev = evaluate_policy(pf, test_map, minutes=10.0, seed=seed)
         out["test"] = asdict(ev)
@@ -113,6 +128,31 @@ def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
         f"{prefix}_fraction_ok_min": min(t["fraction_ok"] for t in drives) if drives else None,
         f"{prefix}_collisions_total": sum(t["collisions"] for t in drives) if drives else None,
         f"{prefix}_runs_with_collision": sum(1 for t in drives if t["collisions"] > 0),
+    }
+
+
+def _room_stats(drives: list[dict[str, Any]]) -> dict[str, Any]:
+    """A room's drives of the converged policies: how many meet the bar, and how they fail."""
+    return {
+        "drives": len(drives),
+        "meeting_bar": sum(
+            1 for d in drives if d["collisions"] == 0 and d["fraction_ok"] >= BAR_CLEAN
+        ),
+        "fraction_ok_mean": statistics.mean(d["fraction_ok"] for d in drives) if drives else None,
+        "fraction_ok_min": min(d["fraction_ok"] for d in drives) if drives else None,
+        "collisions_total": sum(d["collisions"] for d in drives),
+        "runs_with_collision": sum(1 for d in drives if d["collisions"] > 0),
+        "longest_negative_max": max((d.get("longest_negative", 0) for d in drives), default=0),
+    }
+
+
+def _rooms_stats(runs: list[dict[str, Any]], rooms: list[str]) -> dict[str, Any]:
+    return {
+        room: {
+            how: _room_stats([r["rooms"][room][how] for r in runs if room in r.get("rooms", {})])
+            for how in ("alone", "guarded")
+        }
+        for room in rooms
     }
 
 
@@ -219,6 +259,34 @@ def markdown(result: dict[str, Any]) -> str:
             f" | {_count(st.get('test_backoffs_total'), st.get('test_runs_stuck'), 'stuck')}"
             f" | {guard} | {redrive} | {ptxt} |"
         )
+    if result.get("rooms"):
+        lines += [
+            "",
+            f"Converged policies driven 10 minutes in each room, alone and with the guard: "
+            f"runs meeting the bar (no contact, at least {100 * BAR_CLEAN:.0f} % clean ticks), "
+            "clean ticks (mean / min), contacts (runs with one), and the longest stretch of "
+            "negative ticks in a row (a lost wall).",
+            "",
+            "| method | room | alone: meeting the bar | clean | contacts | longest negative "
+            "| guarded: meeting the bar | clean | contacts | longest negative |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for name, st in result["methods"].items():
+            for room, by in st.get("rooms", {}).items():
+                cells = []
+                for how in ("alone", "guarded"):
+                    r = by[how]
+                    if not r["drives"]:
+                        cells.append("- | - | - | -")
+                        continue
+                    cells.append(
+                        f"{r['meeting_bar']} of {r['drives']}"
+                        f" | {100 * r['fraction_ok_mean']:.1f} %"
+                        f" / {100 * r['fraction_ok_min']:.1f} %"
+                        f" | {r['collisions_total']} ({r['runs_with_collision']})"
+                        f" | {r['longest_negative_max']}"
+                    )
+                lines.append(f"| {name} | {room} | {cells[0]} | {cells[1]} |")
     if result.get("speedup_mean") is not None:
         lines += [
             "",
@@ -313,8 +381,11 @@ def bench_learning_command(args: argparse.Namespace) -> int:
     actions = actions_from_flags(args)
     settings = learner_settings_from_flags(args, actions)
     cap = float(args.max_minutes)
+    rooms = [r.strip() for r in (args.test_maps or "").split(",") if r.strip()]
+    for room in rooms:
+        load_map(room)  # a bad name or file stops the bench before any run
     jobs: list[Job] = [
-        (args.task, m, s, cap, args.perception, args.redrives, args.map, settings)
+        (args.task, m, s, cap, args.perception, args.redrives, args.map, settings, tuple(rooms))
         for m in methods
         for s in seeds
     ]
@@ -364,7 +435,10 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         "adopt_at_progress": settings.cycle.adopt_at_progress,
         "progress_m": settings.cycle.progress_m,
         "methods": {m: _stats(rs) for m, rs in by_method.items()},
+        "rooms": rooms,
     }
+    for m, rs in by_method.items():
+        result["methods"][m]["rooms"] = _rooms_stats(rs, rooms)
     r_mean = result["methods"].get(Method.RLGA, {}).get("mean_learning_time_s")
     t_mean = result["methods"].get(Method.TTD, {}).get("mean_learning_time_s")
     result["speedup_mean"] = t_mean / r_mean if r_mean and t_mean else None
@@ -384,6 +458,7 @@ def bench_learning_command(args: argparse.Namespace) -> int:
                     "test_guarded",
                     "window_start",
                     "redrive",
+                    "rooms",
                 )
             }
             for r in rs

@@ -103,6 +103,8 @@ class EvalResult:
         collisions: contact onsets counted by the twin.
         fraction_ok: share of ticks without negative reinforcement.
         longest_run: longest stretch without a failure, ticks.
+        longest_negative: longest stretch of negative ticks in a row (failures or not):
+            how long the robot was lost at worst.
         policy_id: the policy's id.
         backoffs: times a contact held the robot and it was backed away from it.
         stuck_ticks: ticks left when the robot could not be backed free (boxed in, or
@@ -123,6 +125,7 @@ class EvalResult:
     fraction_ok: float
     longest_run: int
     policy_id: str
+    longest_negative: int = 0
     backoffs: int = 0
     stuck_ticks: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
@@ -208,6 +211,7 @@ def evaluate_policy(
         collisions=int(drv.twin.collisions),
         fraction_ok=1.0 - score.negative / n,
         longest_run=score.longest_run,
+        longest_negative=score.longest_negative,
         policy_id=pf.policy_id,
         backoffs=stats.backoffs,
         stuck_ticks=stuck,

@@ -27,6 +27,10 @@ class TaskScore:
         failures: times the failure rule fired.
         successes: episodes that ended well (a door crossed and left behind).
         longest_run: the longest stretch of ticks without a failure.
+        longest_negative: the longest stretch of ticks with a negative reinforcement in a
+            row, counted across failures: a robot that lost its wall and circles open floor
+            shows here as a stretch as long as its circling, where one that finds its wall
+            again shows a few seconds.
         contacts: the robot's centre ``(x, y)``, in metres, at each tick a bumper closed
             after a tick it was open: the places a policy meets walls.
     """
@@ -37,8 +41,10 @@ class TaskScore:
     failures: int = 0
     successes: int = 0
     longest_run: int = 0
+    longest_negative: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
     _run: int = 0
+    _negative_run: int = 0
     _was_bumped: bool = False
 
     def reset(self, pose: Pose) -> None:
@@ -56,6 +62,10 @@ class TaskScore:
         self.ticks += 1
         if out.reward < 0:
             self.negative += 1
+            self._negative_run += 1
+            self.longest_negative = max(self.longest_negative, self._negative_run)
+        else:
+            self._negative_run = 0
         if out.failed:
             self.failures += 1
             self.longest_run = max(self.longest_run, self._run)

@@ -5,19 +5,23 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.base import ROBOT_RADIUS_M
+from drivers.base import ROBOT_RADIUS_M, SONAR_MAX_M
 from drivers.errors import NomadLearnError
 from sim.maps import (
     BUILTIN_MAPS,
     MAX_FILE_BYTES,
+    MAX_ROOMS,
     MAX_WALLS,
+    ROOM_GAP_M,
     MapError,
     load_map,
     nearest_wall,
@@ -241,10 +245,19 @@ def test_headings_are_normalised_to_one_turn(given_deg: float, kept_deg: float) 
     assert spec.starts[0][2] == kept_deg
 
 
+def _builtin_json(name: str) -> dict[str, Any]:
+    text = (Path(__file__).parents[2] / "sim" / "maps" / f"{name}.json").read_text()
+    data: dict[str, Any] = json.loads(text)
+    return data
+
+
+ROOMS = [name for name in BUILTIN_MAPS if "rooms" not in _builtin_json(name)]
+
+
 def test_builtin_headings_are_unchanged() -> None:
     # Normalising must not move a built-in start (the measured results start from them).
-    for name in BUILTIN_MAPS:
-        text = json.loads((Path(__file__).parents[2] / "sim" / "maps" / f"{name}.json").read_text())
+    for name in ROOMS:
+        text = _builtin_json(name)
         assert [s[2] for s in load_map(name).starts] == [float(s[2]) for s in text["starts"]]
 
 
@@ -312,10 +325,56 @@ def test_rooms_of_the_outline_are_floor() -> None:
 
 
 def test_only_the_training_box_is_an_obstacle_in_the_builtins() -> None:
-    found = {
-        name: [loop.walls for loop in obstacle_loops(load_map(name).walls)] for name in BUILTIN_MAPS
-    }
-    assert found == {name: [(8, 9, 10, 11)] if name == "training" else [] for name in BUILTIN_MAPS}
+    found = {name: [loop.walls for loop in obstacle_loops(load_map(name).walls)] for name in ROOMS}
+    assert found == {name: [(8, 9, 10, 11)] if name == "training" else [] for name in ROOMS}
+
+
+def test_a_world_lays_its_rooms_side_by_side_out_of_sonar_reach() -> None:
+    other = _room(start=(2.0, 3.0))
+    world = parse_map({"name": "w", "rooms": ["training", other]})
+    training = load_map("training")
+    n = len(training.walls)
+    assert world.name == "w" and world.door is None
+    assert np.array_equal(world.walls[:n], training.walls)
+    assert world.starts[: len(training.starts)] == training.starts
+    # The second room starts a sonar's reach and more beyond the first one's east wall.
+    shift = training.bounds[2] + ROOM_GAP_M
+    assert ROOM_GAP_M > SONAR_MAX_M
+    assert np.allclose(world.walls[n:, [0, 2]], np.array(other["walls"])[:, [0, 2]] + shift)
+    assert world.starts[-1] == pytest.approx((2.0 + shift, 3.0, 0.0))
+
+
+def test_the_builtin_world_holds_training_and_the_hall() -> None:
+    world = load_map("training-rooms")
+    assert world.starts[: len(load_map("training").starts)] == load_map("training").starts
+    assert len(world.starts) > len(load_map("training").starts)
+
+
+@pytest.mark.parametrize(
+    ("world", "message"),
+    [
+        ({"name": "w", "rooms": []}, "'rooms' must be a non-empty list"),
+        ({"name": "w", "rooms": "training"}, "'rooms' must be a non-empty list"),
+        ({"name": "w", "rooms": ["nowhere"]}, "rooms[0]: 'nowhere' is not a built-in map"),
+        ({"name": "w", "rooms": ["door"]}, "rooms[0]: a world's rooms have no door"),
+        ({"name": "w", "rooms": [3]}, "rooms[0]: a room is a built-in map's name"),
+        ({"name": "w", "rooms": [{"name": "w", "rooms": ["room"]}]}, "cannot be a world"),
+        ({"name": "w", "rooms": ["room"], "walls": []}, "unknown key 'walls' in a world"),
+        ({"rooms": ["room"]}, "'name' must be a non-empty string"),
+        (
+            {"name": "w", "rooms": ["room", _room([4, 2, 6, 2], start=(-1.0, 1.0))]},
+            "rooms[1]: starts[0] at (-1.0, 1.0) is outside",
+        ),
+        (
+            {"name": "w", "rooms": ["room", _room(*_BOX, start=(5.0, 3.0))]},
+            "rooms[1]: starts[0] at (5.0, 3.0) is inside the closed loop",
+        ),
+        ({"name": "w", "rooms": ["room"] * (MAX_ROOMS + 1)}, "more than"),
+    ],
+)
+def test_a_bad_world_names_its_room(world: dict[str, Any], message: str) -> None:
+    with pytest.raises(MapError, match=re.escape(message)):
+        parse_map(world, "w.json")
 
 
 _coord = st.floats(-2, 12, allow_nan=False).map(lambda v: round(v, 1))

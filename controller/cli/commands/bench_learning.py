@@ -61,6 +61,14 @@ def register(subparsers: Any) -> None:
         help="training map for every run, built-in name or file (default: the task's); "
         "policies are still scored in the task's test map",
     )
+    parser.add_argument(
+        "--test-maps",
+        default=None,
+        metavar="LIST",
+        help="comma list of maps (built-in names or files) each converged policy is also "
+        "driven in for 10 minutes, alone and with the guard: runs with no contact and at "
+        "least 95 %% clean ticks, per room",
+    )
     add_learner_flags(parser)
     parser.add_argument(
         "--redrives",
