@@ -7,6 +7,9 @@ the frame, too far from the door, or no longer facing it): the door's posts come
 the map (twin) or the configuration (robot), in the odometry frame.
 
 Failure (ours): ``fail_streak`` consecutive negative reinforcements, or a bumper contact.
+With ``search_ticks`` (ours, off by default), an episode of wall following that starts with
+no wall in the band (on open floor) has that many ticks to reach the band before the streak
+counts: the learner then meets what a robot that lost its wall must do, find one.
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ class TaskSettings:
         door_far_m: too far from the door centre (before crossing).
         door_facing_deg: "not facing": bearing to the door centre beyond this.
         door_beyond_m: success: this far past the door line after crossing it.
+        search_ticks: wall following: ticks an episode that starts outside the band has to
+            reach it before negative ticks count towards a failure (0: none, the streak
+            counts from the first tick; the paper's starts are all beside a wall).
     """
 
     band_m: tuple[float, float] = (0.35, 0.75)
@@ -52,6 +58,7 @@ class TaskSettings:
     door_far_m: float = 2.0
     door_facing_deg: float = 90.0
     door_beyond_m: float = 1.0
+    search_ticks: int = 0
 
 
 def followed_wall_side(task: str) -> str | None:
@@ -187,11 +194,14 @@ class TaskMonitor:
         self.streak = 0
         self.crossed = False
         self._side = 0.0
+        self.searching = False
 
     def reset(self, pose: Pose | None = None) -> None:
         """Start a new episode at ``pose``."""
         self.streak = 0
         self.crossed = False
+        # Until the first tick in the band, an episode is searching for its wall.
+        self.searching = self.task == Task.WALL_FOLLOWING and self.settings.search_ticks > 0
         if self.door is not None and pose is not None:
             self._side = math.copysign(1.0, self.door.signed_distance(pose.x, pose.y))
 
@@ -211,7 +221,10 @@ class TaskMonitor:
             self.task, obs, door=self.door, crossed=self.crossed, settings=self.settings
         )
         self.streak = self.streak + 1 if r < 0 else 0
-        failed = obs.bumped or self.streak >= self.settings.fail_streak
+        if self.searching and r == 0:
+            self.searching = False
+        limit = self.settings.search_ticks if self.searching else self.settings.fail_streak
+        failed = obs.bumped or self.streak >= limit
         return Outcome(
             reward=r, failed=failed, succeeded=succeeded and not failed, streak=self.streak
         )

@@ -55,6 +55,15 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         "that the 2000-tick window must hold in several places (twin; default 0: one "
         "stretch, the paper's)",
     )
+    parser.add_argument(
+        "--search-ticks",
+        type=int,
+        default=None,
+        metavar="N",
+        help="wall following: an episode that starts with no wall in the band has N ticks "
+        "to reach it before negative ticks count towards a failure, so starts on open "
+        "floor teach finding a wall (default 0: none, the paper's rule)",
+    )
     kept = "; a resumed run keeps its own" if resumable else ""
     parser.add_argument(
         "--actions",
@@ -103,6 +112,13 @@ def learner_settings_from_flags(
         cycle["window_segment_ticks"] = int(args.window_segment)
     if cycle:
         base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **cycle))
+    search = args.search_ticks
+    if search is not None:
+        if search < 0:
+            raise SettingsError("--search-ticks must be 0 (off) or a number of ticks")
+        base = dataclasses.replace(
+            base, task=dataclasses.replace(base.task, search_ticks=int(search))
+        )
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     return base

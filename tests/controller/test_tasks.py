@@ -10,6 +10,7 @@ from controller.tasks import (
     DoorGeometry,
     TaskError,
     TaskMonitor,
+    TaskSettings,
     reinforcement,
     right_wall_distance_m,
 )
@@ -55,6 +56,32 @@ def test_failure_after_five_negatives_or_a_bump() -> None:
     assert not mon.step(obs(right=1.5)).failed
     assert not mon.step(obs()).failed and mon.streak == 0
     assert mon.step(obs(bump=True)).failed
+
+
+def test_an_episode_started_on_open_floor_searches_for_its_wall() -> None:
+    mon = TaskMonitor(Task.WALL_FOLLOWING, settings=TaskSettings(search_ticks=8))
+    mon.reset()
+    far = [mon.step(obs(right=1.5)) for _ in range(8)]
+    # The search may last 8 ticks, each one negative; the eighth fails it.
+    assert [o.failed for o in far] == [False] * 7 + [True]
+    assert all(o.reward == -1.0 for o in far)
+    mon.reset()
+    for _ in range(6):
+        assert not mon.step(obs(right=1.5)).failed
+    assert not mon.step(obs()).failed  # the wall found: from here the paper's rule
+    outs = [mon.step(obs(right=1.5)) for _ in range(5)]
+    assert [o.failed for o in outs] == [False] * 4 + [True]
+    mon.reset()
+    assert mon.step(obs(right=1.5, bump=True)).failed  # a contact ends a search too
+
+
+def test_no_search_by_default_nor_for_door_traversal() -> None:
+    assert TaskSettings().search_ticks == 0
+    door = DoorGeometry((0.0, 1.0), (0.0, -1.0))
+    mon = TaskMonitor(Task.DOOR_TRAVERSAL, door, TaskSettings(search_ticks=50))
+    mon.reset(Pose(-5.0, 0.0, 0.0))
+    outs = [mon.step(obs(pose=Pose(-5.0, 0.0, 0.0))) for _ in range(5)]
+    assert outs[-1].failed
 
 
 def test_door_traversal() -> None:

@@ -606,3 +606,28 @@ def test_adoption_and_progress_are_wall_following_defaults_and_flags(
     run = tmp_path / "run"
     argv = ["train", "--no-adopt-at-progress", "--progress", "1", "--out", str(run)]
     assert main([*argv, "--quiet", "--max-minutes", "1"]) == 0 and (run / CHECKPOINT).exists()
+
+
+def test_bench_refuses_a_bad_test_map_and_search_ticks_before_any_run(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from controller.cli.main import main
+
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--quiet"]
+    assert main([*bench, "--test-maps", "room,nowhere"]) == 2
+    assert "unknown map 'nowhere'" in capsys.readouterr().err
+    assert main([*bench, "--search-ticks", "-3"]) == 2
+    assert "--search-ticks" in capsys.readouterr().err
+
+
+def test_room_table_counts_the_runs_meeting_the_bar() -> None:
+    from controller.cli.learning_bench import _room_stats
+
+    def drive(clean: float, contacts: int, lost: int) -> dict[str, object]:
+        return {"fraction_ok": clean, "collisions": contacts, "longest_negative": lost}
+
+    st = _room_stats([drive(0.99, 0, 3), drive(0.94, 0, 9), drive(0.999, 1, 2), drive(1.0, 0, 0)])
+    assert st["drives"] == 4 and st["meeting_bar"] == 2
+    assert st["collisions_total"] == 1 and st["runs_with_collision"] == 1
+    assert st["longest_negative_max"] == 9
+    assert st["fraction_ok_min"] == 0.94
