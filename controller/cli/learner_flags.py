@@ -56,6 +56,12 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         "stretch, the paper's)",
     )
     parser.add_argument(
+        "--all-genes",
+        action="store_true",
+        help="RL+GA: a chromosome's genes are every state the steady vector keeps (and not "
+        "learnt), the paper's chromosome read literally, not only its local problem's",
+    )
+    parser.add_argument(
         "--search-ticks",
         type=int,
         default=None,
@@ -106,6 +112,8 @@ def learner_settings_from_flags(
         cycle["adopt_at_progress"] = bool(args.adopt_at_progress)
     if args.progress is not None:
         cycle["progress_m"] = check_progress(args.progress, "--progress")
+    if args.all_genes:
+        cycle["local_genes"] = False
     if args.window_segment:
         if args.window_segment < 0:
             raise SettingsError("--window-segment must be 0 (off) or a number of ticks")

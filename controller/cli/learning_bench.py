@@ -179,6 +179,18 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "redrive_windows": windows,
         "redrive_pass_fraction": sum(d["passed"] for d in redrives) / windows if windows else None,
         "redrive_runs_passing_half": sum(1 for d in redrives if 2 * d["passed"] >= d["windows"]),
+        **_gene_stats(runs),
+    }
+
+
+def _gene_stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Genes a generation could mutate, before and after the steady vector (RL+GA)."""
+    masks = sum(r.get("gene_masks", 0) for r in runs)
+    if not masks:
+        return {"genes_offered_mean": None, "genes_kept_mean": None}
+    return {
+        "genes_offered_mean": sum(r["candidate_genes"] for r in runs) / masks,
+        "genes_kept_mean": sum(r["kept_genes"] for r in runs) / masks,
     }
 
 
@@ -259,6 +271,17 @@ def markdown(result: dict[str, Any]) -> str:
             f" | {_count(st.get('test_backoffs_total'), st.get('test_runs_stuck'), 'stuck')}"
             f" | {guard} | {redrive} | {ptxt} |"
         )
+    genes = [
+        f"{name} {st['genes_kept_mean']:.0f} of {st['genes_offered_mean']:.0f}"
+        for name, st in result["methods"].items()
+        if st.get("genes_offered_mean")
+    ]
+    if genes:
+        lines += [
+            "",
+            "Genes a generation's chromosomes could mutate, kept by the steady vector of "
+            f"those offered (mean per generation): {'; '.join(genes)}.",
+        ]
     if result.get("rooms"):
         lines += [
             "",
@@ -459,6 +482,10 @@ def bench_learning_command(args: argparse.Namespace) -> int:
                     "window_start",
                     "redrive",
                     "rooms",
+                    "local_problems",
+                    "gene_masks",
+                    "candidate_genes",
+                    "kept_genes",
                 )
             }
             for r in rs

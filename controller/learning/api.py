@@ -186,6 +186,11 @@ class CycleSettings:
             ``max_fitness`` ticks, after which the greedy policy drives again from the
             problem's start. On by default for wall following only
             (:func:`default_settings`).
+        local_genes: a chromosome's genes are the states of its local problem (the
+            failure's last ticks and the states first met while exploring it), those the
+            steady vector keeps and not learnt (ours). False: every state the steady
+            vector keeps and not learnt, the paper's chromosome read literally, where the
+            steady vector is what keeps the search small.
     """
 
     converge_ticks: int = 2000
@@ -203,6 +208,7 @@ class CycleSettings:
     extend_pins: bool = False
     window_segment_ticks: int = 0
     adopt_at_progress: bool = False
+    local_genes: bool = True
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,9 @@ class RLGALearner(LearnerBase):
         self.problem_generations = 0
         self.local_problems = 0
         self.solved_problems = 0
+        self.gene_masks = 0
+        self.candidate_genes = 0
+        self.kept_genes = 0
         self._first = True
         self._near_key = b""
         self._near: IntArray = np.arange(self.n_states, dtype=np.int64)
@@ -174,7 +177,13 @@ class RLGALearner(LearnerBase):
             self.active = self.counts.active(self.settings.markov)
         else:
             self.active = np.ones(self.n_states, dtype=bool)
-        self.mutable = self.focus & self.active & ~self.learnt
+        local = self.focus if self.settings.cycle.local_genes else True
+        candidates = local & ~self.learnt
+        self.mutable = candidates & self.active
+        # What the steady vector does to the search: genes offered and genes kept.
+        self.gene_masks += 1
+        self.candidate_genes += int(candidates.sum())
+        self.kept_genes += int(self.mutable.sum())
 
     def _begin_exploration(self, from_index: int | None = None) -> Decision:
         self.stage = "explore"

@@ -69,6 +69,11 @@ class RunResult:
     policy: str | None = None
     local_problems: int = 0
     solved_problems: int = 0
+    #: RL+GA: the genes a generation's chromosomes could mutate before and after the
+    #: steady vector, summed over generations, and how many generations.
+    gene_masks: int = 0
+    candidate_genes: int = 0
+    kept_genes: int = 0
     failures: list[tuple[float, int]] = field(default_factory=list)
     policy_file: PolicyFile | None = None
     window_start: tuple[float, float, float] | None = None
@@ -233,6 +238,9 @@ def run_learning(
         policy=policy_path,
         local_problems=int(getattr(learner, "local_problems", 0)),
         solved_problems=int(getattr(learner, "solved_problems", 0)),
+        gene_masks=int(getattr(learner, "gene_masks", 0)),
+        candidate_genes=int(getattr(learner, "candidate_genes", 0)),
+        kept_genes=int(getattr(learner, "kept_genes", 0)),
         failures=[(f.robot_time_s, f.run_ticks) for f in learner.failures if f.greedy],
         policy_file=learner.checkpoint() if keep_policy else None,
         window_start=_pose_tuple(learner.converged_from) if learner.converged else None,

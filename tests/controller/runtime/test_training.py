@@ -631,3 +631,42 @@ def test_room_table_counts_the_runs_meeting_the_bar() -> None:
     assert st["collisions_total"] == 1 and st["runs_with_collision"] == 1
     assert st["longest_negative_max"] == 9
     assert st["fraction_ok_min"] == 0.94
+
+
+def test_all_genes_offer_every_unlearnt_state_and_the_steady_vector_keeps_the_visited(
+    small_perception: Perception,
+) -> None:
+    from controller.learning.rlga import RLGALearner
+
+    spec = load_map("training")
+    learner = make_learner(
+        "wall-following",
+        "rlga",
+        2,
+        spec,
+        with_cycle(local_genes=False),
+        perception=small_perception,
+    )
+    assert isinstance(learner, RLGALearner)
+    n = learner.n_states
+    # A loop through states 0..4, met many times; state 5 met once on the way in; no other
+    # state met (the restart keeps every met state of so few above the threshold).
+    for _ in range(200):
+        for s in range(5):
+            learner.counts.add(s, (s + 1) % 5)
+    learner.counts.add(5, 0)
+    learner.learnt[1] = True
+    learner._new_generation_masks()
+    assert np.flatnonzero(learner.mutable).tolist() == [0, 2, 3, 4, 5]
+    assert (learner.gene_masks, learner.candidate_genes, learner.kept_genes) == (1, n - 1, 5)
+    # Local genes: only the local problem's states are offered, and the steady vector
+    # has little left to remove.
+    local = make_learner(
+        "wall-following", "rlga", 2, spec, with_cycle(), perception=small_perception
+    )
+    assert isinstance(local, RLGALearner)
+    local.counts, local.learnt = learner.counts, learner.learnt
+    local.focus[[1, 3, 4, 9]] = True
+    local._new_generation_masks()
+    assert np.flatnonzero(local.mutable).tolist() == [3, 4]
+    assert (local.candidate_genes, local.kept_genes) == (3, 2)
