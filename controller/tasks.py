@@ -216,6 +216,15 @@ class TaskMonitor:
             reward=r, failed=failed, succeeded=succeeded and not failed, streak=self.streak
         )
 
+    def episode_state(self) -> tuple[int, bool, float]:
+        """What the next :meth:`step` reads of the episode so far: the negative streak,
+        whether the door was crossed, and which side of it the episode began on."""
+        return self.streak, self.crossed, self._side
+
+    def restore_episode(self, streak: int, crossed: bool, side: float) -> None:
+        """Put back what :meth:`episode_state` gave (a resumed run's episode)."""
+        self.streak, self.crossed, self._side = int(streak), bool(crossed), float(side)
+
 
 def default_map(task: str) -> str:
     """The built-in map a task is learnt in."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -120,6 +121,25 @@ class SimDriver(Driver):
     def place_sync(self, pose: Pose) -> None:
         """Teleport the robot to ``pose``, at rest."""
         self.twin.place(pose.x, pose.y, pose.heading)
+
+    def snapshot(self) -> dict[str, Any] | None:
+        """The body's state between ticks (see :meth:`Twin.snapshot`); None while the
+        twin cannot give one. A recording (``record``) is not part of it."""
+        twin = self.twin.snapshot()
+        if twin is None:
+            return None
+        return {"twin": twin, "stopped": self._stopped}
+
+    def restore(self, state: object) -> None:
+        """Put the body in the state :meth:`snapshot` took.
+
+        Raises:
+            ValueError: ``state`` is not a snapshot of this body.
+        """
+        if not isinstance(state, dict) or not isinstance(state.get("stopped"), bool):
+            raise ValueError("twin driver: expected a map with 'twin' and 'stopped'")
+        self.twin.restore(state.get("twin"))
+        self._stopped = state["stopped"]
 
     # -- Driver ----------------------------------------------------------------------
 

@@ -18,6 +18,7 @@ whole tick's travel (4.6 cm); none tunnels (tests check both bounds).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -34,6 +35,7 @@ from drivers.base import (
 )
 from sim import _kernels
 from sim.maps import MapSpec
+from sim.rng_state import rng_state_in, rng_state_out
 from sim.sonar import (
     N_SONARS,
     RAY_TABLES,
@@ -107,6 +109,9 @@ class Twin:
         self._normal = np.zeros((NOISE_BLOCK_TICKS, N_SONARS))
         self._uniform = np.ones((NOISE_BLOCK_TICKS, N_SONARS))
         self._noise_row = NOISE_BLOCK_TICKS
+        # The noise generator's state before the block in use was drawn: a snapshot
+        # carries it and the row, not the block (see snapshot()).
+        self._block_rng: Mapping[str, Any] = {}
 
         space = pymunk.Space()
         space.gravity = (0.0, 0.0)
@@ -280,9 +285,8 @@ class Twin:
         x, y, h = self._x, self._y, self._h
         if self.noise:
             if self._noise_row == NOISE_BLOCK_TICKS:
-                self._normal = self.rng.standard_normal((NOISE_BLOCK_TICKS, N_SONARS))
-                self._uniform = self.rng.random((NOISE_BLOCK_TICKS, N_SONARS))
-                self._noise_row = 0
+                self._block_rng = self.rng.bit_generator.state
+                self._draw_noise_block()
             row = self._noise_row
             self._noise_row = row + 1
         else:
@@ -308,6 +312,86 @@ class Twin:
                 self._bumpers,
             )
         )
+
+    def _draw_noise_block(self) -> None:
+        self._normal = self.rng.standard_normal((NOISE_BLOCK_TICKS, N_SONARS))
+        self._uniform = self.rng.random((NOISE_BLOCK_TICKS, N_SONARS))
+        self._noise_row = 0
+
+    # -- snapshots -------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any] | None:
+        """Everything the next tick reads, as plain numbers; None while it cannot be had.
+
+        The bodies' pose and velocities, the readings, the clock and the noise stream's
+        position (the generator's state before the current block, and the row). Chipmunk
+        also carries a contact from step to step (its cached impulses, kept a few steps
+        after the shapes part), which pymunk does not expose: while one is cached, that is
+        while the robot touches a wall or has just left it, there is no snapshot (None),
+        and the caller takes one a tick or two later. Between contacts a twin restored
+        from a snapshot goes on exactly as the original (tested).
+        """
+        if self._bumped or _cached_contacts(self._space):
+            return None
+        noise = None
+        if self.noise:
+            noise = {"rng": rng_state_out(self._block_rng), "row": self._noise_row}
+        return {
+            "time_s": self.time_s,
+            "collisions": self.collisions,
+            "pose": [self._x, self._y, self._h],
+            "body": _body_out(self._body),
+            "control": _body_out(self._control),
+            "sonar": [float(r) for r in self._sonar],
+            "bumpers": [bool(b) for b in self._bumpers],
+            "noise": noise,
+        }
+
+    def restore(self, state: object) -> None:
+        """Put the twin in the state :meth:`snapshot` took (same map, same noise setting).
+
+        Raises:
+            ValueError: ``state`` is not a snapshot of this twin.
+        """
+        if not isinstance(state, dict):
+            raise ValueError("twin: expected a map")
+        pose = _floats(state.get("pose"), 3, "pose")
+        body = _floats(state.get("body"), 6, "body")
+        control = _floats(state.get("control"), 6, "control")
+        sonar = _floats(state.get("sonar"), N_SONARS, "sonar")
+        bumpers = state.get("bumpers")
+        if not isinstance(bumpers, list) or len(bumpers) != N_BUMPERS:
+            raise ValueError(f"twin: 'bumpers' must be {N_BUMPERS} switch states")
+        if not all(isinstance(b, bool) for b in bumpers):
+            raise ValueError("twin: 'bumpers' must be true or false")
+        time_s = _floats([state.get("time_s")], 1, "time_s")[0]
+        collisions = state.get("collisions")
+        if isinstance(collisions, bool) or not isinstance(collisions, int) or collisions < 0:
+            raise ValueError("twin: 'collisions' must be a count")
+        noise = state.get("noise")
+        if (noise is None) == self.noise:
+            raise ValueError("twin: the snapshot's noise setting is not this twin's")
+        if noise is not None:
+            if not isinstance(noise, dict):
+                raise ValueError("twin: 'noise' must be a map")
+            row = noise.get("row")
+            if isinstance(row, bool) or not isinstance(row, int):
+                raise ValueError("twin: 'noise.row' must be a row number")
+            if not 0 <= row <= NOISE_BLOCK_TICKS:
+                raise ValueError(f"twin: 'noise.row' {row} out of 0 to {NOISE_BLOCK_TICKS}")
+            rng_state_in(self.rng, noise.get("rng"))
+            self._block_rng = self.rng.bit_generator.state
+            self._draw_noise_block()
+            self._noise_row = row
+        _body_in(self._body, body)
+        _body_in(self._control, control)
+        self._space.reindex_shapes_for_body(self._body)
+        self._x, self._y, self._h = pose
+        self.time_s = time_s
+        self.collisions = collisions
+        self._sonar = np.array(sonar, dtype=np.float64)
+        self._bumpers = np.array(bumpers, dtype=np.bool_)
+        self._bumped = bool(self._bumpers.any())
 
     def cast_ranges(self, out: Array | None = None) -> Array:
         """Noise-free, unquantised sonar ranges at the current pose (``inf``: no echo)."""
@@ -341,6 +425,39 @@ def _chipmunk_handles(space: pymunk.Space, body: pymunk.Body, control: pymunk.Bo
     except (ImportError, AttributeError):  # another pymunk layout: use the public API
         return None
     return handles
+
+
+def _cached_contacts(space: pymunk.Space) -> int:
+    """Contacts Chipmunk holds in its cache (one it may warm-start from if they touch again)."""
+    try:
+        return len(space._get_arbiters())
+    except AttributeError:  # another pymunk layout: no way to tell, so assume one
+        return 1
+
+
+def _body_out(body: pymunk.Body) -> list[float]:
+    x, y = body.position
+    vx, vy = body.velocity
+    return [float(x), float(y), float(body.angle), float(vx), float(vy), body.angular_velocity]
+
+
+def _body_in(body: pymunk.Body, values: list[float]) -> None:
+    x, y, angle, vx, vy, w = values
+    body.position = (x, y)
+    body.angle = angle
+    body.velocity = (vx, vy)
+    body.angular_velocity = w
+
+
+def _floats(raw: object, n: int, name: str) -> list[float]:
+    if not isinstance(raw, list) or len(raw) != n:
+        raise ValueError(f"twin: {name!r} must be {n} numbers")
+    out = []
+    for v in raw:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"twin: {name!r} must be {n} finite numbers")
+        out.append(float(v))
+    return out
 
 
 def _wrap(a: float) -> float:

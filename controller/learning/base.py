@@ -26,6 +26,13 @@ from controller.learning.api import (
     check_actions,
 )
 from controller.learning.markov import TransitionCounts
+from controller.learning.snapshot import (
+    StateReader,
+    floats_out,
+    ints_out,
+    pose_out,
+    poses_out,
+)
 from controller.learning.ttd import TTD
 from controller.names import Task
 from controller.perception.model import Perception, default_perception
@@ -33,6 +40,10 @@ from controller.policy.file import PolicyFile, PolicyFileError, decode_array, en
 from controller.tasks import DoorGeometry, Outcome, TaskMonitor
 from drivers.base import TICK_S, Observation, Pose
 from sim.maps import MapSpec
+from sim.rng_state import rng_state_in, rng_state_out
+
+#: The stages a learner's run state may be in.
+STAGES = ("greedy", "explore", "ttd", "trial")
 
 
 @dataclass(frozen=True)
@@ -48,29 +59,6 @@ class FailureRecord:
     robot_time_s: float
     run_ticks: int
     greedy: bool
-
-
-def _rng_state_to_msgpack(state: dict[str, Any]) -> dict[str, Any]:
-    # PCG64 state integers exceed 64 bits: keep them as decimal strings.
-    def conv(v: Any) -> Any:
-        if isinstance(v, dict):
-            return {k: conv(x) for k, x in v.items()}
-        if isinstance(v, int) and not isinstance(v, bool):
-            return str(v)
-        return v
-
-    return {k: conv(v) for k, v in state.items()}
-
-
-def _rng_state_from_msgpack(state: dict[str, Any]) -> dict[str, Any]:
-    def conv(v: Any) -> Any:
-        if isinstance(v, dict):
-            return {k: conv(x) for k, x in v.items()}
-        if isinstance(v, str) and v.isdigit():
-            return int(v)
-        return v
-
-    return {k: conv(v) for k, v in state.items()}
 
 
 class LearnerBase:
@@ -280,7 +268,7 @@ class LearnerBase:
             "retrace_ticks": self.retrace_ticks,
             "generation": self.generation,
             "counts": encode_array(self.counts.counts),
-            "rng": _rng_state_to_msgpack(dict(self.rng.bit_generator.state)),
+            "rng": rng_state_out(self.rng.bit_generator.state),
             "failures": [[f.robot_time_s, f.run_ticks, f.greedy] for f in self.failures],
             "converged": self.converged,
             "learning_time_s": self.learning_time_s,
@@ -338,10 +326,87 @@ class LearnerBase:
             if counts.shape != (self.n_states, self.n_states):
                 raise PolicyFileError("learner_state.counts has the wrong shape")
             self.counts = TransitionCounts(self.n_states, counts)
-            self.rng.bit_generator.state = _rng_state_from_msgpack(st["rng"])
+            rng_state_in(self.rng, st["rng"])
             self.failures = [FailureRecord(float(t), int(n), bool(g)) for t, n, g in st["failures"]]
             self.converged = bool(st["converged"])
             lt = st["learning_time_s"]
             self.learning_time_s = None if lt is None else float(lt)
         except (KeyError, TypeError, ValueError) as exc:
             raise PolicyFileError(f"learner_state is incomplete or malformed ({exc})") from None
+
+    # ----- run state: the episode in progress, for an exact resume ----------------------
+    def run_state(self) -> dict[str, Any]:
+        """What the next tick reads that earlier ticks wrote, beyond :meth:`checkpoint`'s
+        learnt state: the episode so far, the TTD buffer, the task monitor, the stage.
+
+        With :meth:`checkpoint` (taken at the same tick boundary), a learner built from
+        it and given :meth:`restore_run_state` decides every later tick as this one would.
+        """
+        streak, crossed, side = self.monitor.episode_state()
+        buf = self.ttd.buffer_state()
+        return {
+            "stage": self.stage,
+            "population_n": self.population_n,
+            "clean_run": self.clean_run,
+            "last_state": self.last_state,
+            "last_reward": self.last_reward,
+            "ep_poses": poses_out(self.ep_poses),
+            "ep_states": ints_out(self.ep_states),
+            "ep_rewards": floats_out(self.ep_rewards),
+            "ep_actions": ints_out(self.ep_actions),
+            # The move the next observation scores: (state, action), or none after a
+            # relocation.
+            "prev_state": None if self.prev is None else self.prev[0],
+            "prev_action": None if self.prev is None else self.prev[1],
+            "pending_pose": pose_out(self.pending_pose),
+            "window_pose": pose_out(self.window_pose),
+            "converged_from": pose_out(self.converged_from),
+            "monitor": {"streak": streak, "crossed": crossed, "side": side},
+            "ttd": {
+                "s": ints_out(buf["s"]),
+                "a": ints_out(buf["a"]),
+                "r": floats_out(buf["r"]),
+                "u": floats_out(buf["u"]),
+                "len": buf["len"],
+                "updates": buf["updates"],
+            },
+        }
+
+    def restore_run_state(self, raw: object) -> None:
+        """Put back what :meth:`run_state` gave, after a restore from the checkpoint.
+
+        Raises:
+            PolicyFileError: ``raw`` is not a run state of this learner.
+        """
+        r = StateReader(raw, "run_state.learner")
+        n, n_act = self.n_states, self.n_actions
+        self.stage = r.text("stage", STAGES)
+        self.population_n = r.integer("population_n")
+        self.clean_run = r.integer("clean_run")
+        self.last_state = r.integer("last_state", -1, n)
+        self.last_reward = r.number("last_reward")
+        self.ep_poses = r.poses("ep_poses")
+        self.ep_states = r.ints("ep_states", 0, n)
+        self.ep_rewards = [float(v) for v in r.floats("ep_rewards")]
+        self.ep_actions = r.ints("ep_actions", 0, n_act)
+        if not len(self.ep_poses) == len(self.ep_states) == len(self.ep_rewards):
+            raise PolicyFileError("run_state.learner: the episode's records differ in length")
+        ps, pa = r.opt_integer("prev_state", 0, n), r.opt_integer("prev_action", 0, n_act)
+        if (ps is None) != (pa is None):
+            raise PolicyFileError("run_state.learner: a previous state without its action")
+        self.prev = None if ps is None or pa is None else (ps, pa)
+        self.pending_pose = r.opt_pose("pending_pose")
+        self.window_pose = r.opt_pose("window_pose")
+        self.converged_from = r.opt_pose("converged_from")
+        mon = r.map("monitor")
+        self.monitor.restore_episode(mon.integer("streak"), mon.flag("crossed"), mon.number("side"))
+        t = r.map("ttd")
+        m = self.settings.ttd.m
+        self.ttd.restore_buffer(
+            t.int_array("s", 0, n, m),
+            t.int_array("a", 0, n_act, m),
+            t.floats("r", m),
+            t.floats("u", m),
+            t.integer("len", 0, m),
+            t.integer("updates"),
+        )

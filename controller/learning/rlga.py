@@ -23,14 +23,24 @@ The active states are the support of the steady vector of the transition chain
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
 from controller.learning import ga
 from controller.learning.api import Decision, LearnerSettings
 from controller.learning.base import LearnerBase
+from controller.learning.snapshot import (
+    StateReader,
+    floats_out,
+    ints_out,
+    mask_out,
+    pose_out,
+    poses_out,
+)
 from controller.perception.model import Perception
-from controller.policy.file import PolicyFile
+from controller.policy.file import PolicyFile, PolicyFileError
 from drivers.base import Observation, Pose
 from sim.maps import MapSpec
 
@@ -66,6 +76,7 @@ class RLGALearner(LearnerBase):
         self.population: list[IntArray] = []
         self.fitness: list[float] = []
         self.sequences: list[tuple[list[int], list[int], list[float], str, int | None]] = []
+        self.frontiers: list[npt.NDArray[np.bool_]] = []
         self.chrom_index = 0
         self.given_up: list[Pose] = []
         self.fail_pose: Pose | None = None
@@ -180,7 +191,7 @@ class RLGALearner(LearnerBase):
         self.stage = "explore"
         self.population_n = len(self.population)
         self.fitness = []
-        self.frontiers: list[npt.NDArray[np.bool_]] = []
+        self.frontiers = []
         self.sequences = []
         self.chrom_index = 0
         assert self.start_pose is not None
@@ -347,6 +358,82 @@ class RLGALearner(LearnerBase):
         assert pf.learner_state is not None
         pf.learner_state["pinned"] = [int(a) for a in self.pinned]
         return pf
+
+    # ----- run state (exact resume) ---------------------------------------------------
+    def run_state(self) -> dict[str, Any]:
+        """The base run state and the cycle's: the local problem, the population and the
+        chromosome driving, the sequences and failures met so far in this generation."""
+        state = super().run_state()
+        state["rlga"] = {
+            "start_pose": pose_out(self.start_pose),
+            "window_start_s": self.window_start_s,
+            "focus": mask_out(self.focus),
+            "mutable": mask_out(self.mutable),
+            "met_before": mask_out(self.met_before),
+            "population": [ints_out(c) for c in self.population],
+            "fitness": floats_out(self.fitness),
+            "frontiers": [mask_out(f) for f in self.frontiers],
+            "sequences": [
+                {
+                    "states": ints_out(states),
+                    "actions": ints_out(actions),
+                    "rewards": floats_out(rewards),
+                    "outcome": outcome,
+                    "s_last": s_last,
+                }
+                for states, actions, rewards, outcome, s_last in self.sequences
+            ],
+            "chrom_index": self.chrom_index,
+            "given_up": poses_out(self.given_up),
+            "fail_pose": pose_out(self.fail_pose),
+            "problem_ticks": self._problem_ticks,
+            "problem_generations": self.problem_generations,
+            "local_problems": self.local_problems,
+            "solved_problems": self.solved_problems,
+            "first": self._first,
+        }
+        return state
+
+    def restore_run_state(self, raw: object) -> None:
+        """Put back what :meth:`run_state` gave.
+
+        Raises:
+            PolicyFileError: ``raw`` is not a run state of this learner.
+        """
+        super().restore_run_state(raw)
+        r = StateReader(raw, "run_state.learner").map("rlga")
+        n, n_act = self.n_states, self.n_actions
+        self.start_pose = r.opt_pose("start_pose")
+        self.window_start_s = r.number("window_start_s")
+        self.focus = r.mask("focus", n)
+        self.mutable = r.mask("mutable", n)
+        self.met_before = r.mask("met_before", n)
+        self.population = r.int_arrays("population", UNSET, n_act, n)
+        self.fitness = [float(f) for f in r.floats("fitness")]
+        self.frontiers = r.masks("frontiers", n)
+        self.sequences = []
+        for seq in r.maps("sequences"):
+            self.sequences.append(
+                (
+                    seq.ints("states", 0, n),
+                    seq.ints("actions", 0, n_act),
+                    [float(v) for v in seq.floats("rewards")],
+                    seq.text("outcome", ("failure", "success", "cut")),
+                    seq.opt_integer("s_last", 0, n),
+                )
+            )
+        self.chrom_index = r.integer("chrom_index")
+        self.given_up = r.poses("given_up")
+        self.fail_pose = r.opt_pose("fail_pose")
+        self._problem_ticks = r.integer("problem_ticks", -1)
+        self.problem_generations = r.integer("problem_generations")
+        self.local_problems = r.integer("local_problems")
+        self.solved_problems = r.integer("solved_problems")
+        self._first = r.flag("first")
+        if self.stage == "explore" and not (
+            self.start_pose is not None and self.chrom_index < len(self.population)
+        ):
+            raise PolicyFileError("run_state.learner.rlga: exploring without a chromosome")
 
     # ----- the tick -------------------------------------------------------------------
     def act(self, obs: Observation) -> Decision:

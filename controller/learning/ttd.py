@@ -15,6 +15,7 @@ product with precomputed powers of ``gamma * lambda`` (same arithmetic, see
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -214,3 +215,31 @@ class TTD:
                 nxt = states[k]
             self.observe(states[k], actions[k], rewards[k], nxt)
         self.end_episode(outcome, s_last)
+
+    # ----- run state (checkpoints) ------------------------------------------------------
+    def buffer_state(self) -> dict[str, Any]:
+        """The experiences not yet used for an update, and the update count (the Q table
+        travels on its own)."""
+        return {
+            "s": self._s.copy(),
+            "a": self._a.copy(),
+            "r": self._r.copy(),
+            "u": self._u.copy(),
+            "len": self._len,
+            "updates": self.updates,
+        }
+
+    def restore_buffer(
+        self,
+        s: npt.NDArray[np.int64],
+        a: npt.NDArray[np.int64],
+        r: FloatArray,
+        u: FloatArray,
+        length: int,
+        updates: int,
+    ) -> None:
+        """Put back what :meth:`buffer_state` gave (arrays of ``m``, checked by the caller)."""
+        self._s, self._a = s.astype(np.int64), a.astype(np.int64)
+        self._r, self._u = r.astype(np.float64), u.astype(np.float64)
+        self._len = int(length)
+        self.updates = int(updates)

@@ -9,8 +9,11 @@ failure the robot is put back at a start pose.
 
 from __future__ import annotations
 
+from typing import Any
+
 from controller.learning.api import Decision
 from controller.learning.base import LearnerBase
+from controller.learning.snapshot import StateReader
 from drivers.base import Observation
 
 
@@ -58,3 +61,26 @@ class TTDLearner(LearnerBase):
         self.stage = "ttd"
         self.clean_run = 0
         return self.relocate(self.random_start())
+
+    def run_state(self) -> dict[str, Any]:
+        """The base run state and the baseline's: learning ticks since the last trial,
+        when the trial under way began."""
+        state = super().run_state()
+        state["ttd_learner"] = {
+            "learn_ticks": self._learn_ticks,
+            "trial_start_s": self._trial_start_s,
+            "started": self._started,
+        }
+        return state
+
+    def restore_run_state(self, raw: object) -> None:
+        """Put back what :meth:`run_state` gave.
+
+        Raises:
+            PolicyFileError: ``raw`` is not a run state of this learner.
+        """
+        super().restore_run_state(raw)
+        r = StateReader(raw, "run_state.learner").map("ttd_learner")
+        self._learn_ticks = r.integer("learn_ticks")
+        self._trial_start_s = r.number("trial_start_s")
+        self._started = r.flag("started")

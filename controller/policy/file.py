@@ -3,7 +3,8 @@
 A file holds everything needed to run a learnt policy with no other data: the task, the
 turn rates, the Q table and greedy policy, the active and learnt masks, the perception
 model's parameters (so state numbers mean the same thing wherever the file goes) and
-their content hash, the provenance, and optionally the learner's state for ``--resume``.
+their content hash, the provenance, and optionally the learner's state for ``--resume``
+and (checkpoints of ``train`` only) the run's state at a tick boundary for an exact one.
 The file is an envelope around the content: ``format``, ``version``, the content as msgpack
 bytes (``payload``) and the sha256 of exactly those bytes (``sha256``). Loading checks the
 digest before it decodes anything inside, so a damaged file (a flipped bit on an SD card, a
@@ -37,6 +38,12 @@ POLICY = "policy.msgpack"
 #: Version 2 added the digest. Version 1 files have none, so nothing shows whether one was
 #: damaged: they are refused rather than driven unchecked.
 VERSION = 2
+#: The version of the run state a ``train`` checkpoint carries beside what was learnt
+#: (``run_state``). Version 2 holds the whole run at a tick boundary (the learner's episode,
+#: the twin, the tick), so that a resumed run goes on exactly as the killed one would have.
+#: A checkpoint without one (format 1: what was learnt alone, as older versions and a
+#: robot's ``run --learn`` write) cannot, and ``train --resume`` refuses it.
+RUN_STATE_VERSION = 2
 MAX_FILE_BYTES = 64 * 1024 * 1024
 MAX_STATES = 100_000
 MAX_ACTIONS = 64
@@ -97,6 +104,8 @@ class PolicyFile:
         perception_hash: content hash of those parameters.
         provenance: seed, method, ticks, robot time, created, converged, ...
         learner_state: optional learner state for resuming a killed run.
+        run_state: checkpoints of ``train`` only: the run at a tick boundary
+            (``version``, ``learner``, ``body``, ``tick``); never in a policy to deploy.
     """
 
     task: str
@@ -109,6 +118,7 @@ class PolicyFile:
     perception_hash: str
     provenance: dict[str, Any] = field(default_factory=dict)
     learner_state: dict[str, Any] | None = None
+    run_state: dict[str, Any] | None = None
 
     @classmethod
     def constant(
@@ -174,6 +184,8 @@ def _to_map(pf: PolicyFile) -> dict[str, Any]:
     }
     if pf.learner_state is not None:
         out["learner_state"] = pf.learner_state
+    if pf.run_state is not None:
+        out["run_state"] = pf.run_state
     return out
 
 
@@ -335,6 +347,9 @@ def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyF
     learner_state = m.get("learner_state")
     if learner_state is not None and not isinstance(learner_state, dict):
         raise PolicyFileError("field 'learner_state': expected a map")
+    run_state = m.get("run_state")
+    if run_state is not None and not isinstance(run_state, dict):
+        raise PolicyFileError("field 'run_state': expected a map")
     # The embedded perception must be the one the hash names, with this many states.
 
     try:
@@ -359,6 +374,7 @@ def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyF
         perception_hash=perception_hash,
         provenance=provenance,
         learner_state=learner_state,
+        run_state=run_state,
     )
 
 
@@ -389,3 +405,39 @@ def load_policy(path: str | Path, *, expect_task: str | None = None) -> PolicyFi
         return policy_from_bytes(data, expect_task=expect_task)
     except PolicyFileError as exc:
         raise PolicyFileError(f"{path}: {exc}") from None
+
+
+def require_run_state(pf: PolicyFile) -> dict[str, Any]:
+    """The run state of a checkpoint ``train --resume`` can go on from exactly (one of
+    :data:`RUN_STATE_VERSION`; what is inside it is checked on restore).
+
+    Raises:
+        PolicyFileError: the file holds none, or one of another version.
+    """
+    rs = pf.run_state
+    if rs is None:
+        raise PolicyFileError(
+            "a checkpoint of format 1 holds what was learnt but not the run in progress, so "
+            "the run cannot go on exactly as it would have (this program resumes format "
+            f"{RUN_STATE_VERSION}): start the run again"
+        )
+    if rs.get("version") != RUN_STATE_VERSION:
+        raise PolicyFileError(
+            f"checkpoint format {rs.get('version')!r}; this program resumes format "
+            f"{RUN_STATE_VERSION}"
+        )
+    return rs
+
+
+def load_checkpoint(path: str | Path) -> PolicyFile:
+    """Read a checkpoint ``train --resume`` can go on from (see :func:`require_run_state`).
+
+    Raises:
+        PolicyFileError: not a policy file, or not such a checkpoint.
+    """
+    pf = load_policy(path)
+    try:
+        require_run_state(pf)
+    except PolicyFileError as exc:
+        raise PolicyFileError(f"{path}: {exc}") from None
+    return pf

@@ -118,6 +118,8 @@ class ControlLoop:
         step: the tick's safety rules (default: a :class:`TickStep` for this body with
             ``retrace``, ``stuck_after_ticks``, ``backoff``, ``guard`` and ``score``).
         retrace, stuck_after_ticks, backoff, guard, score: see :class:`TickStep`.
+        stats: the counters to go on from (a resumed run's; default: all zero), which
+            the step keeps too.
     """
 
     def __init__(
@@ -138,6 +140,7 @@ class ControlLoop:
         backoff: BackOffSettings | None = DEFAULT_BACKOFF,
         guard: CollisionGuard | None = None,
         score: TaskScore | None = None,
+        stats: LoopStats | None = None,
     ) -> None:
         if max_ticks is not None and max_ticks < 0:
             raise ValueError("max_ticks must be >= 0")
@@ -150,7 +153,7 @@ class ControlLoop:
         self.period_s = float(period_s)
         self.stop_when = stop_when
         self.link_timeout_s = link_timeout_s
-        self.stats = LoopStats()
+        self.stats = stats if stats is not None else LoopStats()
         if step is None:
             step = TickStep(
                 can_place=driver.capabilities.place,

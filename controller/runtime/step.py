@@ -29,12 +29,13 @@ and the Gymnasium env apply its commands to a body. The rules, in the order they
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -202,6 +203,55 @@ class TickStep:
     def retracing(self) -> bool:
         """True while the robot is driving back to a learner's start pose."""
         return self._retracer is not None
+
+    def snapshot(self) -> dict[str, Any] | None:
+        """What the next tick reads of the earlier ones, and the counters; None mid
+        back-off or retrace, or with a scorer (a policy's run), which a snapshot does not
+        hold: a learner on the twin has neither between its ticks but for a tick or two
+        after a contact."""
+        if self._backoff is not None or self._retracer is not None or self.score is not None:
+            return None
+        return {
+            "prev_bumped": self._prev_bumped,
+            "bumper_latched": self._bumper_latched,
+            "backoff_attempts": self._backoff_attempts,
+            "bumped_ticks": self._bumped_ticks,
+            "stats": dataclasses.asdict(self.stats),
+        }
+
+    def restore(self, state: object) -> None:
+        """Put back what :meth:`snapshot` gave (the counters into :attr:`stats`).
+
+        Raises:
+            ValueError: ``state`` is not a snapshot of a tick.
+        """
+        if not isinstance(state, dict):
+            raise ValueError("tick: expected a map")
+        prev_bumped, latched = state.get("prev_bumped"), state.get("bumper_latched")
+        attempts, bumped_ticks = state.get("backoff_attempts"), state.get("bumped_ticks")
+        if not (
+            isinstance(prev_bumped, bool)
+            and isinstance(latched, bool)
+            and type(attempts) is int
+            and type(bumped_ticks) is int
+            and attempts >= 0
+            and bumped_ticks >= 0
+        ):
+            raise ValueError("tick: the bumper flags and counts are malformed")
+        stats = state.get("stats")
+        fields = {f.name: f.type for f in dataclasses.fields(LoopStats)}
+        if not isinstance(stats, dict) or set(stats) != set(fields):
+            raise ValueError("tick: 'stats' must hold the loop's counters")
+        for name, kind in fields.items():
+            value = stats[name]
+            ok = {"int": type(value) is int, "str": isinstance(value, str)}.get(
+                str(kind), isinstance(value, (int, float)) and not isinstance(value, bool)
+            )
+            if not ok:
+                raise ValueError(f"tick: counter {name!r} is malformed")
+            setattr(self.stats, name, value)
+        self._prev_bumped, self._bumper_latched = prev_bumped, latched
+        self._backoff_attempts, self._bumped_ticks = attempts, bumped_ticks
 
     def tick(self, obs: Observation, brain: Brain, tick: int) -> TickResult:
         """Decide tick ``tick`` from this observation.

@@ -4,6 +4,12 @@
 with the learner through :class:`~controller.runtime.loop.ControlLoop` on the fast clock
 (:func:`drive`): the same tick as on a robot, so every learning figure comes from it.
 Checkpoints and progress lines are callbacks after each tick, not code in the loop.
+
+A checkpoint is the whole run at a tick boundary: what was learnt, the learner's run state
+(its episode, the GA's place, the TTD buffer), the twin (bodies, readings, the noise
+stream's position) and the tick's own (bumper flags, the loop's counters). Resumed from
+it, a run goes on exactly as the killed one would have: same ticks, same learning time,
+same policy.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,7 +32,15 @@ from controller.learning.api import (
 from controller.learning.base import LearnerBase
 from controller.learning.methods import make_learner
 from controller.perception.model import Perception
-from controller.policy.file import CHECKPOINT, POLICY, PolicyFile, save_policy
+from controller.policy.file import (
+    CHECKPOINT,
+    POLICY,
+    RUN_STATE_VERSION,
+    PolicyFile,
+    PolicyFileError,
+    require_run_state,
+    save_policy,
+)
 from controller.runtime.brain import Brain, Policy
 from controller.runtime.clock import FastClock
 from controller.runtime.loop import ControlLoop, Sink, TickHook, TickRecord
@@ -82,6 +97,58 @@ def twin_noise(seed: int) -> np.random.Generator:
     return np.random.default_rng([seed, 0x7E1])
 
 
+#: Wall-clock seconds between two periodic checkpoints at least. On the twin a
+#: robot-minute goes by in tens of milliseconds, and each checkpoint costs a few (the
+#: file is encoded and fsynced): the robot-time period alone would spend a third of the
+#: run writing. A kill loses at most this much work, and the resumed run is exact anyway.
+CHECKPOINT_WALL_S = 1.0
+
+
+class _Run:
+    """The parts of a learning run a checkpoint holds: the learner, the body, the tick."""
+
+    def __init__(self, learner: LearnerBase, driver: SimDriver, step: TickStep) -> None:
+        self.learner = learner
+        self.driver = driver
+        self.step = step
+
+    def state(self) -> dict[str, Any] | None:
+        """The run at this tick boundary; None while the twin or the tick cannot give it
+        (a tick or two after a contact)."""
+        body = self.driver.snapshot()
+        tick = self.step.snapshot()
+        if body is None or tick is None:
+            return None
+        return {
+            "version": RUN_STATE_VERSION,
+            "learner": self.learner.run_state(),
+            "body": body,
+            "tick": tick,
+        }
+
+    def checkpoint(self) -> PolicyFile | None:
+        """A checkpoint of the run here (None: not at this tick, see :meth:`state`)."""
+        state = self.state()
+        if state is None:
+            return None
+        return dataclasses.replace(self.learner.checkpoint(), run_state=state)
+
+    def restore(self, pf: PolicyFile) -> None:
+        """Put the learner (already built from ``pf``), the body and the tick where ``pf``
+        holds them.
+
+        Raises:
+            PolicyFileError: ``pf`` holds no run state of this version, or a malformed one.
+        """
+        state = require_run_state(pf)
+        self.learner.restore_run_state(state.get("learner"))
+        for name, part in (("body", self.driver), ("tick", self.step)):
+            try:
+                part.restore(state.get(name))
+            except ValueError as exc:
+                raise PolicyFileError(f"run_state.{name}: {exc}") from None
+
+
 def drive(
     driver: SimDriver,
     brain: Brain | Policy | OnlineLearner,
@@ -91,6 +158,7 @@ def drive(
     stop_when: Callable[[ControlLoop], bool] | None = None,
     step: TickStep | None = None,
     on_tick_start: Sequence[TickHook] = (),
+    stats: LoopStats | None = None,
 ) -> LoopStats:
     """Drive the twin with ``brain`` through the control loop on the fast clock.
 
@@ -106,6 +174,7 @@ def drive(
         max_ticks=max_ticks,
         stop_when=stop_when,
         step=step,
+        stats=stats,
     )
     return asyncio.run(loop.run())
 
@@ -115,34 +184,43 @@ class _LearningCallbacks:
 
     def __init__(
         self,
-        learner: LearnerBase,
+        run: _Run,
         out: Path | None,
         progress: Callable[[LearnerBase], None] | None,
         progress_every_s: float,
         checkpoint_every_s: float,
+        checkpoint_wall_s: float,
         stop_after_ticks: int | None,
     ) -> None:
+        learner = run.learner
+        self.run = run
         self.learner = learner
         self.out = out
         self.progress = progress
         self.progress_every_s = progress_every_s
         self.checkpoint_every_s = checkpoint_every_s
+        self.checkpoint_wall_s = checkpoint_wall_s
         self.stop_at = None if stop_after_ticks is None else learner.ticks + stop_after_ticks
         self.last_checkpoint_s = learner.robot_time_s
+        self.last_checkpoint_wall = time.perf_counter()
         self.last_progress_s = learner.robot_time_s
-        self.stage = (learner.stage, learner.generation)
+        #: The checkpoint of the run's last tick, if one could be taken there.
+        self.last: PolicyFile | None = None
 
     def __call__(self, _record: TickRecord) -> None:
-        """After a tick: a checkpoint at each stage boundary and every period, progress."""
+        """After a tick: a checkpoint once the robot-time and the wall-clock periods have
+        passed (at the first tick after them the run can be snapshotted), progress."""
         learner = self.learner
-        key = (learner.stage, learner.generation)
-        if self.out is not None and (
-            key != self.stage
-            or learner.robot_time_s - self.last_checkpoint_s >= self.checkpoint_every_s
+        if (
+            self.out is not None
+            and learner.robot_time_s - self.last_checkpoint_s >= self.checkpoint_every_s
+            and time.perf_counter() - self.last_checkpoint_wall >= self.checkpoint_wall_s
         ):
-            save_policy(self.out / CHECKPOINT, learner.checkpoint())
-            self.last_checkpoint_s = learner.robot_time_s
-        self.stage = key
+            pf = self.run.checkpoint()
+            if pf is not None:
+                save_policy(self.out / CHECKPOINT, pf)
+                self.last_checkpoint_s = learner.robot_time_s
+                self.last_checkpoint_wall = time.perf_counter()
         if (
             self.progress is not None
             and learner.robot_time_s - self.last_progress_s >= self.progress_every_s
@@ -151,11 +229,18 @@ class _LearningCallbacks:
             self.last_progress_s = learner.robot_time_s
 
     def done(self, _loop: ControlLoop) -> bool:
-        """Converged, out of robot time, or (tests of resume) stopped early."""
+        """Converged, out of robot time, or (tests of resume) stopped early, at the first
+        tick from ``stop_after_ticks`` on that a checkpoint can hold."""
         learner = self.learner
         if self.stop_at is not None and learner.ticks >= self.stop_at:
-            return True
-        return learner.converged or learner.capped
+            self.last = self.run.checkpoint() if self.out is not None else None
+            return self.last is not None
+        if not (learner.converged or learner.capped):
+            return False
+        # Taken here, before the loop's stop on the way out: the run it resumes had not
+        # stopped the robot.
+        self.last = self.run.checkpoint() if self.out is not None else None
+        return True
 
 
 def run_learning(
@@ -172,6 +257,7 @@ def run_learning(
     progress: Callable[[LearnerBase], None] | None = None,
     progress_every_s: float = 60.0,
     checkpoint_every_s: float = 60.0,
+    checkpoint_wall_s: float = CHECKPOINT_WALL_S,
     stop_after_ticks: int | None = None,
     keep_policy: bool = False,
 ) -> RunResult:
@@ -186,11 +272,18 @@ def run_learning(
         settings: named settings (defaults: docs/method.md).
         perception: state model (default: the shipped one).
         out_dir: where checkpoints and the final policy go (None: nowhere).
-        resume: a checkpoint to continue from.
+        resume: a checkpoint to continue from exactly (one with a run state).
         progress: called with the learner every ``progress_every_s`` of robot time.
         progress_every_s: progress period in robot time.
-        checkpoint_every_s: checkpoint period in robot time (and at stage boundaries).
-        stop_after_ticks: stop early (tests of resume).
+        checkpoint_every_s: checkpoint period in robot time; checkpoints are also at
+            least ``checkpoint_wall_s`` of wall-clock time apart (one is written at the
+            start of a new run, and one at its end).
+        checkpoint_wall_s: see ``checkpoint_every_s``.
+        stop_after_ticks: stop early (tests of resume), at the first tick from this many
+            on that a checkpoint can hold.
+
+    Raises:
+        PolicyFileError: ``resume`` holds no run state, or a malformed one.
         keep_policy: put the final policy in ``RunResult.policy_file``.
     """
 
@@ -201,22 +294,46 @@ def run_learning(
     )
     learner = make_learner(task, method, seed, spec, base, perception=perception, resume=resume)
     assert isinstance(learner, LearnerBase)
-    drv = SimDriver(spec, rng=twin_noise(seed + (learner.ticks if resume else 0)))
-    drv.place_sync(learner.random_start())
+    drv = SimDriver(spec, rng=twin_noise(seed))
+    run = _Run(learner, drv, TickStep(can_place=drv.capabilities.place))
     out = Path(out_dir) if out_dir is not None else None
+    if resume is not None:
+        run.restore(resume)
+    else:
+        drv.place_sync(learner.random_start())
+        if out is not None:
+            # A run killed before its first period still leaves a checkpoint to resume.
+            first = run.checkpoint()
+            assert first is not None  # just placed at a start, clear of every wall
+            save_policy(out / CHECKPOINT, first)
     t0 = time.perf_counter()
     callbacks = _LearningCallbacks(
-        learner, out, progress, progress_every_s, checkpoint_every_s, stop_after_ticks
+        run,
+        out,
+        progress,
+        progress_every_s,
+        checkpoint_every_s,
+        checkpoint_wall_s,
+        stop_after_ticks,
     )
     if not (learner.converged or learner.capped):
-        drive(drv, learner, sinks=[callbacks], stop_when=callbacks.done)
+        drive(
+            drv,
+            learner,
+            sinks=[callbacks],
+            stop_when=callbacks.done,
+            step=run.step,
+            stats=run.step.stats,
+        )
     wall = time.perf_counter() - t0
     policy_path = None
     if out is not None:
-        pf = learner.checkpoint()
-        save_policy(out / CHECKPOINT, pf)
+        if callbacks.last is not None:
+            # Else (a cap reached in contact, or nothing left to drive) the last
+            # checkpoint stays: earlier, and just as exact.
+            save_policy(out / CHECKPOINT, callbacks.last)
         if learner.converged or stop_after_ticks is None:
-            save_policy(out / POLICY, pf)
+            save_policy(out / POLICY, learner.checkpoint())
             policy_path = str(out / POLICY)
     lt = learner.learning_time_s if learner.converged else None
     return RunResult(

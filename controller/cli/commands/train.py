@@ -19,7 +19,13 @@ from controller.cli.learner_flags import (
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS, Method, Task
 from controller.perception.model import Perception
-from controller.policy.file import CHECKPOINT, POLICY, PolicyFile, PolicyFileError, load_policy
+from controller.policy.file import (
+    CHECKPOINT,
+    POLICY,
+    PolicyFile,
+    PolicyFileError,
+    load_checkpoint,
+)
 from controller.runtime.training import run_learning
 from drivers.errors import NomadLearnError
 from sim.maps import load_map
@@ -195,7 +201,7 @@ def handler(args: argparse.Namespace) -> int:
     resume = None
     ckpt = Path(args.resume or ".") / CHECKPOINT
     if args.resume:
-        resume = load_policy(ckpt)
+        resume = load_checkpoint(ckpt)
     _resolve(args, resume, ckpt)
     out_dir = args.out
     if out_dir is None and args.resume is None:
