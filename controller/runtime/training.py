@@ -200,7 +200,8 @@ class _LearningCallbacks:
         self.progress_every_s = progress_every_s
         self.checkpoint_every_s = checkpoint_every_s
         self.checkpoint_wall_s = checkpoint_wall_s
-        self.stop_at = None if stop_after_ticks is None else learner.ticks + stop_after_ticks
+        ticks = run.step.stats.ticks  # a resumed run's loop goes on counting
+        self.stop_at = None if stop_after_ticks is None else ticks + stop_after_ticks
         self.last_checkpoint_s = learner.robot_time_s
         self.last_checkpoint_wall = time.perf_counter()
         self.last_progress_s = learner.robot_time_s
@@ -228,18 +229,20 @@ class _LearningCallbacks:
             self.progress(learner)
             self.last_progress_s = learner.robot_time_s
 
-    def done(self, _loop: ControlLoop) -> bool:
+    def done(self, loop: ControlLoop) -> bool:
         """Converged, out of robot time, or (tests of resume) stopped early, at the first
-        tick from ``stop_after_ticks`` on that a checkpoint can hold."""
+        loop tick from ``stop_after_ticks`` on that a checkpoint can hold."""
         learner = self.learner
-        if self.stop_at is not None and learner.ticks >= self.stop_at:
-            self.last = self.run.checkpoint() if self.out is not None else None
-            return self.last is not None
-        if not (learner.converged or learner.capped):
+        stopping = self.stop_at is not None and loop.stats.ticks >= self.stop_at
+        finished = learner.converged or learner.capped
+        if not (stopping or finished):
             return False
         # Taken here, before the loop's stop on the way out: the run it resumes had not
         # stopped the robot.
-        self.last = self.run.checkpoint() if self.out is not None else None
+        last = self.run.checkpoint() if self.out is not None or stopping else None
+        if not finished and last is None:
+            return False  # stopping early: at the next tick a checkpoint can hold
+        self.last = last
         return True
 
 
@@ -279,8 +282,8 @@ def run_learning(
             least ``checkpoint_wall_s`` of wall-clock time apart (one is written at the
             start of a new run, and one at its end).
         checkpoint_wall_s: see ``checkpoint_every_s``.
-        stop_after_ticks: stop early (tests of resume), at the first tick from this many
-            on that a checkpoint can hold.
+        stop_after_ticks: stop early (tests of resume), at the first of the loop's ticks
+            from this many on (relocations count) that a checkpoint can hold.
 
     Raises:
         PolicyFileError: ``resume`` holds no run state, or a malformed one.
