@@ -326,10 +326,11 @@ class Twin:
         The bodies' pose and velocities, the readings, the clock and the noise stream's
         position (the generator's state before the current block, and the row). Chipmunk
         also carries a contact from step to step (its cached impulses, kept a few steps
-        after the shapes part), which pymunk does not expose: while one is cached, that is
-        while the robot touches a wall or has just left it, there is no snapshot (None),
-        and the caller takes one a tick or two later. Between contacts a twin restored
-        from a snapshot goes on exactly as the original (tested).
+        after the shapes part), which a snapshot does not hold: while one is cached, that
+        is while the robot touches a wall or has just left it, there is no snapshot
+        (None), and the caller takes one a tick or two later. Between contacts a twin
+        restored from a snapshot goes on exactly as the original, the joints' own cached
+        impulses notwithstanding (tested).
         """
         if self._bumped or _cached_contacts(self._space):
             return None

@@ -389,7 +389,14 @@ class LearnerBase:
         self.ep_states = r.ints("ep_states", 0, n)
         self.ep_rewards = [float(v) for v in r.floats("ep_rewards")]
         self.ep_actions = r.ints("ep_actions", 0, n_act)
-        if not len(self.ep_poses) == len(self.ep_states) == len(self.ep_rewards):
+        # Between ticks every observation of the episode has had its move.
+        lengths = {
+            len(self.ep_poses),
+            len(self.ep_states),
+            len(self.ep_rewards),
+            len(self.ep_actions),
+        }
+        if len(lengths) != 1:
             raise PolicyFileError("run_state.learner: the episode's records differ in length")
         ps, pa = r.opt_integer("prev_state", 0, n), r.opt_integer("prev_action", 0, n_act)
         if (ps is None) != (pa is None):

@@ -413,14 +413,14 @@ class RLGALearner(LearnerBase):
         self.frontiers = r.masks("frontiers", n)
         self.sequences = []
         for seq in r.maps("sequences"):
+            states, actions = seq.ints("states", 0, n), seq.ints("actions", 0, n_act)
+            rewards = [float(v) for v in seq.floats("rewards")]
+            # A chromosome's run: every observation but its last had a move.
+            if not len(states) == len(actions) + 1 == len(rewards) + 1:
+                raise PolicyFileError(f"{seq.where}: its records differ in length")
+            outcome = seq.text("outcome", ("failure", "success", "cut"))
             self.sequences.append(
-                (
-                    seq.ints("states", 0, n),
-                    seq.ints("actions", 0, n_act),
-                    [float(v) for v in seq.floats("rewards")],
-                    seq.text("outcome", ("failure", "success", "cut")),
-                    seq.opt_integer("s_last", 0, n),
-                )
+                (states, actions, rewards, outcome, seq.opt_integer("s_last", 0, n))
             )
         self.chrom_index = r.integer("chrom_index")
         self.given_up = r.poses("given_up")
@@ -431,7 +431,10 @@ class RLGALearner(LearnerBase):
         self.solved_problems = r.integer("solved_problems")
         self._first = r.flag("first")
         if self.stage == "explore" and not (
-            self.start_pose is not None and self.chrom_index < len(self.population)
+            self.start_pose is not None
+            and self.chrom_index < len(self.population)
+            and len(self.fitness) == len(self.sequences) == self.chrom_index
+            and len(self.frontiers) >= self.chrom_index
         ):
             raise PolicyFileError("run_state.learner.rlga: exploring without a chromosome")
 

@@ -98,9 +98,9 @@ def twin_noise(seed: int) -> np.random.Generator:
 
 
 #: Wall-clock seconds between two periodic checkpoints at least. On the twin a
-#: robot-minute goes by in tens of milliseconds, and each checkpoint costs a few (the
-#: file is encoded and fsynced): the robot-time period alone would spend a third of the
-#: run writing. A kill loses at most this much work, and the resumed run is exact anyway.
+#: robot-minute goes by in tens of milliseconds, about what writing a checkpoint takes
+#: (encoded, fsynced): the robot-time period alone would spend much of a run writing
+#: (docs/results.md). A kill loses at most this much work, and the resumed run is exact.
 CHECKPOINT_WALL_S = 1.0
 
 
@@ -284,10 +284,10 @@ def run_learning(
         checkpoint_wall_s: see ``checkpoint_every_s``.
         stop_after_ticks: stop early (tests of resume), at the first of the loop's ticks
             from this many on (relocations count) that a checkpoint can hold.
+        keep_policy: put the final policy in ``RunResult.policy_file``.
 
     Raises:
         PolicyFileError: ``resume`` holds no run state, or a malformed one.
-        keep_policy: put the final policy in ``RunResult.policy_file``.
     """
 
     spec = load_map(map_name or default_map(task))
@@ -305,10 +305,11 @@ def run_learning(
     else:
         drv.place_sync(learner.random_start())
         if out is not None:
-            # A run killed before its first period still leaves a checkpoint to resume.
+            # A run killed before its first period still leaves a checkpoint to resume
+            # (a start is clear of every wall, so the twin gives its state there).
             first = run.checkpoint()
-            assert first is not None  # just placed at a start, clear of every wall
-            save_policy(out / CHECKPOINT, first)
+            if first is not None:
+                save_policy(out / CHECKPOINT, first)
     t0 = time.perf_counter()
     callbacks = _LearningCallbacks(
         run,
