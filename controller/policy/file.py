@@ -439,5 +439,5 @@ def load_checkpoint(path: str | Path) -> PolicyFile:
     try:
         require_run_state(pf)
     except PolicyFileError as exc:
-        raise PolicyFileError(f"{path}: {exc}") from None
+        raise PolicyFileError(f"{path}: {exc} (train --force replaces the run)") from None
     return pf
