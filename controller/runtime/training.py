@@ -101,7 +101,7 @@ def twin_noise(seed: int) -> np.random.Generator:
 #: robot-minute goes by in tens of milliseconds, about what writing a checkpoint takes
 #: (encoded, fsynced): the robot-time period alone would spend much of a run writing
 #: (docs/results.md). A kill loses at most this much work, and the resumed run is exact.
-CHECKPOINT_WALL_S = 1.0
+CHECKPOINT_WALL_S = 0.5
 
 
 class _Run:

@@ -216,11 +216,11 @@ def _train(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_a_run_killed_with_sigkill_resumes_exactly(tmp_path: Path) -> None:
-    # ttd seed 1 converges at 94.8 robot-minutes (20,954 ticks, two seconds or so): long
-    # enough to be killed between two checkpoints.
-    flags = ["--method", "ttd", "--seed", "1", "--max-minutes", "150"]
+    # A cap of 120 robot-minutes (24,000 ticks, a second or two of drive): long enough to
+    # be killed between two checkpoints (ttd seed 103 converges later).
+    flags = ["--method", "ttd", "--seed", "103", "--max-minutes", "120"]
     whole = json.loads(_train(*flags, "--out", str(tmp_path / "whole")).stdout)
-    assert whole["converged"]
+    assert whole["ticks"] == 24_000 and not whole["converged"]
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "controller.cli.main", "train", *flags, "--out", str(out)]
     proc = subprocess.Popen([*cmd, "--quiet"], stdout=subprocess.DEVNULL)
