@@ -66,6 +66,10 @@ RIGHT_SECTOR_HALF_DEG = 2 * SONAR_SPACING_DEG + SONAR_CONE_DEG / 2
 # Sensor noise is drawn this many ticks at a time: one generator call instead of two per
 # tick, and the same stream for the same seed.
 NOISE_BLOCK_TICKS = 256
+# What a snapshot may hold (restore refuses the rest): the robot within this much of the
+# map's walls, its headings within this many radians (never wrapped, they grow with turns).
+SNAPSHOT_MARGIN_M = 1.0
+SNAPSHOT_MAX_ANGLE_RAD = 1e7
 _AXES, _RAYS = RAY_TABLES
 _RIGHT_FAN = np.radians(-90.0 + np.linspace(-RIGHT_SECTOR_HALF_DEG, RIGHT_SECTOR_HALF_DEG, 231))
 
@@ -360,12 +364,15 @@ class Twin:
         body = _floats(state.get("body"), 6, "body")
         control = _floats(state.get("control"), 6, "control")
         sonar = _floats(state.get("sonar"), N_SONARS, "sonar")
+        self._check_physical(pose, body, control, sonar)
         bumpers = state.get("bumpers")
         if not isinstance(bumpers, list) or len(bumpers) != N_BUMPERS:
             raise ValueError(f"twin: 'bumpers' must be {N_BUMPERS} switch states")
         if not all(isinstance(b, bool) for b in bumpers):
             raise ValueError("twin: 'bumpers' must be true or false")
         time_s = _floats([state.get("time_s")], 1, "time_s")[0]
+        if not 0.0 <= time_s <= 1e12:
+            raise ValueError("twin: 'time_s' out of range")
         collisions = state.get("collisions")
         if isinstance(collisions, bool) or not isinstance(collisions, int) or collisions < 0:
             raise ValueError("twin: 'collisions' must be a count")
@@ -393,6 +400,28 @@ class Twin:
         self._sonar = np.array(sonar, dtype=np.float64)
         self._bumpers = np.array(bumpers, dtype=np.bool_)
         self._bumped = bool(self._bumpers.any())
+
+    def _check_physical(
+        self, pose: list[float], body: list[float], control: list[float], sonar: list[float]
+    ) -> None:
+        """A snapshot's numbers are ones this twin can be in: the robot in its map, at the
+        speeds it drives, readings within the sonar's range (else the physics would run
+        off to infinity on a crafted file)."""
+        walls = self._walls
+        lo = np.minimum(walls[:, [0, 1]], walls[:, [2, 3]]).min(axis=0) - SNAPSHOT_MARGIN_M
+        hi = np.maximum(walls[:, [0, 1]], walls[:, [2, 3]]).max(axis=0) + SNAPSHOT_MARGIN_M
+        for name, (x, y, angle) in (("pose", pose), ("body", body[:3]), ("control", control[:3])):
+            if not (lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]):
+                raise ValueError(f"twin: {name!r} at ({x:g}, {y:g}) is outside the map")
+            if abs(angle) > SNAPSHOT_MAX_ANGLE_RAD:
+                raise ValueError(f"twin: {name!r} heading {angle:g} rad is out of range")
+        for name, (vx, vy, w) in (("body", body[3:]), ("control", control[3:])):
+            if math.hypot(vx, vy) > 2 * LINEAR_SPEED_M_S or abs(w) > 2 * math.radians(
+                MAX_TURN_DEG_S
+            ):
+                raise ValueError(f"twin: {name!r} moves faster than the robot can")
+        if not all(0.0 <= r <= SONAR_MAX_M for r in sonar):
+            raise ValueError(f"twin: 'sonar' readings must lie within 0 to {SONAR_MAX_M} m")
 
     def cast_ranges(self, out: Array | None = None) -> Array:
         """Noise-free, unquantised sonar ranges at the current pose (``inf``: no echo)."""

@@ -20,6 +20,20 @@ import numpy.typing as npt
 from controller.policy.file import PolicyFileError, decode_array, encode_array
 from drivers.base import Pose
 
+#: The largest magnitude a number of a run state may have (times, coordinates, values):
+#: far beyond any real run, and far enough below overflow that arithmetic on it stays
+#: finite.
+MAX_MAGNITUDE = 1e12
+
+
+def _plain(v: object) -> bool:
+    return (
+        not isinstance(v, bool)
+        and isinstance(v, (int, float))
+        and math.isfinite(v)
+        and abs(v) <= MAX_MAGNITUDE
+    )
+
 
 def pose_out(pose: Pose | None) -> list[float] | None:
     """A pose as ``[x, y, heading]`` (None stays None)."""
@@ -100,8 +114,8 @@ class StateReader:
     def number(self, key: str) -> float:
         """A finite number."""
         v = self._get(key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self._bad(key, "a finite number")
+        if not _plain(v):
+            raise self._bad(key, f"a number within +-{MAX_MAGNITUDE:g}")
         return float(v)
 
     def text(self, key: str, allowed: tuple[str, ...]) -> str:
@@ -114,14 +128,7 @@ class StateReader:
     def pose(self, key: str) -> Pose:
         """A pose written by :func:`pose_out`."""
         v = self._get(key)
-        if (
-            not isinstance(v, list)
-            or len(v) != 3
-            or not all(
-                not isinstance(c, bool) and isinstance(c, (int, float)) and math.isfinite(c)
-                for c in v
-            )
-        ):
+        if not isinstance(v, list) or len(v) != 3 or not all(_plain(c) for c in v):
             raise self._bad(key, "a pose [x, y, heading]")
         return Pose(float(v[0]), float(v[1]), float(v[2]))
 
@@ -134,7 +141,7 @@ class StateReader:
         a = decode_array(self._get(key), f"{self.where}.{key}", "<f8")
         if a.size == 0:
             return []
-        if a.ndim != 2 or a.shape[1] != 3:
+        if a.ndim != 2 or a.shape[1] != 3 or np.abs(a).max() > MAX_MAGNITUDE:
             raise self._bad(key, "an (n, 3) array of poses")
         return [Pose(float(x), float(y), float(h)) for x, y, h in a]
 
@@ -152,8 +159,8 @@ class StateReader:
     def floats(self, key: str, n: int | None = None) -> npt.NDArray[np.float64]:
         """Finite numbers written by :func:`floats_out` (``n`` of them, if given)."""
         a = decode_array(self._get(key), f"{self.where}.{key}", "<f8", 1)
-        if n is not None and a.shape != (n,):
-            raise self._bad(key, f"{n} numbers")
+        if (n is not None and a.shape != (n,)) or (a.size and np.abs(a).max() > MAX_MAGNITUDE):
+            raise self._bad(key, f"{'' if n is None else n} numbers within +-{MAX_MAGNITUDE:g}")
         return a.astype(np.float64)
 
     def mask(self, key: str, n: int) -> npt.NDArray[np.bool_]:

@@ -16,6 +16,7 @@ field, type and shape. A wrong, truncated, damaged or hostile file is refused wi
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,7 +71,10 @@ def decode_array(raw: object, name: str, dtype: str, ndim: int | None = None) ->
     if raw.get("dtype") != dtype:
         raise PolicyFileError(f"field {name!r}: dtype {raw.get('dtype')!r}, expected {dtype!r}")
     shape = raw.get("shape")
-    if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+    # No dimension can exceed the bytes a file may hold.
+    if not isinstance(shape, list) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_FILE_BYTES for n in shape
+    ):
         raise PolicyFileError(f"field {name!r}: bad shape {shape!r}")
     if ndim is not None and len(shape) != ndim:
         raise PolicyFileError(f"field {name!r}: {len(shape)} dimensions, expected {ndim}")
@@ -78,7 +82,7 @@ def decode_array(raw: object, name: str, dtype: str, ndim: int | None = None) ->
     if not isinstance(data, bytes):
         raise PolicyFileError(f"field {name!r}: data is not bytes")
     itemsize = np.dtype(dtype).itemsize
-    count = int(np.prod(shape)) if shape else 1
+    count = math.prod(shape)  # exact: numpy would wrap round at 2**63
     if len(data) != count * itemsize:
         raise PolicyFileError(
             f"field {name!r}: {len(data)} bytes for shape {shape} (expected {count * itemsize})"

@@ -16,6 +16,7 @@ from controller.policy.file import (
     FORMAT,
     PolicyFile,
     PolicyFileError,
+    decode_array,
     load_policy,
     open_envelope,
     policy_from_bytes,
@@ -261,3 +262,10 @@ def test_failed_save_keeps_the_old_file(tmp_path: Path, small_perception: Percep
         save_policy(path, bad)
     assert path.read_bytes() == before
     assert not list(tmp_path.glob(".*tmp"))
+
+
+@pytest.mark.parametrize("shape", [[False], [True, 3], [2**70], [2**26, 2**26, 2**26], [-1]])
+def test_an_array_of_an_impossible_shape_is_refused(shape: list[object]) -> None:
+    # [2**26] * 3 has a size numpy's product wraps round to 0, which empty data would match.
+    with pytest.raises(PolicyFileError, match="shape"):
+        decode_array({"dtype": "<f8", "shape": shape, "data": b""}, "x", "<f8")

@@ -1,6 +1,7 @@
 """A learning run stopped or killed anywhere and resumed ends exactly as the run never
 stopped: same convergence, learning time, ticks, generations, policy table."""
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -13,6 +14,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from controller.cli.main import main
 from controller.learning.base import LearnerBase
@@ -246,3 +249,61 @@ def test_a_run_killed_with_sigkill_resumes_exactly(tmp_path: Path) -> None:
         assert resumed[key] == whole[key], key
     a, b = load_policy(tmp_path / "whole" / POLICY), load_policy(out / POLICY)
     assert np.array_equal(a.q, b.q) and _same_policy(a, b)
+
+
+def _leaves(tree: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    if isinstance(tree, dict):
+        return [p for k, v in tree.items() for p in _leaves(v, (*path, k))] or [path]
+    if isinstance(tree, list):
+        return [p for i, v in enumerate(tree) for p in _leaves(v, (*path, i))] or [path]
+    return [path]
+
+
+def _replaced(tree: Any, path: tuple[Any, ...], value: Any) -> Any:
+    if not path:
+        return value
+    head, rest = path[0], path[1:]
+    if isinstance(tree, dict):
+        return {**tree, head: _replaced(tree[head], rest, value)}
+    return [_replaced(v, rest, value) if i == head else v for i, v in enumerate(tree)]
+
+
+@pytest.fixture(scope="module")
+def mid_run_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> PolicyFile:
+    out = tmp_path_factory.mktemp("mid-run")
+    run_learning(TASK, "rlga", 3, max_minutes=2, out_dir=out, stop_after_ticks=150)
+    return load_policy(out / CHECKPOINT)
+
+
+_JUNK = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([1e300, -1e300, 1e15, 7.0, -0.5]),
+    st.text(max_size=5),
+    st.binary(max_size=16),
+    st.lists(st.integers(-5, 5), max_size=4),
+    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_any_value_of_a_run_state_is_used_or_refused(
+    mid_run_checkpoint: PolicyFile, data: st.DataObject
+) -> None:
+    # A crafted checkpoint (its digest matches): each value of its run state replaced by
+    # anything at all is refused with one message, or makes a run that drives on.
+    state = mid_run_checkpoint.run_state
+    leaf = data.draw(st.sampled_from(_leaves(state)))
+    changed = _replaced(state, leaf, data.draw(_JUNK))
+    with contextlib.suppress(PolicyFileError):
+        run_learning(
+            TASK,
+            "rlga",
+            3,
+            max_minutes=2,
+            resume=dataclasses.replace(mid_run_checkpoint, run_state=changed),
+            stop_after_ticks=20,
+        )
