@@ -229,14 +229,16 @@ class TaskMonitor:
             reward=r, failed=failed, succeeded=succeeded and not failed, streak=self.streak
         )
 
-    def episode_state(self) -> tuple[int, bool, float]:
+    def episode_state(self) -> tuple[int, bool, float, bool]:
         """What the next :meth:`step` reads of the episode so far: the negative streak,
-        whether the door was crossed, and which side of it the episode began on."""
-        return self.streak, self.crossed, self._side
+        whether the door was crossed, which side of it the episode began on, and whether
+        the episode is still searching for its wall."""
+        return self.streak, self.crossed, self._side, self.searching
 
-    def restore_episode(self, streak: int, crossed: bool, side: float) -> None:
+    def restore_episode(self, streak: int, crossed: bool, side: float, searching: bool) -> None:
         """Put back what :meth:`episode_state` gave (a resumed run's episode)."""
         self.streak, self.crossed, self._side = int(streak), bool(crossed), float(side)
+        self.searching = bool(searching)
 
 
 def default_map(task: str) -> str:

@@ -113,6 +113,8 @@ class MapSpec:
     walls: npt.NDArray[np.float64]
     starts: tuple[tuple[float, float, float], ...]
     door: Door | None = None
+    #: A world's rooms as they were checked, before they were laid side by side.
+    rooms: tuple[MapSpec, ...] = ()
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
@@ -122,7 +124,9 @@ class MapSpec:
         return (float(xs.min()), float(ys.min()), float(xs.max()), float(ys.max()))
 
     def to_dict(self) -> dict[str, Any]:
-        """The map as the JSON object of a map file."""
+        """The map as the JSON object of a map file (a world's, for a world)."""
+        if self.rooms:
+            return {"name": self.name, "rooms": [room.to_dict() for room in self.rooms]}
         out: dict[str, Any] = {
             "name": self.name,
             "walls": [[float(v) for v in w] for w in self.walls],
@@ -317,7 +321,7 @@ def _parse_world(data: dict[str, Any], source: str) -> MapSpec:
     if len(starts) > MAX_STARTS:
         raise MapError(f"{source}: the rooms have {len(starts)} starts, more than {MAX_STARTS}")
     all_walls.setflags(write=False)
-    return MapSpec(name=name, walls=all_walls, starts=tuple(starts), door=None)
+    return MapSpec(name=name, walls=all_walls, starts=tuple(starts), door=None, rooms=tuple(rooms))
 
 
 def nearest_wall(walls: npt.NDArray[np.float64], x: float, y: float) -> tuple[float, int]:

@@ -99,12 +99,14 @@ def actions_from_flags(args: argparse.Namespace) -> tuple[float, ...] | None:
 
 
 def learner_settings_from_flags(
-    args: argparse.Namespace, actions: tuple[float, ...] | None
+    args: argparse.Namespace,
+    actions: tuple[float, ...] | None,
+    base: LearnerSettings | None = None,
 ) -> LearnerSettings:
-    """The task's default settings with what the flags ``train`` and ``bench learning``
-    share (:func:`add_learner_flags`) ask; ``actions``
-    are the turn rates already parsed (or a checkpoint's)."""
-    base = default_settings(args.task)
+    """``base`` (default: the task's default settings) with what the flags ``train`` and
+    ``bench learning`` share (:func:`add_learner_flags`) ask; ``actions`` are the turn
+    rates already parsed (or a checkpoint's)."""
+    base = base or default_settings(args.task)
     cycle: dict[str, Any] = {}
     if args.extend_pins is not None:
         cycle["extend_pins"] = bool(args.extend_pins)

@@ -14,7 +14,7 @@ import dataclasses
 import itertools
 import math
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 from controller.learning.ga import GASettings
 from controller.learning.markov import MarkovSettings
@@ -252,3 +252,62 @@ def default_settings(task: str) -> LearnerSettings:
         )
         s = dataclasses.replace(s, cycle=cycle)
     return s
+
+
+def settings_to_dict(settings: LearnerSettings) -> dict[str, Any]:
+    """Every named setting as plain values (a checkpoint's record of its run)."""
+    return dataclasses.asdict(settings)
+
+
+def settings_from_dict(raw: object, where: str = "settings") -> LearnerSettings:
+    """The settings :func:`settings_to_dict` gave, each value checked against the kind of
+    its default; a setting the record lacks (it predates it) keeps its default.
+
+    Raises:
+        SettingsError: an unknown name, or a value of the wrong kind.
+    """
+    return _fields_from(LearnerSettings(), raw, where)
+
+
+def _fields_from(default: Any, raw: object, where: str) -> Any:
+    if not isinstance(raw, dict):
+        raise SettingsError(f"{where} is not a table of settings")
+    # Field types are strings here (postponed annotations): "float | None" may be None.
+    optional = {f.name: "None" in str(f.type) for f in dataclasses.fields(default)}
+    for key in raw:
+        if key not in optional:
+            raise SettingsError(f"{where}: unknown setting {key!r}")
+    values = {
+        name: None
+        if raw[name] is None and may_be_none
+        else _value_from(getattr(default, name), raw[name], f"{where}.{name}")
+        for name, may_be_none in optional.items()
+        if name in raw
+    }
+    return dataclasses.replace(default, **values)
+
+
+def _value_from(default: Any, raw: Any, where: str) -> Any:
+    if dataclasses.is_dataclass(default):
+        return _fields_from(default, raw, where)
+    if isinstance(default, bool):
+        if not isinstance(raw, bool):
+            raise SettingsError(f"{where} must be true or false")
+        return raw
+    if isinstance(default, tuple):
+        if not isinstance(raw, list | tuple) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in raw
+        ):
+            raise SettingsError(f"{where} must be a list of numbers")
+        return tuple(float(v) for v in raw)
+    if isinstance(default, int) and not isinstance(raw, bool) and isinstance(raw, int):
+        return raw
+    if (
+        (isinstance(default, float) or default is None)
+        and isinstance(raw, int | float)
+        and not isinstance(raw, bool)
+    ):
+        if not math.isfinite(raw):
+            raise SettingsError(f"{where} must be a finite number")
+        return float(raw)
+    raise SettingsError(f"{where}: {raw!r} is not a value of this setting")

@@ -24,6 +24,7 @@ from controller.learning.api import (
     LearnerStatus,
     Relocate,
     check_actions,
+    settings_to_dict,
 )
 from controller.learning.markov import TransitionCounts
 from controller.learning.snapshot import (
@@ -288,6 +289,8 @@ class LearnerBase:
                 "map": self.map_spec.name,
                 # What a resumed run needs to go on as this one would have.
                 "max_robot_s": self.settings.cycle.max_robot_s,
+                "settings": settings_to_dict(self.settings),
+                "map_spec": self.map_spec.to_dict(),
                 "ticks": self.ticks,
                 "robot_time_s": self.robot_time_s,
                 "converged": self.converged,
@@ -342,7 +345,7 @@ class LearnerBase:
         With :meth:`checkpoint` (taken at the same tick boundary), a learner built from
         it and given :meth:`restore_run_state` decides every later tick as this one would.
         """
-        streak, crossed, side = self.monitor.episode_state()
+        streak, crossed, side, searching = self.monitor.episode_state()
         buf = self.ttd.buffer_state()
         return {
             "stage": self.stage,
@@ -361,7 +364,12 @@ class LearnerBase:
             "pending_pose": pose_out(self.pending_pose),
             "window_pose": pose_out(self.window_pose),
             "converged_from": pose_out(self.converged_from),
-            "monitor": {"streak": streak, "crossed": crossed, "side": side},
+            "monitor": {
+                "streak": streak,
+                "crossed": crossed,
+                "side": side,
+                "searching": searching,
+            },
             "ttd": {
                 "s": ints_out(buf["s"]),
                 "a": ints_out(buf["a"]),
@@ -406,7 +414,9 @@ class LearnerBase:
         self.window_pose = r.opt_pose("window_pose")
         self.converged_from = r.opt_pose("converged_from")
         mon = r.map("monitor")
-        self.monitor.restore_episode(mon.integer("streak"), mon.flag("crossed"), mon.number("side"))
+        self.monitor.restore_episode(
+            mon.integer("streak"), mon.flag("crossed"), mon.number("side"), mon.flag("searching")
+        )
         t = r.map("ttd")
         m = self.settings.ttd.m
         self.ttd.restore_buffer(

@@ -399,6 +399,9 @@ class RLGALearner(LearnerBase):
             "problem_generations": self.problem_generations,
             "local_problems": self.local_problems,
             "solved_problems": self.solved_problems,
+            "gene_masks": self.gene_masks,
+            "candidate_genes": self.candidate_genes,
+            "kept_genes": self.kept_genes,
             "first": self._first,
         }
         return state
@@ -438,6 +441,9 @@ class RLGALearner(LearnerBase):
         self.problem_generations = r.integer("problem_generations")
         self.local_problems = r.integer("local_problems")
         self.solved_problems = r.integer("solved_problems")
+        self.gene_masks = r.integer("gene_masks")
+        self.candidate_genes = r.integer("candidate_genes")
+        self.kept_genes = r.integer("kept_genes")
         self._first = r.flag("first")
         if self.stage == "explore" and not (
             self.start_pose is not None

@@ -48,7 +48,7 @@ from controller.runtime.step import LoopStats, TickStep
 from controller.tasks import default_map
 from drivers.base import TICK_S, Pose
 from sim.driver import SimDriver
-from sim.maps import load_map
+from sim.maps import MapSpec, load_map
 
 
 @dataclass
@@ -256,7 +256,7 @@ def run_learning(
     method: str,
     seed: int,
     *,
-    map_name: str | None = None,
+    map_name: str | MapSpec | None = None,
     max_minutes: float = 300.0,
     settings: LearnerSettings | None = None,
     perception: Perception | None = None,
@@ -275,7 +275,8 @@ def run_learning(
         task: task name.
         method: method name.
         seed: seed of the run (learner and twin).
-        map_name: training map (default: the task's).
+        map_name: training map, a name or file, or a map already loaded (default: the
+            task's).
         max_minutes: robot-time cap.
         settings: named settings (defaults: docs/method.md).
         perception: state model (default: the shipped one).
@@ -295,7 +296,7 @@ def run_learning(
         PolicyFileError: ``resume`` holds no run state, or a malformed one.
     """
 
-    spec = load_map(map_name or default_map(task))
+    spec = map_name if isinstance(map_name, MapSpec) else load_map(map_name or default_map(task))
     base = settings or default_settings(task)
     base = dataclasses.replace(
         base, cycle=dataclasses.replace(base.cycle, max_robot_s=max_minutes * 60.0)

@@ -344,6 +344,13 @@ def test_a_world_lays_its_rooms_side_by_side_out_of_sonar_reach() -> None:
     assert world.starts[-1] == pytest.approx((2.0 + shift, 3.0, 0.0))
 
 
+def test_a_world_written_out_loads_again_as_the_same_world() -> None:
+    world = load_map("training-rooms")
+    again = parse_map(json.loads(json.dumps(world.to_dict())))
+    assert np.array_equal(again.walls, world.walls) and again.starts == world.starts
+    assert [room.name for room in again.rooms] == ["training", "hall"]
+
+
 def test_the_builtin_world_holds_training_and_the_hall() -> None:
     world = load_map("training-rooms")
     assert world.starts[: len(load_map("training").starts)] == load_map("training").starts

@@ -16,6 +16,7 @@ from controller.cli.learner_flags import (
     add_learner_flags,
     learner_settings_from_flags,
 )
+from controller.learning.api import LearnerSettings, settings_from_dict, settings_to_dict
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS, Method, Task
 from controller.perception.model import Perception
@@ -28,7 +29,7 @@ from controller.policy.file import (
 )
 from controller.runtime.training import run_learning
 from drivers.errors import NomadLearnError
-from sim.maps import load_map
+from sim.maps import load_map, parse_map
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +188,10 @@ def _resolve(args: argparse.Namespace, resume: PolicyFile | None, ckpt: Path) ->
             ckpt,
             same=load_map(args.map).name == prov.get("map"),
         )
+    elif isinstance(prov.get("map_spec"), dict):
+        # The map itself, as it was learnt in: a file moved or edited since cannot change
+        # the resumed run.
+        args.map = parse_map(prov["map_spec"], f"{ckpt}: the checkpoint's map")
     else:
         args.map = prov.get("map")
     if args.max_minutes is None:
@@ -194,6 +199,38 @@ def _resolve(args: argparse.Namespace, resume: PolicyFile | None, ckpt: Path) ->
         # unless --max-minutes gives it a new one (to go on past it, say).
         kept_s = prov.get("max_robot_s")
         args.max_minutes = DEFAULT_MAX_MINUTES if kept_s is None else float(kept_s) / 60.0
+
+
+def _settings(
+    args: argparse.Namespace,
+    actions: tuple[float, ...] | None,
+    resume: PolicyFile | None,
+    ckpt: Path,
+) -> LearnerSettings:
+    """A new run's settings from the flags; a resumed run's from its checkpoint, which the
+    flags may only repeat (the cap, a budget, is set by ``--max-minutes`` alone)."""
+    kept_raw = None if resume is None else resume.provenance.get("settings")
+    if kept_raw is None:
+        return learner_settings_from_flags(args, actions)
+    kept = settings_from_dict(kept_raw, f"{ckpt}: the checkpoint's settings")
+    asked = learner_settings_from_flags(args, actions, base=kept)
+    if asked != kept:
+        changed = ", ".join(_differences(settings_to_dict(kept), settings_to_dict(asked)))
+        raise PolicyFileError(
+            f"{ckpt}: the flags change the checkpoint's settings ({changed}): leave them out "
+            "to resume the run as it was"
+        )
+    return kept
+
+
+def _differences(kept: dict[str, Any], asked: dict[str, Any], prefix: str = "") -> list[str]:
+    out: list[str] = []
+    for name, value in kept.items():
+        if isinstance(value, dict):
+            out += _differences(value, asked[name], f"{prefix}{name}.")
+        elif asked[name] != value:
+            out.append(f"{prefix}{name} {value} -> {asked[name]}")
+    return out
 
 
 def handler(args: argparse.Namespace) -> int:
@@ -234,7 +271,7 @@ def handler(args: argparse.Namespace) -> int:
                 f"--actions {args.actions} differ from the checkpoint's turn rates {list(kept)}"
             )
         actions = kept
-    settings = learner_settings_from_flags(args, actions)
+    settings = _settings(args, actions, resume, ckpt)
     _clear_run_folder(out_path, replaced)
     result = run_learning(
         args.task,

@@ -307,3 +307,28 @@ def test_any_value_of_a_run_state_is_used_or_refused(
             resume=dataclasses.replace(mid_run_checkpoint, run_state=changed),
             stop_after_ticks=20,
         )
+
+
+def test_resume_alone_keeps_the_runs_settings_and_map_and_refuses_other_ones(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A world in a file, and settings that are not the defaults: a resumed run must take
+    # them from its checkpoint, even with the file gone.
+    world = tmp_path / "world.json"
+    world.write_text(json.dumps({"name": "two", "rooms": ["room", "training"]}))
+    flags = ["--window-segment", "300", "--search-ticks", "20", "--all-genes", "--quiet"]
+    common = ["train", "--seed", "4", "--map", str(world), *flags]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert main([*common, "--max-minutes", "6", "--out", str(whole)]) == 0
+    assert main([*common, "--max-minutes", "3", "--out", str(part)]) == 0
+    world.unlink()
+    capsys.readouterr()
+    assert main(["train", "--resume", str(part), "--window-segment", "100", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "cycle.window_segment_ticks 300 -> 100" in err and "leave them out" in err
+    assert main(["train", "--resume", str(part), "--max-minutes", "6", "--quiet"]) == 0
+    a, b = load_policy(whole / CHECKPOINT), load_policy(part / CHECKPOINT)
+    assert a.provenance["settings"] == b.provenance["settings"]
+    assert a.provenance["map"] == b.provenance["map"] == "two"
+    assert a.provenance["ticks"] == b.provenance["ticks"]
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.greedy, b.greedy)
