@@ -9,7 +9,7 @@ same policy, map, seed and ticks reports the same figures.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,7 +20,7 @@ from controller.policy.file import PolicyFile, PolicyFileError
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.backoff import BackOffSettings
 from controller.runtime.guard import CollisionGuard, GuardSettings
-from controller.runtime.loop import ControlLoop, TickRecord
+from controller.runtime.loop import ControlLoop, TickRecord, Watcher
 from controller.runtime.score import TaskScore
 from controller.runtime.step import RobotStuckError, TickStep
 from controller.runtime.training import drive, twin_noise
@@ -152,6 +152,7 @@ def evaluate_policy(
     hits: list[npt.NDArray[np.float64]] | None = None,
     backoff: bool = True,
     guard: GuardSettings | None = None,
+    watchers: Sequence[Watcher] = (),
 ) -> EvalResult:
     """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
 
@@ -171,6 +172,7 @@ def evaluate_policy(
         hits: if given, the sonar echo points after every tick (for plots).
         backoff: back away from a contact that holds the robot.
         guard: the collision guard's settings (None: the policy's turns as chosen).
+        watchers: sinks made for the drive's loop (the live view, a recording).
     """
     drv = twin_for_drive(map_spec, seed)
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
@@ -191,7 +193,7 @@ def evaluate_policy(
     score = step.score
     assert score is not None
     try:
-        stats = drive(drv, GreedyPolicy(pf), max_ticks=n, sinks=sinks, step=step)
+        stats = drive(drv, GreedyPolicy(pf), max_ticks=n, sinks=sinks, step=step, watchers=watchers)
         stuck = 0
     except RobotStuckError:
         # The loop ends a run the robot cannot be freed from; the ticks it could not

@@ -58,6 +58,9 @@ log = logging.getLogger(__name__)
 
 Sink = Callable[["TickRecord"], None]
 TickHook = Callable[["ControlLoop"], Awaitable[None] | None]
+#: Makes a sink for the loop it is given (a view that also reads the loop's brain, its
+#: step's score and its counters); the drives that build their own loop take these.
+Watcher = Callable[["ControlLoop"], Sink]
 
 
 class TickRecord(NamedTuple):
@@ -79,6 +82,7 @@ class TickRecord(NamedTuple):
         lateness_s: how late the tick began against its deadline.
         events: safety events of this tick ("bumper_stop", "overrun_stop", ...).
         pose: the odometry pose observed (on the twin, the true pose).
+        bumpers: the 20 bumper switches observed (True: closed).
     """
 
     tick: int
@@ -93,6 +97,7 @@ class TickRecord(NamedTuple):
     lateness_s: float
     events: tuple[str, ...] = ()
     pose: Pose | None = None
+    bumpers: npt.NDArray[np.bool_] | None = None
 
 
 class ControlLoop:
@@ -324,6 +329,7 @@ class ControlLoop:
                 lateness_s=lateness,
                 events=(Event.LINK_DOWN,),
                 pose=obs.pose,
+                bumpers=obs.bumpers,
             )
         if self._link_down_since is not None:
             log.info(
@@ -361,6 +367,7 @@ class ControlLoop:
             lateness,
             result.events,
             obs.pose,
+            obs.bumpers,
         )
 
     async def _apply(self, command: Command) -> None:

@@ -28,7 +28,7 @@ from controller.perception.model import Perception
 from controller.policy.file import CHECKPOINT, POLICY, PolicyFile, save_policy
 from controller.runtime.brain import Brain, Policy
 from controller.runtime.clock import FastClock
-from controller.runtime.loop import ControlLoop, Sink, TickHook, TickRecord
+from controller.runtime.loop import ControlLoop, Sink, TickHook, TickRecord, Watcher
 from controller.runtime.step import LoopStats, TickStep
 from controller.tasks import default_map
 from drivers.base import TICK_S, Pose
@@ -91,11 +91,13 @@ def drive(
     stop_when: Callable[[ControlLoop], bool] | None = None,
     step: TickStep | None = None,
     on_tick_start: Sequence[TickHook] = (),
+    watchers: Sequence[Watcher] = (),
 ) -> LoopStats:
     """Drive the twin with ``brain`` through the control loop on the fast clock.
 
     The loop a robot runs, with no sleeping between ticks: training, evaluation, the
-    re-drives and the benches all drive the twin this way.
+    re-drives and the benches all drive the twin this way. Each of ``watchers`` makes
+    one more sink for the loop (a live view or a recording).
     """
     loop = ControlLoop(
         driver,
@@ -107,6 +109,7 @@ def drive(
         stop_when=stop_when,
         step=step,
     )
+    loop.sinks.extend(watch(loop) for watch in watchers)
     return asyncio.run(loop.run())
 
 
@@ -174,6 +177,7 @@ def run_learning(
     checkpoint_every_s: float = 60.0,
     stop_after_ticks: int | None = None,
     keep_policy: bool = False,
+    watchers: Sequence[Watcher] = (),
 ) -> RunResult:
     """Learn ``task`` with ``method`` on the twin until convergence or the cap.
 
@@ -192,6 +196,7 @@ def run_learning(
         checkpoint_every_s: checkpoint period in robot time (and at stage boundaries).
         stop_after_ticks: stop early (tests of resume).
         keep_policy: put the final policy in ``RunResult.policy_file``.
+        watchers: sinks made for the run's loop (the live view, a recording).
     """
 
     spec = load_map(map_name or default_map(task))
@@ -209,7 +214,7 @@ def run_learning(
         learner, out, progress, progress_every_s, checkpoint_every_s, stop_after_ticks
     )
     if not (learner.converged or learner.capped):
-        drive(drv, learner, sinks=[callbacks], stop_when=callbacks.done)
+        drive(drv, learner, sinks=[callbacks], stop_when=callbacks.done, watchers=watchers)
     wall = time.perf_counter() - t0
     policy_path = None
     if out is not None:

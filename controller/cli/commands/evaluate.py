@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from dataclasses import asdict
 from typing import Any
 
 from controller.cli import arguments
+from controller.cli.observe_flags import add_observe_flags, check_observe_args, observe_session
 from controller.policy.file import load_policy
 from controller.runtime.evaluation import evaluate_policy
 from controller.runtime.guard import GuardSettings
@@ -34,6 +36,7 @@ def register(subparsers: Any) -> None:
         help="pass every turn through the sonar collision guard, as a robot running a "
         "policy does (default: the policy alone)",
     )
+    add_observe_flags(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
 
@@ -43,19 +46,23 @@ def handler(args: argparse.Namespace) -> int:
     if args.plot:
         # Before the drive: a long drive must not end in a figure that cannot be drawn.
         arguments.check_plot_file(args.plot, "--plot")
+    check_observe_args(args)
     pf = load_policy(args.policy)
     spec = load_map(args.map or default_test_map(pf.task))
     poses: list[tuple[float, float, float]] = []
     hits: list[Any] = []
-    res = evaluate_policy(
-        pf,
-        spec,
-        minutes=float(args.minutes),
-        seed=int(args.seed),
-        record=poses if args.plot else None,
-        hits=hits if args.plot else None,
-        guard=GuardSettings() if args.guard else None,
-    )
+    session = observe_session(args, spec, pf.task, robot_time=True, ground_truth=True)
+    with session or contextlib.nullcontext():
+        res = evaluate_policy(
+            pf,
+            spec,
+            minutes=float(args.minutes),
+            seed=int(args.seed),
+            record=poses if args.plot else None,
+            hits=hits if args.plot else None,
+            guard=GuardSettings() if args.guard else None,
+            watchers=() if session is None else (session.watch,),
+        )
     if args.plot:
         others: list[tuple[str, list[tuple[float, float, float]]]] = []
         if args.guard:

@@ -27,6 +27,7 @@ from typing import Any
 from controller.cli import arguments, logs
 from controller.cli.bodies import make_driver
 from controller.cli.config import Config, ConfigError, describe, resolve
+from controller.cli.observe_flags import add_observe_flags, check_observe_args, observe_session
 from controller.fleet.deployment import DeploymentManager, PolicyShape, load_deployed_version
 from controller.fleet.mqtt_link import MqttSettings, RobotLink
 from controller.fleet.signing import load_trusted_keys
@@ -116,6 +117,7 @@ def register(subparsers: Any) -> None:
         metavar="FILE",
         help="twin: write every command the body received (turn deg/s, null = stop) as JSON",
     )
+    add_observe_flags(parser)
     parser.add_argument("--json", action="store_true", help="print a summary as one JSON object")
     parser.set_defaults(func=handler)
 
@@ -166,6 +168,7 @@ def check_run_args(config: Config, args: argparse.Namespace) -> None:
     if args.record:
         # Before the run: its record must not be lost to a path that cannot be written.
         arguments.check_output_file(args.record, "--record")
+    check_observe_args(args)
     if args.learn:
         if config.learn.task is None:
             raise ConfigError("--learn needs a task: --task or [learn] task")
@@ -242,6 +245,19 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 # After the driver has closed, before the link goes: the last checkpoint
                 # is written and published.
                 stack.push_async_callback(checkpoints.flush)
+            # ------------------------------------------------ the live view, the recording
+            # SIGTERM stays this command's own (it stops the robot first); the session
+            # is closed after the body, whatever ended the run.
+            session = observe_session(
+                args,
+                _map_spec(config),
+                _task_of(config, brain),
+                robot_time=config.driver.kind == "sim",
+                ground_truth=driver.capabilities.ground_truth,
+                exit_on_sigterm=False,
+            )
+            if session is not None:
+                stack.enter_context(session)
             # ------------------------------------------------ the body, then the loop
             # Entered last so it exits first: the robot is stopped and its port closed
             # before anything else is torn down.
@@ -257,6 +273,8 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 link_timeout_s=config.driver.link_timeout_s,
                 step=_make_step(config, driver, brain),
             )
+            if session is not None:
+                loop.sinks.append(session.watch(loop))
             if deployment is not None:
                 deployment.attach(loop)
                 # The loop keeps its own copies of the lists it was given.
@@ -372,6 +390,13 @@ def _make_step(config: Config, driver: Driver, brain: Any) -> TickStep:
 def run_guard(config: Config, pf: PolicyFile) -> CollisionGuard | None:
     """The collision guard ``run`` gives the policy ``pf`` (None with ``[robot] guard = false``)."""
     return policy_guard(pf, GuardSettings() if config.robot.guard else None)
+
+
+def _task_of(config: Config, brain: Any) -> str:
+    """The task driven: the learner's, or the running policy file's."""
+    if isinstance(brain, GreedyPolicy):
+        return str(brain.policy_file.task)
+    return str(config.learn.task)
 
 
 def _map_spec(config: Config) -> Any:

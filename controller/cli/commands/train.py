@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -16,11 +17,13 @@ from controller.cli.learner_flags import (
     add_learner_flags,
     learner_settings_from_flags,
 )
+from controller.cli.observe_flags import add_observe_flags, check_observe_args, observe_session
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS, Method, Task
 from controller.perception.model import Perception
 from controller.policy.file import CHECKPOINT, POLICY, PolicyFile, PolicyFileError, load_policy
 from controller.runtime.training import run_learning
+from controller.tasks import default_map
 from drivers.errors import NomadLearnError
 from sim.maps import load_map
 
@@ -92,6 +95,7 @@ def register(subparsers: Any) -> None:
         help="perception model (default: the shipped one; a resumed run keeps its own)",
     )
     add_learner_flags(parser, resumable=True)
+    add_observe_flags(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.set_defaults(func=handler)
@@ -205,6 +209,7 @@ def handler(args: argparse.Namespace) -> int:
         out_dir or args.resume, "--out" if out_dir else "--resume"
     )
     replaced = _check_run_folder(out_path, args)
+    check_observe_args(args)
     seed = int(resume.provenance.get("seed", args.seed)) if resume else int(args.seed)
     perception = None
     if resume is not None:
@@ -230,18 +235,27 @@ def handler(args: argparse.Namespace) -> int:
         actions = kept
     settings = learner_settings_from_flags(args, actions)
     _clear_run_folder(out_path, replaced)
-    result = run_learning(
+    session = observe_session(
+        args,
+        load_map(args.map or default_map(args.task)),
         args.task,
-        args.method,
-        seed,
-        map_name=args.map,
-        max_minutes=float(args.max_minutes),
-        settings=settings,
-        out_dir=out_path,
-        resume=resume,
-        perception=perception,
-        progress=None if args.quiet else _progress_line,
+        robot_time=True,
+        ground_truth=True,
     )
+    with session or contextlib.nullcontext():
+        result = run_learning(
+            args.task,
+            args.method,
+            seed,
+            map_name=args.map,
+            max_minutes=float(args.max_minutes),
+            settings=settings,
+            out_dir=out_path,
+            resume=resume,
+            perception=perception,
+            progress=None if args.quiet else _progress_line,
+            watchers=() if session is None else (session.watch,),
+        )
     summary = asdict(result)
     summary.pop("failures")
     summary.pop("policy_file")
