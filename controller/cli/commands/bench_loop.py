@@ -9,6 +9,11 @@ work took.
 
 ``--fast``: the same loop on the fast clock (no sleeping), reported as ticks per second,
 the figure to hold against ``nomad-learn bench sim``.
+
+``--view``: the real-time loop in rounds that alternate without and with the live view
+(the Foxglove server on a free loopback port, and a recording to a temporary MCAP file,
+so that every channel has a taker and every message is built each tick): the lateness
+of both, side by side, from one run on one machine load.
 """
 
 from __future__ import annotations
@@ -19,8 +24,10 @@ import json
 import logging
 import os
 import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,6 +36,7 @@ from controller.cli import arguments
 from controller.learning.api import Decision, Relocate
 from controller.learning.methods import make_learner
 from controller.names import ONLINE_METHODS, TASKS, Method, Task
+from controller.observe.session import Address, ObserveSession
 from controller.perception.model import default_perception
 from controller.runtime.brain import Brain, LearnerBrain, PolicyBrain
 from controller.runtime.clock import Clock, FastClock, RealClock
@@ -88,6 +96,19 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="also train a second learner flat out in a worker thread of the same process",
     )
+    parser.add_argument(
+        "--view",
+        action="store_true",
+        help="real time: alternate rounds without and with the live view and recording, "
+        "and report the lateness of both",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=arguments.positive_int,
+        default=4,
+        metavar="N",
+        help="--view: rounds of each kind, alternating",
+    )
     parser.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
@@ -100,6 +121,32 @@ def handler(args: argparse.Namespace) -> int:
     if ticks < 1:
         raise NomadLearnError("--ticks must be at least 1")
     brain = args.brain or ("policy" if args.fast else "learner")
+    if args.view:
+        if args.fast:
+            raise NomadLearnError("--view measures the real-time loop: leave out --fast")
+        ticks = args.ticks if args.ticks is not None else 400
+        view = asyncio.run(
+            view_comparison(
+                ticks,
+                rounds=args.rounds,
+                map_name=args.map,
+                task=args.task,
+                method=args.method,
+                seed=args.seed,
+            )
+        )
+        if args.json:
+            print(json.dumps(view))
+        else:
+            for kind in ("view_off", "view_on"):
+                r = view[kind]
+                print(
+                    f"{kind.replace('_', ' ')}: {r['ticks']} real-time ticks, lateness p50 "
+                    f"{r['lateness_p50_ms']} ms, p99 {r['lateness_p99_ms']} ms, max "
+                    f"{r['lateness_max_ms']} ms; tick work p99 {r['work_p99_ms']} ms; "
+                    f"{r['overruns']} overruns"
+                )
+        return 0
     result = asyncio.run(
         bench_loop(
             ticks,
@@ -381,6 +428,82 @@ async def bench_loop(
             lateness_max_ms=round(float(lateness_ms.max()), 3),
         )
     return result
+
+
+async def view_comparison(
+    ticks: int,
+    *,
+    rounds: int = 4,
+    map_name: str = "training",
+    task: str = Task.WALL_FOLLOWING,
+    method: str = Method.RLGA,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The real-time loop with a learner, in ``rounds`` pairs of rounds without and with
+    the live view and a recording; ``ticks`` in all. Returns each kind's figures."""
+    map_spec = load_map(map_name)
+    learner = make_learner(task, method, seed, map_spec)
+    driver = SimDriver(map_spec, seed=seed)
+    per_round = max(1, ticks // (2 * rounds))
+    timings = {"view_off": _Timing(), "view_on": _Timing()}
+    overruns = {"view_off": 0, "view_on": 0}
+    warm = SimDriver(map_spec, seed=seed)
+    async with warm:
+        # The compiled sonar kernels load on first use: not the loop's cost, nor the view's.
+        warm_brain, warm_guard = _brain("policy", map_spec, seed)
+        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200, guard=warm_guard).run()
+    prefer_the_loop_thread()
+    with tempfile.TemporaryDirectory() as tmp:
+        session = ObserveSession(
+            map_spec,
+            task,
+            server=Address("127.0.0.1", 0),
+            mcap=Path(tmp) / "bench.mcap",
+            robot_time=True,
+            ground_truth=True,
+            exit_on_sigterm=False,
+        )
+        with session:
+            freeze_startup_objects()
+            async with driver:
+                for k in range(2 * rounds):
+                    kind = "view_on" if k % 2 else "view_off"
+                    timing = timings[kind]
+                    loop = ControlLoop(
+                        driver,
+                        RealClock(),
+                        learner,
+                        sinks=[timing.sink],
+                        on_tick_start=[timing.on_tick_start],
+                        max_ticks=per_round,
+                    )
+                    if kind == "view_on":
+                        # Before the timing sink: the tick's work includes the view's.
+                        loop.sinks.insert(0, session.watch(loop))
+                    stats = await loop.run()
+                    overruns[kind] += stats.overruns
+    out: dict[str, Any] = {
+        "ticks_per_round": per_round,
+        "rounds": rounds,
+        "map": map_name,
+        "seed": seed,
+        "cpus": os.cpu_count(),
+        "load_avg_1m": round(os.getloadavg()[0], 2),
+        "python": sys.version.split()[0],
+    }
+    for kind, timing in timings.items():
+        lateness_ms = np.asarray(timing.lateness_s or [0.0]) * 1000.0
+        work_ms = np.asarray(timing.work_s or [0.0]) * 1000.0
+        out[kind] = {
+            "ticks": len(timing.lateness_s),
+            "overruns": overruns[kind],
+            "work_p50_ms": _pct(work_ms, 50),
+            "work_p99_ms": _pct(work_ms, 99),
+            "lateness_p50_ms": _pct(lateness_ms, 50),
+            "lateness_p99_ms": _pct(lateness_ms, 99),
+            "lateness_max_ms": round(float(lateness_ms.max()), 3),
+        }
+    return out
 
 
 def _pct(values: np.ndarray, q: float) -> float:
