@@ -249,8 +249,18 @@ def unpack(data: bytes) -> Any:
     return msgpack.unpackb(data, raw=False)
 
 
-def telemetry_payload(record: Any, *, dropped: int = 0) -> dict[str, Any]:
-    """The telemetry map for one tick (the loop's ``TickRecord`` or anything shaped so)."""
+def telemetry_payload(
+    record: Any,
+    *,
+    dropped: int = 0,
+    task: str | None = None,
+    policy_version: int | None = None,
+) -> dict[str, Any]:
+    """The telemetry map for one tick (the loop's ``TickRecord`` or anything shaped so).
+
+    ``task`` and ``policy_version`` (the deployed version running, 0 for the file the
+    robot started with) say what the robot is doing, for a fleet view that joins late.
+    """
     sonar = getattr(record, "sonar_m", None)
     return {
         "tick": int(record.tick),
@@ -265,6 +275,8 @@ def telemetry_payload(record: Any, *, dropped: int = 0) -> dict[str, Any]:
         "lateness_s": float(getattr(record, "lateness_s", 0.0)),
         "events": [str(e) for e in getattr(record, "events", ())],
         "dropped": dropped,
+        "task": task,
+        "policy_version": policy_version,
     }
 
 
@@ -291,6 +303,7 @@ class RobotLink:
         robot_id: this robot's id (topic level ``nomad/<robot-id>``).
         deployment: receives ``deploy`` payloads and publishes its results through
             this link; None for a robot that accepts no deployments.
+        task: the task the robot drives, carried in its telemetry.
 
     Use as ``async with RobotLink(...) as link:``; pass ``link.telemetry_sink`` to the
     control loop's sinks.
@@ -302,8 +315,10 @@ class RobotLink:
         robot_id: str,
         *,
         deployment: DeploymentManager | None = None,
+        task: str | None = None,
     ) -> None:
         self.settings = settings
+        self.task = task
         self.robot_id = check_robot_id(robot_id)
         self.topics = Topics(robot_id)
         self.deployment = deployment
@@ -330,7 +345,15 @@ class RobotLink:
     def telemetry_sink(self, record: Any) -> None:
         """Queue one tick's telemetry; drops the oldest when the buffer is full."""
         try:
-            payload = pack(telemetry_payload(record, dropped=self.stats.telemetry_dropped))
+            deployment = self.deployment
+            payload = pack(
+                telemetry_payload(
+                    record,
+                    dropped=self.stats.telemetry_dropped,
+                    task=self.task,
+                    policy_version=None if deployment is None else deployment.current_version,
+                )
+            )
         except Exception:  # a sink must never take the loop down
             self.stats.sink_errors += 1
             log.exception("telemetry record could not be encoded")

@@ -1,4 +1,8 @@
-"""``nomad-learn monitor``: watch one robot live, or sample it for N seconds as JSON."""
+"""``nomad-learn monitor``: watch one robot or the whole fleet live, or sample for N seconds.
+
+With ``--robot-id`` it follows ``nomad/<id>/#``; without, every robot on the broker
+(``nomad/+/status``, ``telemetry``, ``deploy/result``), one row a robot.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +12,16 @@ import contextlib
 import json
 import sys
 import time
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
 
 import aiomqtt
 from rich.console import Console
 from rich.live import Live
 
+from controller.fleet.fleet_view import FLEET_TOPICS, FleetState, render_fleet
 from controller.fleet.monitor_view import MonitorState, render
-from controller.fleet.mqtt_link import MqttSettings, Topics, check_robot_id, unpack
+from controller.fleet.mqtt_link import MqttSettings, check_robot_id, unpack
 from drivers.errors import NomadLearnError
 
 
@@ -27,14 +33,17 @@ def register(subparsers: Any) -> None:
     """Add ``monitor``."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "monitor",
-        help="live view of a robot: status, tick rate, stage, reward, policy, deployments",
+        help="live view of a robot or the fleet: status, tick rate, stage, policy, deployments",
         description=(
-            "Subscribe to nomad/<robot-id>/# and show it live (Ctrl-C to quit). With "
-            "--seconds N or --once it prints one JSON summary instead. Broker credentials "
-            "come from MQTT_USERNAME / MQTT_PASSWORD."
+            "Subscribe to nomad/<robot-id>/# (or, without --robot-id, every robot's status, "
+            "telemetry and deployment results) and show it live (Ctrl-C to quit). With "
+            "--seconds N or --once it prints one summary instead. Broker credentials come "
+            "from MQTT_USERNAME / MQTT_PASSWORD."
         ),
     )
-    parser.add_argument("--robot-id", required=True, metavar="ID", help="the robot to watch")
+    parser.add_argument(
+        "--robot-id", default=None, metavar="ID", help="the robot to watch (default: every robot)"
+    )
     parser.add_argument(
         "--mqtt", required=True, metavar="URL", help="mqtt://host[:port] or mqtts://"
     )
@@ -64,10 +73,18 @@ def register(subparsers: Any) -> None:
     parser.set_defaults(func=handler)
 
 
-def _decode(topic: str, topics: Topics, payload: Any) -> Any:
+class Folding(Protocol):
+    """A view's state: it folds each decoded message in."""
+
+    def on_message(self, topic: str, value: Any) -> None:
+        """Fold one message (``value`` None: undecodable)."""
+        ...
+
+
+def _decode(topic: str, payload: Any) -> Any:
     if not isinstance(payload, bytes | bytearray):
         return None
-    if topic == topics.checkpoint:
+    if topic.endswith("/checkpoint"):
         return bytes(payload)  # a policy file: its size is what the view shows
     try:
         return unpack(bytes(payload))
@@ -75,11 +92,17 @@ def _decode(topic: str, topics: Topics, payload: Any) -> Any:
         return None
 
 
+def subscriptions(robot_id: str | None) -> tuple[str, ...]:
+    """What the monitor subscribes to: one robot's every topic, or the fleet's."""
+    return FLEET_TOPICS if robot_id is None else (f"nomad/{robot_id}/#",)
+
+
 async def watch(
     settings: MqttSettings,
-    state: MonitorState,
+    state: Folding,
     *,
-    until: Any,
+    topics: Sequence[str],
+    until: Callable[[Any], bool],
     on_update: Any = None,
 ) -> None:
     """Feed ``state`` from the broker until ``until(state)`` is true or the task is cancelled.
@@ -89,16 +112,16 @@ async def watch(
     Raises:
         MonitorError: the first connection fails (bad URL, credentials, no broker).
     """
-    topics = Topics(state.robot_id)
     first = True
     while True:
         try:
             async with settings.client() as client:
                 first = False
-                await client.subscribe(f"{topics.base}/#", qos=1)
+                for topic_filter in topics:
+                    await client.subscribe(topic_filter, qos=1)
                 async for message in client.messages:
                     topic = str(message.topic)
-                    state.on_message(topic, _decode(topic, topics, message.payload))
+                    state.on_message(topic, _decode(topic, message.payload))
                     if on_update is not None:
                         on_update()
                     if until(state):
@@ -109,47 +132,61 @@ async def watch(
             await asyncio.sleep(1.0)
 
 
-async def _sample(settings: MqttSettings, state: MonitorState, args: argparse.Namespace) -> None:
+def _seen_telemetry(state: Any) -> bool:
+    if isinstance(state, FleetState):
+        return any(row.telemetry_count for row in state.robots.values())
+    return bool(state.telemetry_count >= 1)
+
+
+async def _sample(
+    settings: MqttSettings, state: Folding, topics: Sequence[str], args: argparse.Namespace
+) -> None:
     if args.once:
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(
-                watch(settings, state, until=lambda s: s.telemetry_count >= 1), args.timeout
+                watch(settings, state, topics=topics, until=_seen_telemetry), args.timeout
             )
         return
     deadline = time.monotonic() + float(args.seconds)
     with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(
-            watch(settings, state, until=lambda s: False), max(0.0, deadline - time.monotonic())
+            watch(settings, state, topics=topics, until=lambda s: False),
+            max(0.0, deadline - time.monotonic()),
         )
 
 
-async def _live(settings: MqttSettings, state: MonitorState) -> None:
+async def _live(
+    settings: MqttSettings, state: Folding, topics: Sequence[str], draw: Callable[[], Any]
+) -> None:
     console = Console()
-    with Live(render(state), console=console, refresh_per_second=4) as live:
-        refresh = asyncio.create_task(_refresh(live, state))
+    with Live(draw(), console=console, refresh_per_second=4) as live:
+        refresh = asyncio.create_task(_refresh(live, draw))
         try:
-            await watch(settings, state, until=lambda s: False)
+            await watch(settings, state, topics=topics, until=lambda s: False)
         finally:
             refresh.cancel()
 
 
-async def _refresh(live: Live, state: MonitorState) -> None:
+async def _refresh(live: Live, draw: Callable[[], Any]) -> None:
     while True:
-        live.update(render(state))
+        live.update(draw())
         await asyncio.sleep(0.25)
 
 
 def handler(args: argparse.Namespace) -> int:
     """Run the live view or the sampling mode."""
-    robot_id = check_robot_id(args.robot_id)
+    robot_id = None if args.robot_id is None else check_robot_id(args.robot_id)
     settings = MqttSettings.from_sources(
         args.mqtt, ca_file=args.tls_ca, cert_file=args.tls_cert, key_file=args.tls_key
     )
+    topics = subscriptions(robot_id)
+    if robot_id is None:
+        return _fleet(settings, topics, args)
     state = MonitorState(robot_id)
     if args.seconds is None and not args.once:
-        asyncio.run(_live(settings, state))
+        asyncio.run(_live(settings, state, topics, lambda: render(state)))
         return 0
-    asyncio.run(_sample(settings, state, args))
+    asyncio.run(_sample(settings, state, topics, args))
     summary = state.summary()
     if args.json:
         print(json.dumps(summary))
@@ -157,5 +194,22 @@ def handler(args: argparse.Namespace) -> int:
         Console(file=sys.stdout).print(render(state))
     if args.once and state.telemetry_count == 0:
         print(f"no telemetry from {robot_id} within {args.timeout:g} s", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _fleet(settings: MqttSettings, topics: Sequence[str], args: argparse.Namespace) -> int:
+    """Every robot on the broker: live, or sampled into one table (``--json``: as JSON)."""
+    state = FleetState()
+    if args.seconds is None and not args.once:
+        asyncio.run(_live(settings, state, topics, lambda: render_fleet(state)))
+        return 0
+    asyncio.run(_sample(settings, state, topics, args))
+    if args.json:
+        print(json.dumps({"robots": state.rows()}))
+    else:
+        Console(file=sys.stdout).print(render_fleet(state))
+    if args.once and not _seen_telemetry(state):
+        print(f"no telemetry from any robot within {args.timeout:g} s", file=sys.stderr)
         return 1
     return 0

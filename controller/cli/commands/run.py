@@ -233,7 +233,12 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
                 # ---- deployments: begin (signed policies swapped in at a tick boundary)
                 deployment = _make_deployment(config, brain, learner)
                 # ---- deployments: end
-                link = RobotLink(settings, config.robot.id, deployment=deployment)
+                link = RobotLink(
+                    settings,
+                    config.robot.id,
+                    deployment=deployment,
+                    task=_task_of(config, brain),
+                )
                 await stack.enter_async_context(link)
                 # Before the link goes: a committed policy still being written to disk
                 # is finished, so a restart runs it.
