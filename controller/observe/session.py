@@ -120,8 +120,12 @@ class ObserveSession:
                     extra={"event": "foxglove_server", "port": self.port},
                 )
         except Exception as exc:
+            what = (
+                f"the recording {self.mcap}"
+                if self.mcap is not None and self.writer is None
+                else f"the live view at {self.address}"
+            )
             self._close()
-            what = "the recording" if self.writer is None and self.mcap else "the live view"
             raise ObserveError(f"cannot open {what}: {exc}") from exc
         self.channels = Channels.open(self.context, ground_truth=self.ground_truth)
         self._last_flush = time.monotonic()

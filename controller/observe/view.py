@@ -41,7 +41,6 @@ from controller.runtime.brain import LearnerBrain
 from controller.runtime.loop import ControlLoop, TickRecord
 from controller.runtime.step import Event
 from controller.tasks import TaskSettings, right_wall_distance_m
-from drivers.base import TICK_S
 from sim.maps import MapSpec
 
 #: The trajectory keeps one pose every this many ticks...
@@ -173,7 +172,7 @@ class TickView:
         # connecting late, or a recording opened anywhere, has it.
         self._map: SceneUpdate = map_scene(map_spec)
         self._trail: deque[Pose] = deque(maxlen=TRAIL_POSES)
-        self._period_ns = round(loop.period_s * 1e9) if loop.period_s else round(TICK_S * 1e9)
+        self._period_ns = round(loop.period_s * 1e9)
 
     def __call__(self, record: TickRecord) -> None:
         """Sink entry point: publish the tick."""

@@ -6,6 +6,7 @@ import asyncio
 import base64
 import json
 import math
+import socket
 import struct
 from pathlib import Path
 from typing import Any
@@ -135,3 +136,18 @@ def test_a_view_beyond_loopback_is_refused_before_any_work(
     assert parsed.value.code == 2 and "expected HOST:PORT" in capsys.readouterr().err
     assert main([*evaluate, "--mcap", str(tmp_path)]) == 2
     assert "--mcap" in capsys.readouterr().err
+
+
+def test_a_port_in_use_is_one_line_not_a_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    policy = tmp_path / "p.policy"
+    policy.write_bytes(turning_policy(perception_model(), 0.0))
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        argv = ["evaluate", "--policy", str(policy), "--foxglove", f"127.0.0.1:{port}"]
+        assert main(argv) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert len(err) == 1 and f"live view at 127.0.0.1:{port}" in err[0], err
