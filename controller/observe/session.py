@@ -103,7 +103,9 @@ class ObserveSession:
                     self.mcap,
                     allow_overwrite=True,
                     context=self.context,
-                    writer_options=MCAPWriteOptions(profile="nomad-learn"),
+                    # Chunks compressed on the thread that finishes them (a flush a second,
+                    # a few ticks' worth), not by a pool of threads contending with the loop.
+                    writer_options=MCAPWriteOptions(profile="nomad-learn", compression_threads=0),
                 )
                 log.info("recording to %s", self.mcap, extra={"event": "mcap_open"})
             if self.address is not None:

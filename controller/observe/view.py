@@ -166,7 +166,6 @@ class TickView:
         self.loop = loop
         self.robot_time = robot_time
         self.flush = flush
-        self.ground_truth = bool(loop.driver.capabilities.ground_truth)
         self.band_m = TaskSettings().band_m if task == Task.WALL_FOLLOWING else None
         # The map never changes: one message, logged again each tick so that a client
         # connecting late, or a recording opened anywhere, has it.
@@ -181,13 +180,16 @@ class TickView:
         pose = record.pose
         if c.map.has_sinks():
             c.map.log(self._map, log_time=ns)
-        right_wall = right_wall_distance_m(record.sonar_m) if self.band_m is not None else None
-        closed = (
-            np.flatnonzero(record.bumpers).tolist()
-            if record.bumpers is not None and record.bumped
-            else []
-        )
-        if c.robot.has_sinks():
+        wants_robot = c.robot.has_sinks()
+        wants_tick = c.tick.has_sinks()
+        right_wall: float | None = None
+        closed: list[int] = []
+        if wants_robot or wants_tick:
+            if self.band_m is not None:
+                right_wall = right_wall_distance_m(record.sonar_m)
+            if record.bumpers is not None and record.bumped:
+                closed = np.flatnonzero(record.bumpers).tolist()
+        if wants_robot:
             c.robot.log(robot_scene(ns, closed, right_wall, self.band_m), log_time=ns)
         if pose is not None:
             here = pose3d(pose)
@@ -213,7 +215,7 @@ class TickView:
                 c.tf_odometry.log(transform(ns, topics.ODOMETRY_FRAME, pose), log_time=ns)
         if c.sonar.has_sinks():
             c.sonar.log(sonar_scan(ns, record.sonar_m), log_time=ns)
-        if c.tick.has_sinks():
+        if wants_tick:
             c.tick.log(self._tick(record, closed, right_wall), log_time=ns)
         if c.progress.has_sinks():
             c.progress.log(self._progress(record), log_time=ns)

@@ -143,7 +143,9 @@ def handler(args: argparse.Namespace) -> int:
                 print(
                     f"{kind.replace('_', ' ')}: {r['ticks']} real-time ticks, lateness p50 "
                     f"{r['lateness_p50_ms']} ms, p99 {r['lateness_p99_ms']} ms, max "
-                    f"{r['lateness_max_ms']} ms; tick work p99 {r['work_p99_ms']} ms; "
+                    f"{r['lateness_max_ms']} ms (median of the rounds' p99s "
+                    f"{r['round_lateness_p99_median_ms']} ms); "
+                    f"tick work p99 {r['work_p99_ms']} ms; "
                     f"{r['overruns']} overruns"
                 )
         return 0
@@ -447,6 +449,9 @@ async def view_comparison(
     per_round = max(1, ticks // (2 * rounds))
     timings = {"view_off": _Timing(), "view_on": _Timing()}
     overruns = {"view_off": 0, "view_on": 0}
+    # Each round's p99 too: on a shared machine the load drifts, and the median of the
+    # rounds' p99s is the figure least moved by one bad stretch.
+    round_p99: dict[str, list[float]] = {"view_off": [], "view_on": []}
     warm = SimDriver(map_spec, seed=seed)
     async with warm:
         # The compiled sonar kernels load on first use: not the loop's cost, nor the view's.
@@ -480,8 +485,11 @@ async def view_comparison(
                     if kind == "view_on":
                         # Before the timing sink: the tick's work includes the view's.
                         loop.sinks.insert(0, session.watch(loop))
+                    seen = len(timing.lateness_s)
                     stats = await loop.run()
                     overruns[kind] += stats.overruns
+                    this_round = np.asarray(timing.lateness_s[seen:] or [0.0]) * 1000.0
+                    round_p99[kind].append(_pct(this_round, 99))
     out: dict[str, Any] = {
         "ticks_per_round": per_round,
         "rounds": rounds,
@@ -502,6 +510,8 @@ async def view_comparison(
             "lateness_p50_ms": _pct(lateness_ms, 50),
             "lateness_p99_ms": _pct(lateness_ms, 99),
             "lateness_max_ms": round(float(lateness_ms.max()), 3),
+            "round_lateness_p99_median_ms": round(float(np.median(round_p99[kind])), 3),
+            "round_lateness_p99_ms": round_p99[kind],
         }
     return out
 
