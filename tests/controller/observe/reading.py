@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,16 +14,21 @@ from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
-_DECODERS = DecoderFactory()
+# A protobuf decoder for each schema by its name and content: the library's own factory
+# keys its cache by schema id, and ids are only unique within one file or connection.
+_DECODERS: dict[tuple[str, bytes], Callable[[bytes], Any]] = {}
 
 
 def decode(schema: Schema, encoding: str, data: bytes) -> Any:
     """A message's payload: a protobuf message, or a JSON object."""
     if encoding == "json":
         return json.loads(data)
-    decoder = _DECODERS.decoder_for(encoding, schema)
-    assert decoder is not None, f"no decoder for {schema.name}"
-    return decoder(data)
+    key = (schema.name, bytes(schema.data))
+    if key not in _DECODERS:
+        decoder = DecoderFactory().decoder_for(encoding, schema)
+        assert decoder is not None, f"no decoder for {schema.name}"
+        _DECODERS[key] = decoder
+    return _DECODERS[key](data)
 
 
 @dataclass
