@@ -87,7 +87,6 @@ class ObserveSession:
         self.channels: Channels | None = None
         self.server: Any = None
         self.writer: Any = None
-        self.views: list[TickView] = []
         self._last_flush = 0.0
         self._old_sigterm: Any = None
 
@@ -162,7 +161,7 @@ class ObserveSession:
         """A sink that shows ``loop``'s ticks (a :data:`~controller.runtime.loop.Watcher`)."""
         if self.channels is None:
             raise RuntimeError("enter the session before watching a loop")
-        view = TickView(
+        return TickView(
             self.channels,
             loop,
             self.map_spec,
@@ -170,8 +169,6 @@ class ObserveSession:
             robot_time=self.robot_time,
             flush=self._flush if self.writer is not None else None,
         )
-        self.views.append(view)
-        return view
 
     def _flush(self) -> None:
         """Finish the recording's open chunk when it is due (after a tick)."""
