@@ -43,7 +43,7 @@ from controller.policy.file import (
 )
 from controller.runtime.brain import Brain, Policy
 from controller.runtime.clock import FastClock
-from controller.runtime.loop import ControlLoop, Sink, TickHook, TickRecord
+from controller.runtime.loop import ControlLoop, Sink, TickHook, TickRecord, Watcher
 from controller.runtime.step import LoopStats, TickStep
 from controller.tasks import default_map
 from drivers.base import TICK_S, Pose
@@ -164,11 +164,13 @@ def drive(
     step: TickStep | None = None,
     on_tick_start: Sequence[TickHook] = (),
     stats: LoopStats | None = None,
+    watchers: Sequence[Watcher] = (),
 ) -> LoopStats:
     """Drive the twin with ``brain`` through the control loop on the fast clock.
 
     The loop a robot runs, with no sleeping between ticks: training, evaluation, the
-    re-drives and the benches all drive the twin this way.
+    re-drives and the benches all drive the twin this way. Each of ``watchers`` makes
+    one more sink for the loop (a live view or a recording).
     """
     loop = ControlLoop(
         driver,
@@ -181,6 +183,7 @@ def drive(
         step=step,
         stats=stats,
     )
+    loop.sinks.extend(watch(loop) for watch in watchers)
     return asyncio.run(loop.run())
 
 
@@ -268,6 +271,7 @@ def run_learning(
     checkpoint_wall_s: float = CHECKPOINT_WALL_S,
     stop_after_ticks: int | None = None,
     keep_policy: bool = False,
+    watchers: Sequence[Watcher] = (),
 ) -> RunResult:
     """Learn ``task`` with ``method`` on the twin until convergence or the cap.
 
@@ -291,6 +295,7 @@ def run_learning(
         stop_after_ticks: stop early (tests of resume), at the first of the loop's ticks
             from this many on (relocations count) that a checkpoint can hold.
         keep_policy: put the final policy in ``RunResult.policy_file``.
+        watchers: sinks made for the run's loop (the live view, a recording).
 
     Raises:
         PolicyFileError: ``resume`` holds no run state, or a malformed one.
@@ -334,6 +339,7 @@ def run_learning(
             stop_when=callbacks.done,
             step=run.step,
             stats=run.step.stats,
+            watchers=watchers,
         )
     wall = time.perf_counter() - t0
     policy_path = None
