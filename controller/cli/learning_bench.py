@@ -3,105 +3,37 @@
 Every run goes through :func:`controller.runtime.training.run_learning` (the code path of
 ``nomad-learn train``) and every converged policy through
 :func:`controller.runtime.evaluation.evaluate_policy` in the task's test map for 10 minutes.
-Runs that hit the robot-time cap count as not converged and stay in the table. Each
-converged policy is also driven again from where its convergence window began, with
-fresh sonar noise (:func:`controller.runtime.evaluation.redrive_policy`): the share of those
-windows it passes says how much of a learning time is the policy and how much the draw.
+Runs that hit the robot-time cap count as not converged and stay in the table, as do runs
+that failed twice. Each converged policy is also driven again from where its convergence
+window began, with fresh sonar noise (:func:`controller.runtime.evaluation.redrive_policy`):
+the share of those windows it passes says how much of a learning time is the policy and how
+much the draw. A run is :mod:`controller.cli.bench_runs`; where it runs,
+:mod:`controller.cli.bench_pool`.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import itertools
 import json
-import logging
-import multiprocessing as mp
 import os
 import platform
 import statistics
-import sys
-import time
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from controller.atomic_file import save_bytes_atomic
-from controller.cli.arguments import check_output_file, check_plot_file
-from controller.cli.learner_flags import actions_from_flags, learner_settings_from_flags
+from controller.cli.bench_flags import BenchInputs, bench_inputs, bench_specs
+from controller.cli.bench_progress import fmt_minutes
+from controller.cli.bench_runner import BenchRuns, run_bench
+from controller.cli.bench_runs import RunSpec, run_row
 from controller.learning.api import LearnerSettings
-from controller.names import METHODS, Method, Task
-from controller.perception.model import Perception, default_perception
-from controller.runtime.evaluation import evaluate_policy, redrive_policy
-from controller.runtime.guard import GuardSettings
-from controller.runtime.training import run_learning
-from controller.tasks import default_map, default_test_map
-from drivers.errors import NomadLearnError
-from sim.maps import load_map
+from controller.names import Method, Task
 
 PAPER = {
     Task.WALL_FOLLOWING: {Method.RLGA: (19, 25 * 60 + 9), Method.TTD: (6, 97 * 60 + 30)},
     Task.DOOR_TRAVERSAL: {Method.RLGA: (21, 86 * 60 + 42)},
 }
-
-
-class BenchError(NomadLearnError):
-    """Bad benchmark arguments."""
-
-
-@functools.cache
-def _perception(path: str) -> Perception:
-    return Perception.load(path)
-
-
-Job = tuple[str, str, int, float, str | None, int, str | None, LearnerSettings | None]
-
-
-def _job(job: Job) -> dict[str, Any]:
-    task, method, seed, max_minutes, perception_path, redrives, map_name, settings = job
-    # One core per worker: numpy's own threads would fight the other worker.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    # The drives' bumper and back-off notices are a robot's news; across hundreds of
-    # bench drives they would bury the progress lines (the figures count them all).
-    logging.getLogger("controller.runtime").setLevel(logging.ERROR)
-
-    perception = _perception(perception_path) if perception_path else None
-    res = run_learning(
-        task,
-        method,
-        seed,
-        map_name=map_name,
-        max_minutes=max_minutes,
-        keep_policy=True,
-        perception=perception,
-        settings=settings,
-    )
-    pf = res.policy_file
-    res.policy_file = None
-    out = asdict(res)
-    out["test"] = None
-    out["test_guarded"] = None
-    out["redrive"] = None
-    if res.converged and pf is not None:
-        test_map = load_map(default_test_map(task))
-        ev = evaluate_policy(pf, test_map, minutes=10.0, seed=seed)
-        out["test"] = asdict(ev)
-        # The same drive with the collision guard a deployed robot runs: the policy
-        # alone stays the figure the paper's method is judged by.
-        guarded = evaluate_policy(pf, test_map, minutes=10.0, seed=seed, guard=GuardSettings())
-        out["test_guarded"] = asdict(guarded)
-        if redrives > 0 and res.window_start is not None:
-            rd = redrive_policy(
-                pf,
-                load_map(map_name or default_map(task)),
-                res.window_start,
-                windows=redrives,
-                ticks=LearnerSettings().cycle.converge_ticks,
-                seed=seed,
-                segment_ticks=(settings or LearnerSettings()).cycle.window_segment_ticks,
-            )
-            out["redrive"] = asdict(rd)
-    return out
 
 
 def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
@@ -116,7 +48,10 @@ def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
+def run_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """The figures of a row of runs: a method's, or a sweep cell's (failed runs are
+    counted, and left out of every other figure)."""
+    runs = [r for r in records if not r.get("failed")]
     conv = [r for r in runs if r["converged"]]
     lts = [r["learning_time_s"] for r in conv]
     tests = [r["test"] for r in conv if r["test"] is not None]
@@ -124,9 +59,11 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
     redrives = [r["redrive"] for r in conv if r.get("redrive") is not None]
     windows = sum(d["windows"] for d in redrives)
     return {
-        "runs": len(runs),
+        "runs": len(records),
+        "failed": len(records) - len(runs),
         "converged": len(conv),
         "mean_learning_time_s": statistics.mean(lts) if lts else None,
+        "learning_time_se_s": statistics.stdev(lts) / len(lts) ** 0.5 if len(lts) > 1 else None,
         "median_learning_time_s": statistics.median(lts) if lts else None,
         "min_learning_time_s": min(lts) if lts else None,
         "max_learning_time_s": max(lts) if lts else None,
@@ -142,19 +79,26 @@ def _stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _fmt_t(s: float | None) -> str:
-    if s is None:
-        return "-"
-    m, sec = divmod(round(s), 60)
-    return f"{m} min {sec:02d} s"
-
-
 def _count(total: int | None, runs: int | None, what: str = "") -> str:
     if total is None:
         return "-"
     if runs is None:
         return str(total)
     return f"{total} ({runs}{' ' + what if what else ''})"
+
+
+def runs_text(st: dict[str, Any]) -> str:
+    """``19``, or ``19 (1 failed)``: a failed run stays in the table."""
+    failed = st.get("failed") or 0
+    return f"{st['runs']} ({failed} failed)" if failed else str(st["runs"])
+
+
+def wall_text(result: dict[str, Any]) -> str:
+    """``Wall clock 148 s with 2 workers``, and the runs an earlier call left in ``--out``."""
+    text = f"Wall clock {result['wall_s']:.0f} s with {result['pool']}"
+    if result.get("stored_runs"):
+        text += f" for {result['ran_runs']} runs ({result['stored_runs']} more from --out)"
+    return text
 
 
 def _rates(actions: list[float] | None) -> str:
@@ -193,7 +137,7 @@ def markdown(result: dict[str, Any]) -> str:
     paper = PAPER.get(task, {})
     for name, st in result["methods"].items():
         p = paper.get(name)
-        ptxt = f"{p[0]} runs, {_fmt_t(p[1])}" if p else "-"
+        ptxt = f"{p[0]} runs, {fmt_minutes(p[1])}" if p else "-"
         fo = st["test_fraction_ok_mean"]
         fm = st["test_fraction_ok_min"]
         clean = f"{100 * fo:.1f} % / {100 * fm:.1f} %" if fo is not None else "-"
@@ -212,9 +156,11 @@ def markdown(result: dict[str, Any]) -> str:
             else "-"
         )
         lines.append(
-            f"| {name} | {st['runs']} | {st['converged']} | {_fmt_t(st['mean_learning_time_s'])}"
-            f" | {_fmt_t(st['median_learning_time_s'])} | {_fmt_t(st['min_learning_time_s'])}"
-            f" | {_fmt_t(st['max_learning_time_s'])} | {clean}"
+            f"| {name} | {runs_text(st)} | {st['converged']}"
+            f" | {fmt_minutes(st['mean_learning_time_s'])}"
+            f" | {fmt_minutes(st['median_learning_time_s'])}"
+            f" | {fmt_minutes(st['min_learning_time_s'])}"
+            f" | {fmt_minutes(st['max_learning_time_s'])} | {clean}"
             f" | {_count(st['test_collisions_total'], st['test_runs_with_collision'])}"
             f" | {_count(st.get('test_backoffs_total'), st.get('test_runs_stuck'), 'stuck')}"
             f" | {guard} | {redrive} | {ptxt} |"
@@ -236,8 +182,7 @@ def markdown(result: dict[str, Any]) -> str:
         "share of those windows without a failure (in brackets, runs that pass half or "
         "more).",
         "",
-        f"Wall clock {result['wall_s']:.0f} s with {result['workers']} workers; perception "
-        f"model {result.get('perception_hash', '-')}.",
+        f"{wall_text(result)}; perception model {result.get('perception_hash', '-')}.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -294,102 +239,13 @@ def plot_curves(result: dict[str, Any], path: str | Path) -> None:
 
 
 def bench_learning_command(args: argparse.Namespace) -> int:
-    """Run every method on every seed and print the table."""
-    # Before any run: hours of learning must not end in a result that cannot be written.
-    if args.json:
-        check_output_file(args.json, "--json")
-    if args.markdown:
-        check_output_file(args.markdown, "--markdown")
-    if args.plot:
-        check_plot_file(args.plot, "--plot")
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    for m in methods:
-        if m not in METHODS:
-            raise BenchError(f"unknown method {m!r}; expected some of {', '.join(METHODS)}")
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    # Loaded here first so that a bad file stops the bench before any worker starts.
-    train_map = load_map(args.map or default_map(args.task))
-    perception = _perception(args.perception) if args.perception else default_perception(args.task)
-    actions = actions_from_flags(args)
-    settings = learner_settings_from_flags(args, actions)
-    cap = float(args.max_minutes)
-    jobs: list[Job] = [
-        (args.task, m, s, cap, args.perception, args.redrives, args.map, settings)
-        for m in methods
-        for s in seeds
-    ]
-    # The slow method first, so the workers finish together.
-    jobs.sort(key=lambda j: j[1] != Method.TTD)
-    t0 = time.perf_counter()
-    done: list[dict[str, Any]] = []
-    ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
-    with ctx.Pool(args.workers) as pool:
-        for out in pool.imap_unordered(_job, jobs):
-            done.append(out)
-            if not args.quiet:
-                lt = _fmt_t(out["learning_time_s"]) if out["converged"] else "not converged"
-                ok = out["test"]["fraction_ok"] if out["test"] else None
-                ttxt = (
-                    f", test {100 * ok:.1f} % clean, {out['test']['collisions']} coll."
-                    if ok is not None
-                    else ""
-                )
-                rd = out["redrive"]
-                if rd is not None:
-                    ttxt += f", re-drives {rd['passed']}/{rd['windows']}"
-                print(
-                    f"[{len(done)}/{len(jobs)}] {out['method']} seed {out['seed']}: {lt}{ttxt}"
-                    f" ({out['wall_s']:.1f} s)",
-                    file=sys.stderr,
-                    flush=True,
-                )
-    wall = time.perf_counter() - t0
-    by_method = {
-        m: sorted((r for r in done if r["method"] == m), key=lambda r: r["seed"]) for m in methods
-    }
-    result: dict[str, Any] = {
-        "task": args.task,
-        "map": train_map.name,
-        "seeds": args.seeds,
-        "first_seed": args.first_seed,
-        "max_minutes": float(args.max_minutes),
-        "workers": args.workers,
-        "wall_s": wall,
-        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
-        f"Python {platform.python_version()}",
-        "perception_hash": perception.content_hash,
-        "actions_deg_s": list(actions or LearnerSettings().actions_deg_s),
-        "window_segment_ticks": int(args.window_segment or 0),
-        "extend_pins": settings.cycle.extend_pins,
-        "adopt_at_progress": settings.cycle.adopt_at_progress,
-        "progress_m": settings.cycle.progress_m,
-        "methods": {m: _stats(rs) for m, rs in by_method.items()},
-    }
-    r_mean = result["methods"].get(Method.RLGA, {}).get("mean_learning_time_s")
-    t_mean = result["methods"].get(Method.TTD, {}).get("mean_learning_time_s")
-    result["speedup_mean"] = t_mean / r_mean if r_mean and t_mean else None
-    result["runs"] = {
-        m: [
-            {
-                k: r[k]
-                for k in (
-                    "seed",
-                    "converged",
-                    "learning_time_s",
-                    "ticks",
-                    "generations",
-                    "wall_s",
-                    "failures",
-                    "test",
-                    "test_guarded",
-                    "window_start",
-                    "redrive",
-                )
-            }
-            for r in rs
-        ]
-        for m, rs in by_method.items()
-    }
+    """Run every method on every seed and print the table; exit 1 if a run failed."""
+    inputs = bench_inputs(args)
+    specs = bench_specs(args, inputs, inputs.settings)
+    runs = run_bench(
+        specs, workers=args.workers, ray_address=args.ray, out=args.out, quiet=args.quiet
+    )
+    result = learning_result(args, inputs, specs, runs)
     text = markdown(result)
     print(text)
     if args.json:
@@ -398,4 +254,46 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         save_bytes_atomic(args.markdown, text.encode())
     if args.plot:
         plot_curves(result, args.plot)
-    return 0
+    return 1 if runs.failed else 0
+
+
+def learning_result(
+    args: argparse.Namespace,
+    inputs: BenchInputs,
+    specs: list[RunSpec],
+    runs: BenchRuns,
+) -> dict[str, Any]:
+    """The JSON of ``bench learning``: the bench, per method its figures and its runs."""
+    settings = inputs.settings
+    methods = list(dict.fromkeys(s.method for s in specs))
+    by_method = {
+        m: sorted((runs.of(s) for s in specs if s.method == m), key=lambda r: r["seed"])
+        for m in methods
+    }
+    result: dict[str, Any] = {
+        "task": args.task,
+        "map": inputs.train_map.name,
+        "seeds": args.seeds,
+        "first_seed": args.first_seed,
+        "max_minutes": float(args.max_minutes),
+        "workers": args.workers,
+        "pool": runs.pool,
+        "wall_s": runs.wall_s,
+        "ran_runs": runs.ran,
+        "stored_runs": runs.stored,
+        "failed_runs": sum(r.get("failed", False) for rs in by_method.values() for r in rs),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
+        f"Python {platform.python_version()}",
+        "perception_hash": inputs.perception.content_hash,
+        "actions_deg_s": list(inputs.actions or LearnerSettings().actions_deg_s),
+        "window_segment_ticks": int(args.window_segment or 0),
+        "extend_pins": settings.cycle.extend_pins,
+        "adopt_at_progress": settings.cycle.adopt_at_progress,
+        "progress_m": settings.cycle.progress_m,
+        "methods": {m: run_stats(rs) for m, rs in by_method.items()},
+    }
+    r_mean = result["methods"].get(Method.RLGA, {}).get("mean_learning_time_s")
+    t_mean = result["methods"].get(Method.TTD, {}).get("mean_learning_time_s")
+    result["speedup_mean"] = t_mean / r_mean if r_mean and t_mean else None
+    result["runs"] = {m: [run_row(r) for r in rs] for m, rs in by_method.items()}
+    return result

@@ -1,0 +1,191 @@
+"""One learning run of a bench: what it is (:class:`RunSpec`), its fingerprint, and the run.
+
+``bench learning`` and ``bench sweep`` are lists of runs; every run goes through
+:func:`controller.runtime.training.run_learning` (the code path of ``nomad-learn train``)
+and every converged policy through :func:`controller.runtime.evaluation.evaluate_policy`
+in the task's test map for 10 minutes, alone and with the collision guard. Each converged
+policy is also driven again from where its convergence window began, with fresh sonar
+noise (:func:`controller.runtime.evaluation.redrive_policy`). :func:`run_one` is the
+same function in the local pool and in a Ray task, so a seed gives the same figures on
+either.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from controller.learning.api import LearnerSettings
+from controller.perception.model import Perception
+from controller.runtime.evaluation import evaluate_policy, redrive_policy
+from controller.runtime.guard import GuardSettings
+from controller.runtime.training import run_learning
+from controller.tasks import default_map, default_test_map
+from sim.maps import MapSpec, load_map
+
+#: Bumped when a stored run's figures would no longer be those the code computes.
+RECORD_FORMAT = 1
+
+#: The fields of a run that tables and the JSON's ``runs`` carry.
+RUN_FIELDS = (
+    "seed",
+    "converged",
+    "learning_time_s",
+    "ticks",
+    "generations",
+    "wall_s",
+    "failures",
+    "test",
+    "test_guarded",
+    "window_start",
+    "redrive",
+)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a bench: everything its figures depend on.
+
+    Attributes:
+        task: task name.
+        method: method name.
+        seed: seed of the run.
+        max_minutes: robot-time cap.
+        redrives: re-drives of a converged policy (0: none).
+        settings: the learner settings (the cap is set from ``max_minutes``).
+        map_name: training map, built-in name or file (None: the task's).
+        perception_path: perception model file (None: the shipped one).
+        map_digest: sha256 of the training map's content.
+        perception_hash: the perception model's content hash.
+        cell: the settings of a sweep's cell this run belongs to, as the grid named them
+            (empty outside a sweep).
+    """
+
+    task: str
+    method: str
+    seed: int
+    max_minutes: float
+    redrives: int
+    settings: LearnerSettings
+    map_name: str | None
+    perception_path: str | None
+    map_digest: str
+    perception_hash: str
+    cell: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def fingerprint(self) -> str:
+        """A digest of every input of the run: the same run has the same one anywhere.
+
+        The map and the perception model count by content, not by file name; the
+        cell's names do not count (the settings hold their values).
+        """
+        key = {
+            "format": RECORD_FORMAT,
+            "task": str(self.task),
+            "method": str(self.method),
+            "seed": self.seed,
+            "max_minutes": self.max_minutes,
+            "redrives": self.redrives,
+            "settings": asdict(self.settings),
+            "map": self.map_digest,
+            "perception": self.perception_hash,
+        }
+        text = json.dumps(key, sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+    @property
+    def label(self) -> str:
+        """``rlga seed 3``, after the cell's settings in a sweep."""
+        cell = " ".join(f"{name}={value}" for name, value in self.cell)
+        return f"{cell + ' ' if cell else ''}{self.method} seed {self.seed}"
+
+
+def map_digest(spec: MapSpec) -> str:
+    """sha256 of a map's content (its walls, starts and door; not where it was read from)."""
+    content = dict(spec.to_dict(), name="")
+    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+
+
+@functools.cache
+def _perception(path: str) -> Perception:
+    return Perception.load(path)
+
+
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """Learn, score the converged policy and re-drive it: the run's record."""
+    # One core per worker: numpy's own threads would fight the other workers.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # The drives' bumper and back-off notices are a robot's news; across hundreds of
+    # bench drives they would bury the progress lines (the figures count them all).
+    logging.getLogger("controller.runtime").setLevel(logging.ERROR)
+
+    perception = _perception(spec.perception_path) if spec.perception_path else None
+    settings = spec.settings
+    res = run_learning(
+        spec.task,
+        spec.method,
+        spec.seed,
+        map_name=spec.map_name,
+        max_minutes=spec.max_minutes,
+        keep_policy=True,
+        perception=perception,
+        settings=settings,
+    )
+    pf = res.policy_file
+    res.policy_file = None
+    out = asdict(res)
+    out["failed"] = False
+    out["test"] = None
+    out["test_guarded"] = None
+    out["redrive"] = None
+    if res.converged and pf is not None:
+        test_map = load_map(default_test_map(spec.task))
+        ev = evaluate_policy(pf, test_map, minutes=10.0, seed=spec.seed)
+        out["test"] = asdict(ev)
+        # The same drive with the collision guard a deployed robot runs: the policy
+        # alone stays the figure the paper's method is judged by.
+        guarded = evaluate_policy(pf, test_map, minutes=10.0, seed=spec.seed, guard=GuardSettings())
+        out["test_guarded"] = asdict(guarded)
+        if spec.redrives > 0 and res.window_start is not None:
+            rd = redrive_policy(
+                pf,
+                load_map(spec.map_name or default_map(spec.task)),
+                res.window_start,
+                windows=spec.redrives,
+                ticks=LearnerSettings().cycle.converge_ticks,
+                seed=spec.seed,
+                segment_ticks=settings.cycle.window_segment_ticks,
+            )
+            out["redrive"] = asdict(rd)
+    # As a stored record reads back: lists, not tuples.
+    return dict(json.loads(json.dumps(out)))
+
+
+def failed_record(spec: RunSpec, error: str) -> dict[str, Any]:
+    """The record of a run that failed on every attempt: a row of its own in the table."""
+    out: dict[str, Any] = dict.fromkeys(RUN_FIELDS)
+    out.update(
+        task=str(spec.task),
+        method=str(spec.method),
+        seed=spec.seed,
+        converged=False,
+        failed=True,
+        error=error,
+        failures=[],
+    )
+    return out
+
+
+def run_row(record: dict[str, Any]) -> dict[str, Any]:
+    """A run as the JSON's ``runs`` lists it."""
+    row = {k: record.get(k) for k in RUN_FIELDS}
+    row["failed"] = bool(record.get("failed"))
+    if row["failed"]:
+        row["error"] = record.get("error")
+    return row
