@@ -118,6 +118,28 @@ def _cycle_notes(result: dict[str, Any]) -> str:
     return text
 
 
+def test_figures(st: dict[str, Any]) -> dict[str, str]:
+    """A row's test-map, guarded and re-drive figures as the tables print them."""
+    fo = st["test_fraction_ok_mean"]
+    fm = st["test_fraction_ok_min"]
+    go = st.get("guarded_test_fraction_ok_mean")
+    gm = st.get("guarded_test_fraction_ok_min")
+    rp = st.get("redrive_pass_fraction")
+    guarded = _count(st["guarded_test_collisions_total"], st["guarded_test_runs_with_collision"])
+    return {
+        "clean": f"{100 * fo:.1f} % / {100 * fm:.1f} %" if fo is not None else "-",
+        "collisions": _count(st["test_collisions_total"], st["test_runs_with_collision"]),
+        "backoffs": _count(st.get("test_backoffs_total"), st.get("test_runs_stuck"), "stuck"),
+        "guard": f"{100 * go:.1f} % / {100 * gm:.1f} %, {guarded}"
+        if go is not None and gm is not None
+        else "-",
+        "redrive": f"{100 * rp:.0f} % of {st['redrive_windows']} "
+        f"({st['redrive_runs_passing_half']})"
+        if rp is not None
+        else "-",
+    }
+
+
 def markdown(result: dict[str, Any]) -> str:
     """The paper's table with our rows beside it."""
     task = result["task"]
@@ -138,32 +160,15 @@ def markdown(result: dict[str, Any]) -> str:
     for name, st in result["methods"].items():
         p = paper.get(name)
         ptxt = f"{p[0]} runs, {fmt_minutes(p[1])}" if p else "-"
-        fo = st["test_fraction_ok_mean"]
-        fm = st["test_fraction_ok_min"]
-        clean = f"{100 * fo:.1f} % / {100 * fm:.1f} %" if fo is not None else "-"
-        go = st.get("guarded_test_fraction_ok_mean")
-        gm = st.get("guarded_test_fraction_ok_min")
-        guard = (
-            f"{100 * go:.1f} % / {100 * gm:.1f} %, "
-            f"{_count(st['guarded_test_collisions_total'], st['guarded_test_runs_with_collision'])}"
-            if go is not None and gm is not None
-            else "-"
-        )
-        rp = st.get("redrive_pass_fraction")
-        redrive = (
-            f"{100 * rp:.0f} % of {st['redrive_windows']} ({st['redrive_runs_passing_half']})"
-            if rp is not None
-            else "-"
-        )
+        fig = test_figures(st)
         lines.append(
             f"| {name} | {runs_text(st)} | {st['converged']}"
             f" | {fmt_minutes(st['mean_learning_time_s'])}"
             f" | {fmt_minutes(st['median_learning_time_s'])}"
             f" | {fmt_minutes(st['min_learning_time_s'])}"
-            f" | {fmt_minutes(st['max_learning_time_s'])} | {clean}"
-            f" | {_count(st['test_collisions_total'], st['test_runs_with_collision'])}"
-            f" | {_count(st.get('test_backoffs_total'), st.get('test_runs_stuck'), 'stuck')}"
-            f" | {guard} | {redrive} | {ptxt} |"
+            f" | {fmt_minutes(st['max_learning_time_s'])} | {fig['clean']}"
+            f" | {fig['collisions']} | {fig['backoffs']} | {fig['guard']} | {fig['redrive']}"
+            f" | {ptxt} |"
         )
     if result.get("speedup_mean") is not None:
         lines += [

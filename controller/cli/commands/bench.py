@@ -1,4 +1,4 @@
-"""``nomad-learn bench sim|learning|loop|deploy``: every performance figure comes from here."""
+"""``nomad-learn bench sim|learning|sweep|loop|deploy``: every performance figure is from here."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 import importlib
 from typing import Any
 
-BENCH_MODULES = ("bench_sim", "bench_learning", "bench_loop", "bench_deploy")
+BENCH_MODULES = ("bench_sim", "bench_learning", "bench_sweep", "bench_loop", "bench_deploy")
 
 
 def register(subparsers: Any) -> None:
