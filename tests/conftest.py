@@ -57,6 +57,12 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
+@pytest.fixture
+def loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    return free_port()
+
+
 @dataclass
 class Broker:
     """One Mosquitto process on 127.0.0.1:port with a generated config."""

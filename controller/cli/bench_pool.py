@@ -55,6 +55,8 @@ def open_pool(workers: int, ray_address: str | None) -> Pool:
     if ray_address is None:
         return LocalPool(workers)
     address = ray_address or None
+    # A bench reports to no one: Ray's usage statistics are off unless a user turns them on.
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if address is None or _on_this_machine(address):
         # Ray replaces a loopback address with the machine's network address, so that
         # other machines can join, unless it takes this machine for one that cannot

@@ -149,7 +149,7 @@ def plot_sweep(result: dict[str, Any], path: str | Path) -> None:
         label = "\n".join(f"{n}={_setting_text(row['settings'][n])}" for n in names)
         if label not in labels:
             labels.append(label)
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(labels) + 2.0), 4.5))
+    fig, ax = plt.subplots(figsize=(min(20.0, max(6.0, 1.6 * len(labels) + 2.0)), 4.5))
     width = 0.6 / max(1, len(methods))
     for k, method in enumerate(methods):
         rows = [r for r in result["cells"] if r["method"] == method]
@@ -169,7 +169,7 @@ def plot_sweep(result: dict[str, Any], path: str | Path) -> None:
                 fontsize=7,
             )
         ax.errorbar(xs, ys, yerr=es, fmt="o", capsize=3, label=method)
-    ax.set_xticks(range(len(labels)), labels, fontsize=8)
+    ax.set_xticks(range(len(labels)), labels, fontsize=8, rotation=30 if len(labels) > 8 else 0)
     ax.set_ylabel("mean learning time (robot min) ± s.e.")
     ax.set_title(
         f"{result['task']}: {result['seeds']} seeds per cell (converged / runs beside each)"

@@ -1,0 +1,177 @@
+"""``bench learning --ray`` on real Ray clusters of this machine (127.0.0.1 only, 2 CPUs):
+the same figures as the local pool, a killed worker's run retried, a run that fails twice
+a row of the table.
+
+Every Ray here runs in a process of its own (the bench's, or ``ray start --head``), so
+that this test process never loads Ray and each cluster ends with its process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from controller.cli.main import main
+
+pytest.importorskip("ray")
+
+# Short runs: seed 2 converges in 16 robot-minutes (so a test drive and a re-drive
+# count), seeds 3 and 4 reach the 30-minute cap; about a second each.
+BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "2", "--max-minutes", "30"]
+BENCH += ["--redrives", "1", "--workers", "2", "--quiet"]
+# The Ray processes listen on loopback only and send no usage statistics.
+RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+# The title of a Ray worker while it runs a bench's run.
+RUN_TITLE = b"ray::run_one"
+
+
+def _figures(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Each method's figures without the mean wall time."""
+    return {
+        m: {k: v for k, v in st.items() if k != "mean_wall_s"}
+        for m, st in result["methods"].items()
+    }
+
+
+def _runs(result: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """The JSON's runs without their wall times, the one figure that may differ."""
+    return {
+        m: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]
+        for m, rs in result["runs"].items()
+    }
+
+
+@pytest.fixture(scope="module")
+def local_result(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """rlga and ttd, seeds 2-4, in the local pool."""
+    out = tmp_path_factory.mktemp("local") / "local.json"
+    assert main([*BENCH, "--methods", "rlga,ttd", "--json", str(out)]) == 0
+    result: dict[str, Any] = json.loads(out.read_text())
+    assert [r["converged"] for r in result["runs"]["rlga"]] == [True, False, False]
+    assert result["runs"]["rlga"][0]["test"] is not None
+    return result
+
+
+def _bench(*extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "controller.cli.main", *BENCH, *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **RAY_ENV},
+    )
+
+
+def _descendants(root: int) -> list[int]:
+    """Every process below ``root``, from /proc."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+    out, todo = [], [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def _running_run(root: int, skip: set[int], proc: subprocess.Popen[str]) -> int:
+    """The pid of a Ray worker below ``root`` running a run, not one of ``skip``."""
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline and proc.poll() is None:
+        for pid in _descendants(root):
+            try:
+                title = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if title.startswith(RUN_TITLE) and pid not in skip:
+                return pid
+        time.sleep(0.01)
+    raise AssertionError("no Ray worker ran a run")
+
+
+@pytest.fixture
+def ray_head(loopback_port: int, tmp_path: Path) -> Iterator[str]:
+    """A Ray head on 127.0.0.1 with 2 CPUs, as ``ray start --head`` starts one on a
+    cluster's first machine; stopped (with everything it started) at the end."""
+    ray = Path(sys.executable).with_name("ray")
+    head = subprocess.Popen(
+        [str(ray), "start", "--head", "--port", str(loopback_port), "--num-cpus", "2"]
+        + ["--include-dashboard=false", "--disable-usage-stats"]
+        + ["--node-ip-address", "127.0.0.1", "--block"],
+        stdout=subprocess.DEVNULL,
+        stderr=(tmp_path / "head.log").open("w"),
+        env={**os.environ, **RAY_ENV},
+    )
+    try:
+        yield f"127.0.0.1:{loopback_port}"
+    finally:
+        # `ray start --block` stops the cluster's processes when it is terminated; `ray
+        # stop` would stop every Ray of this machine, other users' too.
+        head.send_signal(signal.SIGTERM)
+        head.wait(timeout=60)
+
+
+def test_ray_cluster_gives_the_local_pools_runs(
+    local_result: dict[str, Any], ray_head: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "ray.json"
+    proc = _bench("--methods", "rlga,ttd", "--ray", ray_head, "--json", str(out))
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    result = json.loads(out.read_text())
+    assert result["pool"] == f"Ray at {ray_head}, 2 CPUs"
+    assert _runs(result) == _runs(local_result)
+    assert _figures(result) == _figures(local_result)
+
+
+def test_a_killed_worker_has_its_run_retried(local_result: dict[str, Any], tmp_path: Path) -> None:
+    out = tmp_path / "ray.json"
+    proc = _bench("--methods", "rlga", "--ray", "--json", str(out))
+    try:
+        victim = _running_run(proc.pid, set(), proc)
+        os.kill(victim, signal.SIGKILL)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    result = json.loads(out.read_text())
+    assert result["pool"] == "a local Ray, 2 CPUs" and result["failed_runs"] == 0
+    assert _runs(result)["rlga"] == _runs(local_result)["rlga"]
+
+
+def test_a_run_whose_worker_dies_twice_is_a_failed_row(tmp_path: Path) -> None:
+    out, md = tmp_path / "ray.json", tmp_path / "ray.md"
+    argv = ["--methods", "rlga", "--seeds", "1", "--workers", "1", "--ray"]
+    proc = _bench(*argv, "--json", str(out), "--markdown", str(md))
+    try:
+        first = _running_run(proc.pid, set(), proc)
+        os.kill(first, signal.SIGKILL)
+        second = _running_run(proc.pid, {first}, proc)
+        os.kill(second, signal.SIGKILL)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    # The table is written, and the exit code says a run failed.
+    assert proc.returncode == 1, err
+    result = json.loads(out.read_text())
+    (run,) = result["runs"]["rlga"]
+    assert run["failed"] and run["seed"] == 2 and "Worker" in run["error"], run
+    assert result["methods"]["rlga"]["runs"] == 1 and result["methods"]["rlga"]["failed"] == 1
+    assert "| rlga | 1 (1 failed) | 0 |" in md.read_text()
