@@ -112,9 +112,11 @@ def ray_head(loopback_port: int, tmp_path: Path) -> Iterator[str]:
     cluster's first machine; stopped (with everything it started) at the end."""
     ray = Path(sys.executable).with_name("ray")
     head = subprocess.Popen(
-        [str(ray), "start", "--head", "--port", str(loopback_port), "--num-cpus", "2"]
-        + ["--include-dashboard=false", "--disable-usage-stats"]
-        + ["--node-ip-address", "127.0.0.1", "--block"],
+        [
+            *(str(ray), "start", "--head", "--port", str(loopback_port), "--num-cpus", "2"),
+            *("--include-dashboard=false", "--disable-usage-stats"),
+            *("--node-ip-address", "127.0.0.1", "--block"),
+        ],
         stdout=subprocess.DEVNULL,
         stderr=(tmp_path / "head.log").open("w"),
         env={**os.environ, **RAY_ENV},

@@ -1,0 +1,229 @@
+"""``bench sweep`` and what it shares with ``bench learning``: the grid's names and values,
+the runs' fingerprints, runs kept in ``--out`` and a bench that continues where it was
+interrupted, and Ray left out of every command that does not ask for it."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from controller.cli.bench_runs import RunSpec, map_digest
+from controller.cli.main import main
+from controller.cli.settings_grid import GridError, grid_cells, parse_grid
+from controller.learning.api import LearnerSettings, SettingsError, default_settings
+from sim.maps import load_map
+
+# Runs of about a second: seed 2 converges in 16 robot-minutes, seed 3 reaches the cap.
+SHORT = ["--seeds", "2", "--first-seed", "2", "--max-minutes", "30", "--redrives", "1"]
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if ": error: " in line]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_grid_values_take_their_settings_types() -> None:
+    assert parse_grid("k_back=5,10,20").values == (5, 10, 20)
+    assert parse_grid("ga.mutation_temperature=1,3").values == (1.0, 3.0)
+    assert parse_grid("progress_m=none,0.5").values == (None, 0.5)
+    assert parse_grid("use_ga=on,false").values == (True, False)
+    assert parse_grid("actions_deg_s=-40/0/40").values == ((-40.0, 0.0, 40.0),)
+    axes = [parse_grid("k_back=5,20"), parse_grid("use_markov=true,false")]
+    cells = grid_cells(default_settings("wall-following"), axes)
+    assert [names for names, _ in cells] == [
+        (("k_back", "5"), ("use_markov", "true")),
+        (("k_back", "5"), ("use_markov", "false")),
+        (("k_back", "20"), ("use_markov", "true")),
+        (("k_back", "20"), ("use_markov", "false")),
+    ]
+    last = cells[-1][1]
+    assert last.cycle.k_back == 20 and not last.use_markov
+    # The other settings are the base's: the task's defaults.
+    assert last.cycle.extend_pins and last.ga == LearnerSettings().ga
+
+
+@pytest.mark.parametrize(
+    ("grid", "says"),
+    [
+        ("k_bak=5,10", "not a learner setting"),
+        ("k_back=5,ten", "expected a whole number"),
+        ("k_back=-1", "0 or more"),
+        ("mutation_temperature=1,inf", "finite"),
+        ("use_ga=maybe", "true or false"),
+        ("band_m=0.3", "2 numbers"),
+        ("actions_deg_s=40/0", "strictly increasing"),
+        ("progress_m=0", "above 0"),
+        ("max_robot_s=60", "--max-minutes"),
+        ("k_back=5,5", "twice"),
+        ("k_back=5,", "empty"),
+        ("k_back", "NAME=V1,V2"),
+    ],
+)
+def test_a_bad_grid_is_one_line_before_any_run(
+    grid: str, says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SettingsError, match=says):
+        parse_grid(grid)
+    out = tmp_path / "runs"
+    assert main(["bench", "sweep", "--grid", grid, "--out", str(out), "--quiet"]) == 2
+    assert says in _one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_a_setting_in_two_grids_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["bench", "sweep", "--grid", "k_back=5", "--grid", "cycle.k_back=10", "--quiet"]
+    assert main(argv) == 2
+    assert "more than one --grid" in _one_error_line(capsys)
+    assert issubclass(GridError, SettingsError)
+
+
+def _spec(**change: object) -> RunSpec:
+    base = RunSpec(
+        task="wall-following",
+        method="rlga",
+        seed=3,
+        max_minutes=30.0,
+        redrives=1,
+        settings=default_settings("wall-following"),
+        map_name=None,
+        perception_path=None,
+        map_digest=map_digest(load_map("training")),
+        perception_hash="d09cc3f88e3ba626",
+    )
+    return dataclasses.replace(base, **change)  # type: ignore[arg-type]
+
+
+def test_a_runs_fingerprint_is_every_input_it_depends_on(tmp_path: Path) -> None:
+    same = _spec().fingerprint
+    assert _spec().fingerprint == same
+    # A map file of the built-in map's content, under another name: the same run.
+    copy = tmp_path / "mine.json"
+    copy.write_text(json.dumps(dict(load_map("training").to_dict(), name="mine")))
+    assert _spec(map_name=str(copy), map_digest=map_digest(load_map(str(copy)))).fingerprint == same
+    # The cell's names are labels, not inputs.
+    assert _spec(cell=(("k_back", "10"),)).fingerprint == same
+    settings = default_settings("wall-following")
+    others = [
+        _spec(seed=4),
+        _spec(method="ttd"),
+        _spec(task="door-traversal"),
+        _spec(max_minutes=31.0),
+        _spec(redrives=0),
+        _spec(map_digest=map_digest(load_map("room"))),
+        _spec(perception_hash="0" * 16),
+        _spec(settings=dataclasses.replace(settings, use_markov=False)),
+        _spec(
+            settings=dataclasses.replace(
+                settings, ga=dataclasses.replace(settings.ga, tournament=3)
+            )
+        ),
+    ]
+    prints = {s.fingerprint for s in others}
+    assert len(prints) == len(others) and same not in prints
+
+
+def test_a_sweep_writes_a_row_per_cell_and_shares_runs_with_bench_learning(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = tmp_path / "runs"
+    learning = tmp_path / "learning.json"
+    argv = ["bench", "learning", "--methods", "rlga", *SHORT, "--workers", "2"]
+    assert main([*argv, "--out", str(runs), "--json", str(learning)]) == 0
+    assert len(list(runs.glob("*.json"))) == 2
+    capsys.readouterr()
+    out = tmp_path / "sweep"
+    argv = ["bench", "sweep", "--grid", "k_back=10,20", *SHORT, "--workers", "2"]
+    argv += ["--out", str(runs), "--json", str(out / "s.json"), "--markdown", str(out / "s.md")]
+    assert main([*argv, "--plot", str(out / "s.png")]) == 0
+    # k_back=10 is the default: its two runs are bench learning's, taken from --out.
+    err = capsys.readouterr().err
+    assert "2 of 4 runs already in" in err and err.count("] k_back=20 rlga seed ") == 2, err
+    assert "] k_back=10" not in err
+    result = json.loads((out / "s.json").read_text())
+    assert [(c["settings"], c["method"], c["runs"]) for c in result["cells"]] == [
+        ({"k_back": 10}, "rlga", 2),
+        ({"k_back": 20}, "rlga", 2),
+    ]
+    assert result["grid"] == [{"name": "k_back", "setting": "cycle.k_back", "values": [10, 20]}]
+    default_runs = [r for r in result["runs"] if r["settings"] == {"k_back": 10}]
+    assert [
+        {k: v for k, v in r.items() if k not in ("settings", "method")} for r in default_runs
+    ] == (json.loads(learning.read_text())["runs"]["rlga"])
+    assert result["stored_runs"] == 2 and result["ran_runs"] == 2
+    table = (out / "s.md").read_text()
+    assert "| k_back | method | runs | converged | mean learning time ± s.e." in table
+    assert table.count("| rlga | 2 |") == 2
+    assert (out / "s.png").stat().st_size > 0
+    assert len(list(runs.glob("*.json"))) == 4
+
+
+def test_an_interrupted_bench_runs_only_the_rest(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    runs = tmp_path / "runs"
+    argv = ["bench", "learning", "--methods", "rlga", "--seeds", "5", "--first-seed", "0"]
+    argv += ["--max-minutes", "30", "--redrives", "1", "--workers", "1", "--out", str(runs)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "controller.cli.main", *argv],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120.0
+        while len(list(runs.glob("*.json"))) < 2 and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    kept = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in runs.glob("*.json")}
+    assert 2 <= len(kept) < 5 and f"{len(kept)} runs kept in {runs}" in err, err
+    assert not list(runs.glob(".*.tmp"))
+    capsys.readouterr()
+    assert main([*argv, "--quiet", "--json", str(tmp_path / "r.json")]) == 0
+    # The runs kept were not run again, nor written again; the others were run once.
+    after = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in runs.glob("*.json")}
+    assert len(after) == 5 and all(after[name] == kept[name] for name in kept)
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["stored_runs"] == len(kept) and result["ran_runs"] == 5 - len(kept)
+    assert [r["seed"] for r in result["runs"]["rlga"]] == [0, 1, 2, 3, 4]
+
+
+def test_run_leaves_ray_unloaded() -> None:
+    code = (
+        "import sys\n"
+        "from controller.cli.main import build_parser\n"
+        "build_parser()\n"
+        "import controller.cli.commands.run\n"
+        "loaded = sorted(m for m in sys.modules if m == 'ray' or m.startswith('ray.'))\n"
+        "assert not loaded and 'controller.cli.ray_pool' not in sys.modules, loaded\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+
+
+def test_ray_asked_without_ray_installed_is_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # As on a machine without Ray: its import fails.
+    monkeypatch.setitem(sys.modules, "ray", None)
+    monkeypatch.delitem(sys.modules, "controller.cli.ray_pool", raising=False)
+    # What the bench sets before Ray's import, put back after the test.
+    monkeypatch.setenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    argv = ["bench", "learning", "--methods", "rlga", "--seeds", "1", "--quiet", "--ray"]
+    assert main(argv) == 2
+    line = _one_error_line(capsys)
+    assert "--ray needs Ray" in line and "pip install 'nomad-learn[sweep]'" in line
