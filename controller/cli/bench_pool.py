@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import ipaddress
 import os
+from collections.abc import Iterator
 from typing import Any, Protocol
 
 from controller.cli.bench_runs import RunSpec
@@ -29,8 +30,8 @@ class Pool(Protocol):
 
     def __exit__(self, *_exc: object) -> None: ...
 
-    def results(self, specs: list[RunSpec]) -> Any:
-        """An iterator of ``(spec, record)`` in the order the runs finish."""
+    def results(self, specs: list[RunSpec]) -> Iterator[tuple[RunSpec, dict[str, Any]]]:
+        """Each run with its record, in the order the runs finish."""
         ...
 
 
