@@ -5,6 +5,7 @@ interrupted, and Ray left out of every command that does not ask for it."""
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import signal
 import subprocess
@@ -14,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from controller.cli.bench_runs import RunSpec, map_digest
+from controller.cli.bench_progress import BenchProgress
+from controller.cli.bench_runs import RunSpec, failed_record, map_digest
 from controller.cli.main import main
 from controller.cli.settings_grid import GridError, grid_cells, parse_grid
 from controller.learning.api import LearnerSettings, SettingsError, default_settings
@@ -227,3 +229,16 @@ def test_ray_asked_without_ray_installed_is_one_line(
     assert main(argv) == 2
     line = _one_error_line(capsys)
     assert "--ray needs Ray" in line and "pip install 'nomad-learn[sweep]'" in line
+
+
+def test_progress_says_runs_done_running_failed_and_time_left() -> None:
+    stream = io.StringIO()
+    progress = BenchProgress(total=4, stored=1, slots=2, quiet=False, stream=stream)
+    done = dict(failed_record(_spec(), ""), failed=False, wall_s=1.0)
+    progress.finished(_spec(), done)
+    progress.finished(_spec(seed=4), failed_record(_spec(seed=4), "WorkerCrashedError: gone"))
+    progress.close()
+    first, second = stream.getvalue().splitlines()
+    assert first.startswith("[2/4] rlga seed 3: not converged (1.0 s); running 2, failed 0, about")
+    assert second.startswith("[3/4] rlga seed 4: failed (WorkerCrashedError: gone); running 1, ")
+    assert "failed 1, about" in second and second.endswith(" left")
