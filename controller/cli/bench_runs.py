@@ -16,7 +16,6 @@ import functools
 import hashlib
 import json
 import logging
-import os
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -119,8 +118,6 @@ def _perception(path: str) -> Perception:
 
 def run_one(spec: RunSpec) -> dict[str, Any]:
     """Learn, score the converged policy and re-drive it: the run's record."""
-    # One core per worker: numpy's own threads would fight the other workers.
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     # The drives' bumper and back-off notices are a robot's news; across hundreds of
     # bench drives they would bury the progress lines (the figures count them all).
     logging.getLogger("controller.runtime").setLevel(logging.ERROR)

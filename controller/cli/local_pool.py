@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import sys
 import traceback
 from collections.abc import Iterator
@@ -42,6 +43,14 @@ class LocalPool:
         """Each run with its record, as the runs finish."""
         if not specs:
             return
-        ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
+        # One core per worker: numpy's BLAS sizes its thread pool when numpy is imported,
+        # so a worker forked from this process (numpy loaded) would keep a thread per core
+        # and the workers would fight over the cores. The workers fork from a server
+        # started with the limit in its environment instead, as Ray's workers get it from
+        # Ray: measured, docs/results.md#benches-on-ray.
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        ctx = mp.get_context("forkserver" if sys.platform != "win32" else "spawn")
+        if sys.platform != "win32":
+            ctx.set_forkserver_preload(["controller.cli.bench_runs"])
         with ctx.Pool(min(self.slots, len(specs))) as pool:
             yield from pool.imap_unordered(_attempt, specs)
