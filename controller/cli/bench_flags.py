@@ -88,6 +88,14 @@ def add_bench_flags(parser: argparse.ArgumentParser, *, default_methods: str) ->
         help="training map for every run, built-in name or file (default: the task's); "
         "policies are still scored in the task's test map",
     )
+    parser.add_argument(
+        "--test-maps",
+        default=None,
+        metavar="LIST",
+        help="comma list of maps (built-in names or files) each converged policy is also "
+        "driven in for 10 minutes, alone and with the guard: runs with no contact and at "
+        "least 95 %% clean ticks, per room",
+    )
     add_learner_flags(parser)
     parser.add_argument(
         "--redrives",
@@ -114,6 +122,8 @@ class BenchInputs:
         perception: the perception model of every run.
         settings: the learner settings the flags ask.
         actions: the turn rates ``--actions`` asks (None: the default).
+        rooms: the ``--test-maps`` rooms, as given.
+        room_digests: their contents' digests.
     """
 
     methods: list[str]
@@ -122,6 +132,8 @@ class BenchInputs:
     perception: Perception
     settings: LearnerSettings
     actions: tuple[float, ...] | None
+    rooms: list[str]
+    room_digests: tuple[str, ...]
 
 
 def bench_inputs(args: argparse.Namespace) -> BenchInputs:
@@ -151,6 +163,9 @@ def bench_inputs(args: argparse.Namespace) -> BenchInputs:
         Perception.load(args.perception) if args.perception else default_perception(args.task)
     )
     actions = actions_from_flags(args)
+    rooms = [r.strip() for r in (args.test_maps or "").split(",") if r.strip()]
+    # Each read now: a bad name or file stops the bench before any run.
+    room_digests = tuple(map_digest(load_map(room)) for room in rooms)
     return BenchInputs(
         methods=methods,
         seeds=list(range(args.first_seed, args.first_seed + args.seeds)),
@@ -158,6 +173,8 @@ def bench_inputs(args: argparse.Namespace) -> BenchInputs:
         perception=perception,
         settings=learner_settings_from_flags(args, actions),
         actions=actions,
+        rooms=rooms,
+        room_digests=room_digests,
     )
 
 
@@ -181,6 +198,8 @@ def bench_specs(
             perception_path=args.perception,
             map_digest=digest,
             perception_hash=inputs.perception.content_hash,
+            rooms=tuple(inputs.rooms),
+            room_digests=inputs.room_digests,
             cell=cell,
         )
         for m in inputs.methods

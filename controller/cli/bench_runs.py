@@ -43,6 +43,11 @@ RUN_FIELDS = (
     "test_guarded",
     "window_start",
     "redrive",
+    "rooms",
+    "local_problems",
+    "gene_masks",
+    "candidate_genes",
+    "kept_genes",
 )
 
 
@@ -61,6 +66,8 @@ class RunSpec:
         perception_path: perception model file (None: the shipped one).
         map_digest: sha256 of the training map's content.
         perception_hash: the perception model's content hash.
+        rooms: more maps each converged policy is driven in (``--test-maps``).
+        room_digests: sha256 of each room's content.
         cell: the settings of a sweep's cell this run belongs to, as the grid named them
             (empty outside a sweep).
     """
@@ -75,6 +82,8 @@ class RunSpec:
     perception_path: str | None
     map_digest: str
     perception_hash: str
+    rooms: tuple[str, ...] = ()
+    room_digests: tuple[str, ...] = ()
     cell: tuple[tuple[str, Any], ...] = ()
 
     @property
@@ -95,6 +104,9 @@ class RunSpec:
             "map": self.map_digest,
             "perception": self.perception_hash,
         }
+        if self.rooms:
+            # Only when asked: a run without rooms keeps the fingerprint it had before.
+            key["rooms"] = list(self.room_digests)
         text = json.dumps(key, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:32]
 
@@ -141,7 +153,18 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     out["test"] = None
     out["test_guarded"] = None
     out["redrive"] = None
+    out["rooms"] = {}
     if res.converged and pf is not None:
+        for room in spec.rooms:
+            room_map = load_map(room)
+            out["rooms"][room] = {
+                "alone": asdict(evaluate_policy(pf, room_map, minutes=10.0, seed=spec.seed)),
+                "guarded": asdict(
+                    evaluate_policy(
+                        pf, room_map, minutes=10.0, seed=spec.seed, guard=GuardSettings()
+                    )
+                ),
+            }
         test_map = load_map(default_test_map(spec.task))
         ev = evaluate_policy(pf, test_map, minutes=10.0, seed=spec.seed)
         out["test"] = asdict(ev)
@@ -175,6 +198,7 @@ def failed_record(spec: RunSpec, error: str) -> dict[str, Any]:
         failed=True,
         error=error,
         failures=[],
+        rooms={},
     )
     return out
 

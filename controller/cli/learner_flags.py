@@ -55,6 +55,21 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         "that the 2000-tick window must hold in several places (twin; default 0: one "
         "stretch, the paper's)",
     )
+    parser.add_argument(
+        "--all-genes",
+        action="store_true",
+        help="RL+GA: a chromosome's genes are every state the steady vector keeps (and not "
+        "learnt), the paper's chromosome read literally, not only its local problem's",
+    )
+    parser.add_argument(
+        "--search-ticks",
+        type=int,
+        default=None,
+        metavar="N",
+        help="wall following: an episode that starts with no wall in the band has N ticks "
+        "to reach it before negative ticks count towards a failure, so starts on open "
+        "floor teach finding a wall (default 0: none, the paper's rule)",
+    )
     kept = "; a resumed run keeps its own" if resumable else ""
     parser.add_argument(
         "--actions",
@@ -84,12 +99,14 @@ def actions_from_flags(args: argparse.Namespace) -> tuple[float, ...] | None:
 
 
 def learner_settings_from_flags(
-    args: argparse.Namespace, actions: tuple[float, ...] | None
+    args: argparse.Namespace,
+    actions: tuple[float, ...] | None,
+    base: LearnerSettings | None = None,
 ) -> LearnerSettings:
-    """The task's default settings with what the flags ``train`` and ``bench learning``
-    share (:func:`add_learner_flags`) ask; ``actions``
-    are the turn rates already parsed (or a checkpoint's)."""
-    base = default_settings(args.task)
+    """``base`` (default: the task's default settings) with what the flags ``train`` and
+    ``bench learning`` share (:func:`add_learner_flags`) ask; ``actions`` are the turn
+    rates already parsed (or a checkpoint's)."""
+    base = base or default_settings(args.task)
     cycle: dict[str, Any] = {}
     if args.extend_pins is not None:
         cycle["extend_pins"] = bool(args.extend_pins)
@@ -97,12 +114,21 @@ def learner_settings_from_flags(
         cycle["adopt_at_progress"] = bool(args.adopt_at_progress)
     if args.progress is not None:
         cycle["progress_m"] = check_progress(args.progress, "--progress")
+    if args.all_genes:
+        cycle["local_genes"] = False
     if args.window_segment:
         if args.window_segment < 0:
             raise SettingsError("--window-segment must be 0 (off) or a number of ticks")
         cycle["window_segment_ticks"] = int(args.window_segment)
     if cycle:
         base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **cycle))
+    search = args.search_ticks
+    if search is not None:
+        if search < 0:
+            raise SettingsError("--search-ticks must be 0 (off) or a number of ticks")
+        base = dataclasses.replace(
+            base, task=dataclasses.replace(base.task, search_ticks=int(search))
+        )
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     return base

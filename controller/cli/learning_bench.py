@@ -48,6 +48,39 @@ def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+#: A policy meets the competence bar in a room: 10 minutes with no contact and at least
+#: this share of clean ticks.
+BAR_CLEAN = 0.95
+
+
+def _room_stats(drives: list[dict[str, Any]]) -> dict[str, Any]:
+    """A room's drives of the converged policies: how many meet the bar, and how they fail."""
+    return {
+        "drives": len(drives),
+        "meeting_bar": sum(
+            1 for d in drives if d["collisions"] == 0 and d["fraction_ok"] >= BAR_CLEAN
+        ),
+        "fraction_ok_mean": statistics.mean(d["fraction_ok"] for d in drives) if drives else None,
+        "fraction_ok_min": min(d["fraction_ok"] for d in drives) if drives else None,
+        "collisions_total": sum(d["collisions"] for d in drives),
+        "runs_with_collision": sum(1 for d in drives if d["collisions"] > 0),
+        "longest_negative_max": max((d.get("longest_negative", 0) for d in drives), default=0),
+    }
+
+
+def rooms_stats(runs: list[dict[str, Any]], rooms: list[str]) -> dict[str, Any]:
+    """Per ``--test-maps`` room, the drives of the converged policies, alone and guarded."""
+    return {
+        room: {
+            how: _room_stats(
+                [r["rooms"][room][how] for r in runs if room in (r.get("rooms") or {})]
+            )
+            for how in ("alone", "guarded")
+        }
+        for room in rooms
+    }
+
+
 def run_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
     """The figures of a row of runs: a method's, or a sweep cell's (failed runs are
     counted, and left out of every other figure)."""
@@ -76,6 +109,18 @@ def run_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
         "redrive_windows": windows,
         "redrive_pass_fraction": sum(d["passed"] for d in redrives) / windows if windows else None,
         "redrive_runs_passing_half": sum(1 for d in redrives if 2 * d["passed"] >= d["windows"]),
+        **_gene_stats(runs),
+    }
+
+
+def _gene_stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Genes a generation could mutate, before and after the steady vector (RL+GA)."""
+    masks = sum(r.get("gene_masks", 0) for r in runs)
+    if not masks:
+        return {"genes_offered_mean": None, "genes_kept_mean": None}
+    return {
+        "genes_offered_mean": sum(r["candidate_genes"] for r in runs) / masks,
+        "genes_kept_mean": sum(r["kept_genes"] for r in runs) / masks,
     }
 
 
@@ -170,6 +215,45 @@ def markdown(result: dict[str, Any]) -> str:
             f" | {fig['collisions']} | {fig['backoffs']} | {fig['guard']} | {fig['redrive']}"
             f" | {ptxt} |"
         )
+    genes = [
+        f"{name} {st['genes_kept_mean']:.0f} of {st['genes_offered_mean']:.0f}"
+        for name, st in result["methods"].items()
+        if st.get("genes_offered_mean")
+    ]
+    if genes:
+        lines += [
+            "",
+            "Genes a generation's chromosomes could mutate, kept by the steady vector of "
+            f"those offered (mean per generation): {'; '.join(genes)}.",
+        ]
+    if result.get("rooms"):
+        lines += [
+            "",
+            f"Converged policies driven 10 minutes in each room, alone and with the guard: "
+            f"runs meeting the bar (no contact, at least {100 * BAR_CLEAN:.0f} % clean ticks), "
+            "clean ticks (mean / min), contacts (runs with one), and the longest stretch of "
+            "negative ticks in a row (a lost wall).",
+            "",
+            "| method | room | alone: meeting the bar | clean | contacts | longest negative "
+            "| guarded: meeting the bar | clean | contacts | longest negative |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for name, st in result["methods"].items():
+            for room, by in st.get("rooms", {}).items():
+                cells = []
+                for how in ("alone", "guarded"):
+                    r = by[how]
+                    if not r["drives"]:
+                        cells.append("- | - | - | -")
+                        continue
+                    cells.append(
+                        f"{r['meeting_bar']} of {r['drives']}"
+                        f" | {100 * r['fraction_ok_mean']:.1f} %"
+                        f" / {100 * r['fraction_ok_min']:.1f} %"
+                        f" | {r['collisions_total']} ({r['runs_with_collision']})"
+                        f" | {r['longest_negative_max']}"
+                    )
+                lines.append(f"| {name} | {room} | {cells[0]} | {cells[1]} |")
     if result.get("speedup_mean") is not None:
         lines += [
             "",
@@ -296,7 +380,10 @@ def learning_result(
         "adopt_at_progress": settings.cycle.adopt_at_progress,
         "progress_m": settings.cycle.progress_m,
         "methods": {m: run_stats(rs) for m, rs in by_method.items()},
+        "rooms": inputs.rooms,
     }
+    for m, rs in by_method.items():
+        result["methods"][m]["rooms"] = rooms_stats(rs, inputs.rooms)
     r_mean = result["methods"].get(Method.RLGA, {}).get("mean_learning_time_s")
     t_mean = result["methods"].get(Method.TTD, {}).get("mean_learning_time_s")
     result["speedup_mean"] = t_mean / r_mean if r_mean and t_mean else None

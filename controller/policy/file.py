@@ -3,7 +3,8 @@
 A file holds everything needed to run a learnt policy with no other data: the task, the
 turn rates, the Q table and greedy policy, the active and learnt masks, the perception
 model's parameters (so state numbers mean the same thing wherever the file goes) and
-their content hash, the provenance, and optionally the learner's state for ``--resume``.
+their content hash, the provenance, and optionally the learner's state for ``--resume``
+and (checkpoints of ``train`` only) the run's state at a tick boundary for an exact one.
 The file is an envelope around the content: ``format``, ``version``, the content as msgpack
 bytes (``payload``) and the sha256 of exactly those bytes (``sha256``). Loading checks the
 digest before it decodes anything inside, so a damaged file (a flipped bit on an SD card, a
@@ -15,6 +16,7 @@ field, type and shape. A wrong, truncated, damaged or hostile file is refused wi
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +39,12 @@ POLICY = "policy.msgpack"
 #: Version 2 added the digest. Version 1 files have none, so nothing shows whether one was
 #: damaged: they are refused rather than driven unchecked.
 VERSION = 2
+#: The version of the run state a ``train`` checkpoint carries beside what was learnt
+#: (``run_state``). Version 2 holds the whole run at a tick boundary (the learner's episode,
+#: the twin, the tick), so that a resumed run goes on exactly as the killed one would have.
+#: A checkpoint without one (format 1: what was learnt alone, as older versions and a
+#: robot's ``run --learn`` write) cannot, and ``train --resume`` refuses it.
+RUN_STATE_VERSION = 2
 MAX_FILE_BYTES = 64 * 1024 * 1024
 MAX_STATES = 100_000
 MAX_ACTIONS = 64
@@ -63,7 +71,10 @@ def decode_array(raw: object, name: str, dtype: str, ndim: int | None = None) ->
     if raw.get("dtype") != dtype:
         raise PolicyFileError(f"field {name!r}: dtype {raw.get('dtype')!r}, expected {dtype!r}")
     shape = raw.get("shape")
-    if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+    # No dimension can exceed the bytes a file may hold.
+    if not isinstance(shape, list) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_FILE_BYTES for n in shape
+    ):
         raise PolicyFileError(f"field {name!r}: bad shape {shape!r}")
     if ndim is not None and len(shape) != ndim:
         raise PolicyFileError(f"field {name!r}: {len(shape)} dimensions, expected {ndim}")
@@ -71,7 +82,7 @@ def decode_array(raw: object, name: str, dtype: str, ndim: int | None = None) ->
     if not isinstance(data, bytes):
         raise PolicyFileError(f"field {name!r}: data is not bytes")
     itemsize = np.dtype(dtype).itemsize
-    count = int(np.prod(shape)) if shape else 1
+    count = math.prod(shape)  # exact: numpy would wrap round at 2**63
     if len(data) != count * itemsize:
         raise PolicyFileError(
             f"field {name!r}: {len(data)} bytes for shape {shape} (expected {count * itemsize})"
@@ -97,6 +108,8 @@ class PolicyFile:
         perception_hash: content hash of those parameters.
         provenance: seed, method, ticks, robot time, created, converged, ...
         learner_state: optional learner state for resuming a killed run.
+        run_state: checkpoints of ``train`` only: the run at a tick boundary
+            (``version``, ``learner``, ``body``, ``tick``); never in a policy to deploy.
     """
 
     task: str
@@ -109,6 +122,7 @@ class PolicyFile:
     perception_hash: str
     provenance: dict[str, Any] = field(default_factory=dict)
     learner_state: dict[str, Any] | None = None
+    run_state: dict[str, Any] | None = None
 
     @classmethod
     def constant(
@@ -174,6 +188,8 @@ def _to_map(pf: PolicyFile) -> dict[str, Any]:
     }
     if pf.learner_state is not None:
         out["learner_state"] = pf.learner_state
+    if pf.run_state is not None:
+        out["run_state"] = pf.run_state
     return out
 
 
@@ -335,6 +351,9 @@ def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyF
     learner_state = m.get("learner_state")
     if learner_state is not None and not isinstance(learner_state, dict):
         raise PolicyFileError("field 'learner_state': expected a map")
+    run_state = m.get("run_state")
+    if run_state is not None and not isinstance(run_state, dict):
+        raise PolicyFileError("field 'run_state': expected a map")
     # The embedded perception must be the one the hash names, with this many states.
 
     try:
@@ -359,6 +378,7 @@ def policy_from_bytes(data: bytes, *, expect_task: str | None = None) -> PolicyF
         perception_hash=perception_hash,
         provenance=provenance,
         learner_state=learner_state,
+        run_state=run_state,
     )
 
 
@@ -389,3 +409,39 @@ def load_policy(path: str | Path, *, expect_task: str | None = None) -> PolicyFi
         return policy_from_bytes(data, expect_task=expect_task)
     except PolicyFileError as exc:
         raise PolicyFileError(f"{path}: {exc}") from None
+
+
+def require_run_state(pf: PolicyFile) -> dict[str, Any]:
+    """The run state of a checkpoint ``train --resume`` can go on from exactly (one of
+    :data:`RUN_STATE_VERSION`; what is inside it is checked on restore).
+
+    Raises:
+        PolicyFileError: the file holds none, or one of another version.
+    """
+    rs = pf.run_state
+    if rs is None:
+        raise PolicyFileError(
+            "a checkpoint of format 1 holds what was learnt but not the run in progress, so "
+            "the run cannot go on exactly as it would have (this program resumes format "
+            f"{RUN_STATE_VERSION}): start the run again"
+        )
+    if rs.get("version") != RUN_STATE_VERSION:
+        raise PolicyFileError(
+            f"checkpoint format {rs.get('version')!r}; this program resumes format "
+            f"{RUN_STATE_VERSION}"
+        )
+    return rs
+
+
+def load_checkpoint(path: str | Path) -> PolicyFile:
+    """Read a checkpoint ``train --resume`` can go on from (see :func:`require_run_state`).
+
+    Raises:
+        PolicyFileError: not a policy file, or not such a checkpoint.
+    """
+    pf = load_policy(path)
+    try:
+        require_run_state(pf)
+    except PolicyFileError as exc:
+        raise PolicyFileError(f"{path}: {exc} (train --force replaces the run)") from None
+    return pf

@@ -9,7 +9,7 @@ same policy, map, seed and ticks reports the same figures.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,7 +20,7 @@ from controller.policy.file import PolicyFile, PolicyFileError
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.backoff import BackOffSettings
 from controller.runtime.guard import CollisionGuard, GuardSettings
-from controller.runtime.loop import ControlLoop, TickRecord
+from controller.runtime.loop import ControlLoop, TickRecord, Watcher
 from controller.runtime.score import TaskScore
 from controller.runtime.step import RobotStuckError, TickStep
 from controller.runtime.training import drive, twin_noise
@@ -103,6 +103,8 @@ class EvalResult:
         collisions: contact onsets counted by the twin.
         fraction_ok: share of ticks without negative reinforcement.
         longest_run: longest stretch without a failure, ticks.
+        longest_negative: longest stretch of negative ticks in a row (failures or not):
+            how long the robot was lost at worst.
         policy_id: the policy's id.
         backoffs: times a contact held the robot and it was backed away from it.
         stuck_ticks: ticks left when the robot could not be backed free (boxed in, or
@@ -123,6 +125,7 @@ class EvalResult:
     fraction_ok: float
     longest_run: int
     policy_id: str
+    longest_negative: int = 0
     backoffs: int = 0
     stuck_ticks: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
@@ -152,6 +155,7 @@ def evaluate_policy(
     hits: list[npt.NDArray[np.float64]] | None = None,
     backoff: bool = True,
     guard: GuardSettings | None = None,
+    watchers: Sequence[Watcher] = (),
 ) -> EvalResult:
     """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
 
@@ -171,6 +175,7 @@ def evaluate_policy(
         hits: if given, the sonar echo points after every tick (for plots).
         backoff: back away from a contact that holds the robot.
         guard: the collision guard's settings (None: the policy's turns as chosen).
+        watchers: sinks made for the drive's loop (the live view, a recording).
     """
     drv = twin_for_drive(map_spec, seed)
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
@@ -191,7 +196,7 @@ def evaluate_policy(
     score = step.score
     assert score is not None
     try:
-        stats = drive(drv, GreedyPolicy(pf), max_ticks=n, sinks=sinks, step=step)
+        stats = drive(drv, GreedyPolicy(pf), max_ticks=n, sinks=sinks, step=step, watchers=watchers)
         stuck = 0
     except RobotStuckError:
         # The loop ends a run the robot cannot be freed from; the ticks it could not
@@ -208,6 +213,7 @@ def evaluate_policy(
         collisions=int(drv.twin.collisions),
         fraction_ok=1.0 - score.negative / n,
         longest_run=score.longest_run,
+        longest_negative=score.longest_negative,
         policy_id=pf.policy_id,
         backoffs=stats.backoffs,
         stuck_ticks=stuck,

@@ -58,6 +58,9 @@ log = logging.getLogger(__name__)
 
 Sink = Callable[["TickRecord"], None]
 TickHook = Callable[["ControlLoop"], Awaitable[None] | None]
+#: Makes a sink for the loop it is given (a view that also reads the loop's brain, its
+#: step's score and its counters); the drives that build their own loop take these.
+Watcher = Callable[["ControlLoop"], Sink]
 
 
 class TickRecord(NamedTuple):
@@ -79,6 +82,7 @@ class TickRecord(NamedTuple):
         lateness_s: how late the tick began against its deadline.
         events: safety events of this tick ("bumper_stop", "overrun_stop", ...).
         pose: the odometry pose observed (on the twin, the true pose).
+        bumpers: the 20 bumper switches observed (True: closed).
     """
 
     tick: int
@@ -93,6 +97,7 @@ class TickRecord(NamedTuple):
     lateness_s: float
     events: tuple[str, ...] = ()
     pose: Pose | None = None
+    bumpers: npt.NDArray[np.bool_] | None = None
 
 
 class ControlLoop:
@@ -118,6 +123,8 @@ class ControlLoop:
         step: the tick's safety rules (default: a :class:`TickStep` for this body with
             ``retrace``, ``stuck_after_ticks``, ``backoff``, ``guard`` and ``score``).
         retrace, stuck_after_ticks, backoff, guard, score: see :class:`TickStep`.
+        stats: the counters to go on from (a resumed run's; default: all zero), which
+            the step keeps too.
     """
 
     def __init__(
@@ -138,6 +145,7 @@ class ControlLoop:
         backoff: BackOffSettings | None = DEFAULT_BACKOFF,
         guard: CollisionGuard | None = None,
         score: TaskScore | None = None,
+        stats: LoopStats | None = None,
     ) -> None:
         if max_ticks is not None and max_ticks < 0:
             raise ValueError("max_ticks must be >= 0")
@@ -150,7 +158,7 @@ class ControlLoop:
         self.period_s = float(period_s)
         self.stop_when = stop_when
         self.link_timeout_s = link_timeout_s
-        self.stats = LoopStats()
+        self.stats = stats if stats is not None else LoopStats()
         if step is None:
             step = TickStep(
                 can_place=driver.capabilities.place,
@@ -324,6 +332,7 @@ class ControlLoop:
                 lateness_s=lateness,
                 events=(Event.LINK_DOWN,),
                 pose=obs.pose,
+                bumpers=obs.bumpers,
             )
         if self._link_down_since is not None:
             log.info(
@@ -361,6 +370,7 @@ class ControlLoop:
             lateness,
             result.events,
             obs.pose,
+            obs.bumpers,
         )
 
     async def _apply(self, command: Command) -> None:

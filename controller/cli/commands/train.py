@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -16,13 +17,22 @@ from controller.cli.learner_flags import (
     add_learner_flags,
     learner_settings_from_flags,
 )
+from controller.cli.observe_flags import add_observe_flags, check_observe_args, observe_session
+from controller.learning.api import LearnerSettings, settings_from_dict, settings_to_dict
 from controller.learning.base import LearnerBase
 from controller.names import METHODS, TASKS, Method, Task
 from controller.perception.model import Perception
-from controller.policy.file import CHECKPOINT, POLICY, PolicyFile, PolicyFileError, load_policy
+from controller.policy.file import (
+    CHECKPOINT,
+    POLICY,
+    PolicyFile,
+    PolicyFileError,
+    load_checkpoint,
+)
 from controller.runtime.training import run_learning
+from controller.tasks import default_map
 from drivers.errors import NomadLearnError
-from sim.maps import load_map
+from sim.maps import MapSpec, load_map, parse_map
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +102,7 @@ def register(subparsers: Any) -> None:
         help="perception model (default: the shipped one; a resumed run keeps its own)",
     )
     add_learner_flags(parser, resumable=True)
+    add_observe_flags(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.set_defaults(func=handler)
@@ -181,6 +192,10 @@ def _resolve(args: argparse.Namespace, resume: PolicyFile | None, ckpt: Path) ->
             ckpt,
             same=load_map(args.map).name == prov.get("map"),
         )
+    elif isinstance(prov.get("map_spec"), dict):
+        # The map itself, as it was learnt in: a file moved or edited since cannot change
+        # the resumed run.
+        args.map = parse_map(prov["map_spec"], f"{ckpt}: the checkpoint's map")
     else:
         args.map = prov.get("map")
     if args.max_minutes is None:
@@ -190,12 +205,44 @@ def _resolve(args: argparse.Namespace, resume: PolicyFile | None, ckpt: Path) ->
         args.max_minutes = DEFAULT_MAX_MINUTES if kept_s is None else float(kept_s) / 60.0
 
 
+def _settings(
+    args: argparse.Namespace,
+    actions: tuple[float, ...] | None,
+    resume: PolicyFile | None,
+    ckpt: Path,
+) -> LearnerSettings:
+    """A new run's settings from the flags; a resumed run's from its checkpoint, which the
+    flags may only repeat (the cap, a budget, is set by ``--max-minutes`` alone)."""
+    kept_raw = None if resume is None else resume.provenance.get("settings")
+    if kept_raw is None:
+        return learner_settings_from_flags(args, actions)
+    kept = settings_from_dict(kept_raw, f"{ckpt}: the checkpoint's settings")
+    asked = learner_settings_from_flags(args, actions, base=kept)
+    if asked != kept:
+        changed = ", ".join(_differences(settings_to_dict(kept), settings_to_dict(asked)))
+        raise PolicyFileError(
+            f"{ckpt}: the flags change the checkpoint's settings ({changed}): leave them out "
+            "to resume the run as it was"
+        )
+    return kept
+
+
+def _differences(kept: dict[str, Any], asked: dict[str, Any], prefix: str = "") -> list[str]:
+    out: list[str] = []
+    for name, value in kept.items():
+        if isinstance(value, dict):
+            out += _differences(value, asked[name], f"{prefix}{name}.")
+        elif asked[name] != value:
+            out.append(f"{prefix}{name} {value} -> {asked[name]}")
+    return out
+
+
 def handler(args: argparse.Namespace) -> int:
     """Train and print the summary."""
     resume = None
     ckpt = Path(args.resume or ".") / CHECKPOINT
     if args.resume:
-        resume = load_policy(ckpt)
+        resume = load_checkpoint(ckpt)
     _resolve(args, resume, ckpt)
     out_dir = args.out
     if out_dir is None and args.resume is None:
@@ -205,6 +252,7 @@ def handler(args: argparse.Namespace) -> int:
         out_dir or args.resume, "--out" if out_dir else "--resume"
     )
     replaced = _check_run_folder(out_path, args)
+    check_observe_args(args)
     seed = int(resume.provenance.get("seed", args.seed)) if resume else int(args.seed)
     perception = None
     if resume is not None:
@@ -228,20 +276,29 @@ def handler(args: argparse.Namespace) -> int:
                 f"--actions {args.actions} differ from the checkpoint's turn rates {list(kept)}"
             )
         actions = kept
-    settings = learner_settings_from_flags(args, actions)
+    settings = _settings(args, actions, resume, ckpt)
     _clear_run_folder(out_path, replaced)
-    result = run_learning(
+    session = observe_session(
+        args,
+        args.map if isinstance(args.map, MapSpec) else load_map(args.map or default_map(args.task)),
         args.task,
-        args.method,
-        seed,
-        map_name=args.map,
-        max_minutes=float(args.max_minutes),
-        settings=settings,
-        out_dir=out_path,
-        resume=resume,
-        perception=perception,
-        progress=None if args.quiet else _progress_line,
+        robot_time=True,
+        ground_truth=True,
     )
+    with session or contextlib.nullcontext():
+        result = run_learning(
+            args.task,
+            args.method,
+            seed,
+            map_name=args.map,
+            max_minutes=float(args.max_minutes),
+            settings=settings,
+            out_dir=out_path,
+            resume=resume,
+            perception=perception,
+            progress=None if args.quiet else _progress_line,
+            watchers=() if session is None else (session.watch,),
+        )
     summary = asdict(result)
     summary.pop("failures")
     summary.pop("policy_file")
