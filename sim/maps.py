@@ -196,9 +196,7 @@ def parse_map(data: object, source: str = "map") -> MapSpec:
         if key not in data:
             raise MapError(f"{source}: missing key {key!r}")
 
-    name = data["name"]
-    if not isinstance(name, str) or not name.strip():
-        raise MapError(f"{source}: 'name' must be a non-empty string, got {_kind(name)}")
+    name = _name(data["name"], source)
 
     raw_walls = data["walls"]
     if not isinstance(raw_walls, list) or not raw_walls:
@@ -270,6 +268,12 @@ def parse_map(data: object, source: str = "map") -> MapSpec:
     return MapSpec(name=name, walls=walls, starts=tuple(starts), door=door)
 
 
+def _name(name: object, source: str) -> str:
+    if not isinstance(name, str) or not name.strip():
+        raise MapError(f"{source}: 'name' must be a non-empty string, got {_kind(name)}")
+    return name
+
+
 def _parse_world(data: dict[str, Any], source: str) -> MapSpec:
     """A world: its rooms checked one by one, then laid out side by side along +x."""
     for key in data:
@@ -277,9 +281,7 @@ def _parse_world(data: dict[str, Any], source: str) -> MapSpec:
             raise MapError(
                 f"{source}: unknown key {key!r} in a world (allowed: {', '.join(_WORLD_KEYS)})"
             )
-    name = data.get("name")
-    if not isinstance(name, str) or not name.strip():
-        raise MapError(f"{source}: 'name' must be a non-empty string, got {_kind(name)}")
+    name = _name(data.get("name"), source)
     raw_rooms = data["rooms"]
     if not isinstance(raw_rooms, list) or not raw_rooms:
         raise MapError(f"{source}: 'rooms' must be a non-empty list of map names or map objects")

@@ -19,6 +19,7 @@ import json
 import os
 import platform
 import statistics
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -335,15 +336,25 @@ def bench_learning_command(args: argparse.Namespace) -> int:
         specs, workers=args.workers, ray_address=args.ray, out=args.out, quiet=args.quiet
     )
     result = learning_result(args, inputs, specs, runs)
-    text = markdown(result)
+    write_outputs(args, result, markdown(result), plot_curves)
+    return 1 if runs.failed else 0
+
+
+def write_outputs(
+    args: argparse.Namespace,
+    result: dict[str, Any],
+    text: str,
+    plot: Callable[[dict[str, Any], str | Path], None],
+) -> None:
+    """Print a bench's table and write what ``--json``, ``--markdown`` and ``--plot`` ask
+    (their paths were checked before any run)."""
     print(text)
     if args.json:
         save_bytes_atomic(args.json, json.dumps(result, indent=1).encode())
     if args.markdown:
         save_bytes_atomic(args.markdown, text.encode())
     if args.plot:
-        plot_curves(result, args.plot)
-    return 1 if runs.failed else 0
+        plot(result, args.plot)
 
 
 def learning_result(

@@ -9,18 +9,22 @@ in the same pool, kept in the same ``--out`` folder, so a cell that equals an ea
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 from pathlib import Path
 from typing import Any
 
-from controller.atomic_file import save_bytes_atomic
 from controller.cli.bench_flags import bench_inputs, bench_specs
 from controller.cli.bench_progress import fmt_minutes
 from controller.cli.bench_runner import run_bench
 from controller.cli.bench_runs import RunSpec, run_row
-from controller.cli.learning_bench import run_stats, runs_text, test_figures, wall_text
+from controller.cli.learning_bench import (
+    run_stats,
+    runs_text,
+    test_figures,
+    wall_text,
+    write_outputs,
+)
 from controller.cli.settings_grid import check_axes, grid_cells, parse_grid
 
 
@@ -75,14 +79,7 @@ def bench_sweep_command(args: argparse.Namespace) -> int:
         "cells": rows,
         "runs": run_rows,
     }
-    text = sweep_markdown(result)
-    print(text)
-    if args.json:
-        save_bytes_atomic(args.json, json.dumps(result, indent=1).encode())
-    if args.markdown:
-        save_bytes_atomic(args.markdown, text.encode())
-    if args.plot:
-        plot_sweep(result, args.plot)
+    write_outputs(args, result, sweep_markdown(result), plot_sweep)
     return 1 if runs.failed else 0
 
 
