@@ -13,6 +13,7 @@ from controller.learning.api import (
     check_actions,
     check_progress,
     default_settings,
+    paper_settings,
 )
 
 
@@ -22,6 +23,13 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
 
     With ``resumable``, the help says what a resumed run keeps.
     """
+    parser.add_argument(
+        "--paper",
+        action="store_true",
+        help="start from the paper's method read literally (argmax-Q greedy policy, no "
+        "adoption, every steady-vector state a gene, one-stretch window) instead of the "
+        "task's defaults; the other learner flags still apply on top",
+    )
     parser.add_argument(
         "--extend-pins",
         action=argparse.BooleanOptionalAction,
@@ -106,7 +114,8 @@ def learner_settings_from_flags(
     """``base`` (default: the task's default settings) with what the flags ``train`` and
     ``bench learning`` share (:func:`add_learner_flags`) ask; ``actions`` are the turn
     rates already parsed (or a checkpoint's)."""
-    base = base or default_settings(args.task)
+    if base is None:
+        base = paper_settings(args.task) if args.paper else default_settings(args.task)
     cycle: dict[str, Any] = {}
     if args.extend_pins is not None:
         cycle["extend_pins"] = bool(args.extend_pins)

@@ -254,6 +254,26 @@ def default_settings(task: str) -> LearnerSettings:
     return s
 
 
+def paper_settings(task: str) -> LearnerSettings:
+    """The paper's method read literally, wherever a setting of ours has a reading of the
+    paper beside it: the greedy policy is argmax Q (no pinned solutions, so none extended),
+    a local problem is solved only by a chromosome lasting ``max_fitness`` ticks, a
+    chromosome holds every state the steady vector keeps, and the window is one stretch.
+    Where the paper is silent the defaults stay (docs/method.md)."""
+    del task  # the same reading for both tasks
+    s = LearnerSettings()
+    cycle = dataclasses.replace(
+        s.cycle,
+        imprint=False,
+        extend_pins=False,
+        adopt_at_progress=False,
+        progress_m=None,
+        local_genes=False,
+        window_segment_ticks=0,
+    )
+    return dataclasses.replace(s, cycle=cycle)
+
+
 def settings_to_dict(settings: LearnerSettings) -> dict[str, Any]:
     """Every named setting as plain values (a checkpoint's record of its run)."""
     return dataclasses.asdict(settings)

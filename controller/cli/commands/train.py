@@ -216,6 +216,10 @@ def _settings(
     kept_raw = None if resume is None else resume.provenance.get("settings")
     if kept_raw is None:
         return learner_settings_from_flags(args, actions)
+    if args.paper:
+        raise PolicyFileError(
+            f"{ckpt}: a resumed run keeps the settings it began with: leave --paper out"
+        )
     kept = settings_from_dict(kept_raw, f"{ckpt}: the checkpoint's settings")
     asked = learner_settings_from_flags(args, actions, base=kept)
     if asked != kept:

@@ -332,3 +332,27 @@ def test_resume_alone_keeps_the_runs_settings_and_map_and_refuses_other_ones(
     assert a.provenance["map"] == b.provenance["map"] == "two"
     assert a.provenance["ticks"] == b.provenance["ticks"]
     assert np.array_equal(a.q, b.q) and np.array_equal(a.greedy, b.greedy)
+
+
+def test_paper_settings_read_the_paper_literally_and_a_resume_keeps_its_own(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from controller.learning.api import default_settings, paper_settings
+
+    paper = paper_settings(TASK).cycle
+    assert (paper.imprint, paper.extend_pins, paper.adopt_at_progress) == (False, False, False)
+    assert paper.progress_m is None and not paper.local_genes and paper.window_segment_ticks == 0
+    # Where the paper is silent, the defaults stay.
+    assert paper_settings(TASK).ttd == default_settings(TASK).ttd
+    out = tmp_path / "p"
+    assert (
+        main(
+            ["train", "--paper", "--seed", "3", "--max-minutes", "2", "--out", str(out), "--quiet"]
+        )
+        == 0
+    )
+    kept = load_policy(out / CHECKPOINT).provenance["settings"]["cycle"]
+    assert kept["imprint"] is False and kept["local_genes"] is False
+    capsys.readouterr()
+    assert main(["train", "--resume", str(out), "--paper", "--quiet"]) == 2
+    assert "leave --paper out" in capsys.readouterr().err
