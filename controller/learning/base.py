@@ -128,6 +128,14 @@ class LearnerBase:
         #: convergence window began (so the policy can be driven from there again).
         self.window_pose: Pose | None = None
         self.converged_from: Pose | None = None
+        # What a run reports of the RL+GA cycle (a method without one leaves them at 0):
+        # local problems met and solved, and the genes generations could mutate, offered
+        # and kept by the steady vector, summed over generations.
+        self.local_problems = 0
+        self.solved_problems = 0
+        self.gene_masks = 0
+        self.candidate_genes = 0
+        self.kept_genes = 0
         if resume is not None:
             self._restore(resume)
 

@@ -83,11 +83,6 @@ class RLGALearner(LearnerBase):
         self._problem_ticks = 0
         self.met_before = np.zeros(self.n_states, dtype=bool)
         self.problem_generations = 0
-        self.local_problems = 0
-        self.solved_problems = 0
-        self.gene_masks = 0
-        self.candidate_genes = 0
-        self.kept_genes = 0
         self._first = True
         self._near_key = b""
         self._near: IntArray = np.arange(self.n_states, dtype=np.int64)

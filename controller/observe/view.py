@@ -277,8 +277,8 @@ class TickView:
                 "stage": s.stage,
                 "population": s.population,
                 "generation": s.generation,
-                "local_problems": int(getattr(learner, "local_problems", 0)),
-                "solved_problems": int(getattr(learner, "solved_problems", 0)),
+                "local_problems": learner.local_problems,
+                "solved_problems": learner.solved_problems,
                 "converged": bool(s.converged),
                 "failures": None,
             }
