@@ -98,6 +98,12 @@ def add_bench_flags(parser: argparse.ArgumentParser, *, default_methods: str) ->
     )
     add_learner_flags(parser)
     parser.add_argument(
+        "--no-search",
+        action="store_true",
+        help="drive the converged policies without the lost-wall search that evaluate and "
+        "run drive them with (a lost policy then drives on as it chose)",
+    )
+    parser.add_argument(
         "--redrives",
         type=arguments.non_negative_int,
         default=10,
@@ -201,6 +207,7 @@ def bench_specs(
             rooms=tuple(inputs.rooms),
             room_digests=inputs.room_digests,
             cell=cell,
+            wall_search=not args.no_search,
         )
         for m in inputs.methods
         for s in inputs.seeds

@@ -17,18 +17,24 @@ import hashlib
 import json
 import logging
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
+import controller
+import drivers
+import sim
 from controller.learning.api import LearnerSettings
 from controller.perception.model import Perception
 from controller.runtime.evaluation import evaluate_policy, redrive_policy
 from controller.runtime.guard import GuardSettings
 from controller.runtime.training import run_learning
+from controller.runtime.wall_search import WallSearchSettings
 from controller.tasks import default_map, default_test_map
 from sim.maps import MapSpec, load_map
 
-#: Bumped when a stored run's figures would no longer be those the code computes.
-RECORD_FORMAT = 1
+#: Bumped when a stored run's record changes shape or meaning (2: the drives carry the
+#: lost-wall search's counts and run with it unless ``wall_search`` is off).
+RECORD_FORMAT = 2
 
 #: The fields of a run that tables and the JSON's ``runs`` carry.
 RUN_FIELDS = (
@@ -70,6 +76,8 @@ class RunSpec:
         room_digests: sha256 of each room's content.
         cell: the settings of a sweep's cell this run belongs to, as the grid named them
             (empty outside a sweep).
+        wall_search: the converged policy's drives run the lost-wall search
+            (:mod:`controller.runtime.wall_search`), as ``evaluate`` and ``run`` do.
     """
 
     task: str
@@ -85,13 +93,16 @@ class RunSpec:
     rooms: tuple[str, ...] = ()
     room_digests: tuple[str, ...] = ()
     cell: tuple[tuple[str, Any], ...] = ()
+    wall_search: bool = True
 
     @property
     def fingerprint(self) -> str:
         """A digest of every input of the run: the same run has the same one anywhere.
 
         The map and the perception model count by content, not by file name; the
-        cell's names do not count (the settings hold their values).
+        cell's names do not count (the settings hold their values). The code counts by
+        the content of its modules (:func:`code_digest`): after any change to them a run
+        is run again rather than read back.
         """
         key = {
             "format": RECORD_FORMAT,
@@ -103,6 +114,8 @@ class RunSpec:
             "settings": asdict(self.settings),
             "map": self.map_digest,
             "perception": self.perception_hash,
+            "code": code_digest(),
+            "wall_search": self.wall_search,
         }
         if self.rooms:
             # Only when asked: a run without rooms keeps the fingerprint it had before.
@@ -115,6 +128,18 @@ class RunSpec:
         """``rlga seed 3``, after the cell's settings in a sweep."""
         cell = " ".join(f"{name}={value}" for name, value in self.cell)
         return f"{cell + ' ' if cell else ''}{self.method} seed {self.seed}"
+
+
+@functools.cache
+def code_digest() -> str:
+    """sha256 of every module of the packages a run executes (their paths and bytes)."""
+    digest = hashlib.sha256()
+    for package in (controller, drivers, sim):
+        root = Path(next(iter(package.__path__)))
+        for path in sorted(root.rglob("*.py")):
+            digest.update(str(path.relative_to(root.parent)).encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:32]
 
 
 def map_digest(spec: MapSpec) -> str:
@@ -155,22 +180,32 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     out["redrive"] = None
     out["rooms"] = {}
     if res.converged and pf is not None:
+        search = WallSearchSettings() if spec.wall_search else None
         for room in spec.rooms:
             room_map = load_map(room)
             out["rooms"][room] = {
-                "alone": asdict(evaluate_policy(pf, room_map, minutes=10.0, seed=spec.seed)),
+                "alone": asdict(
+                    evaluate_policy(pf, room_map, minutes=10.0, seed=spec.seed, search=search)
+                ),
                 "guarded": asdict(
                     evaluate_policy(
-                        pf, room_map, minutes=10.0, seed=spec.seed, guard=GuardSettings()
+                        pf,
+                        room_map,
+                        minutes=10.0,
+                        seed=spec.seed,
+                        guard=GuardSettings(),
+                        search=search,
                     )
                 ),
             }
         test_map = load_map(default_test_map(spec.task))
-        ev = evaluate_policy(pf, test_map, minutes=10.0, seed=spec.seed)
+        ev = evaluate_policy(pf, test_map, minutes=10.0, seed=spec.seed, search=search)
         out["test"] = asdict(ev)
         # The same drive with the collision guard a deployed robot runs: the policy
         # alone stays the figure the paper's method is judged by.
-        guarded = evaluate_policy(pf, test_map, minutes=10.0, seed=spec.seed, guard=GuardSettings())
+        guarded = evaluate_policy(
+            pf, test_map, minutes=10.0, seed=spec.seed, guard=GuardSettings(), search=search
+        )
         out["test_guarded"] = asdict(guarded)
         if spec.redrives > 0 and res.window_start is not None:
             rd = redrive_policy(

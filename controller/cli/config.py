@@ -76,6 +76,9 @@ class RobotConfig:
     policy: Path | None = None
     #: A policy's turns pass the sonar collision guard (:mod:`controller.runtime.guard`).
     guard: bool = True
+    #: A wall-following policy that lost its wall is driven to find one
+    #: (:mod:`controller.runtime.wall_search`).
+    wall_search: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,7 +234,10 @@ _SECTIONS: dict[str, tuple[type[Any], dict[str, Check]]] = {
         SimConfig,
         {"map": _str, "seed": _int(0, 2**63 - 1), "noise": _bool, "place": _bool},
     ),
-    "robot": (RobotConfig, {"id": _str, "policy": _path, "guard": _bool}),
+    "robot": (
+        RobotConfig,
+        {"id": _str, "policy": _path, "guard": _bool, "wall_search": _bool},
+    ),
     "mqtt": (
         MqttConfig,
         {
@@ -322,7 +328,7 @@ def apply_flags(config: Config, flags: Mapping[str, Any]) -> Config:
     """Override the config with command-line flags (a None flag leaves the value alone).
 
     Recognised flags: driver, port, baud, map, seed, no_place, robot_id, policy, task,
-    method, out, mqtt, trust, no_guard. There is deliberately no password flag.
+    method, out, mqtt, trust, no_guard, no_search. There is deliberately no password flag.
     """
     base = Path.cwd()
     cli = "command line"
@@ -351,6 +357,8 @@ def apply_flags(config: Config, flags: Mapping[str, Any]) -> Config:
         robot = replace(robot, policy=_path(given("policy"), "--policy", base))
     if given("no_guard"):
         robot = replace(robot, guard=False)
+    if given("no_search"):
+        robot = replace(robot, wall_search=False)
     learn = config.learn
     if given("task") is not None:
         learn = replace(learn, task=_choice(TASKS)(given("task"), "--task", base))

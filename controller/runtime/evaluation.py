@@ -24,6 +24,7 @@ from controller.runtime.loop import ControlLoop, TickRecord, Watcher
 from controller.runtime.score import TaskScore
 from controller.runtime.step import RobotStuckError, TickStep
 from controller.runtime.training import drive, twin_noise
+from controller.runtime.wall_search import WallSearch, WallSearchSettings
 from controller.tasks import DoorGeometry, TaskMonitor, followed_wall_side
 from drivers.base import TICK_S, Pose
 from sim.driver import SimDriver
@@ -60,6 +61,13 @@ def policy_guard(pf: PolicyFile, settings: GuardSettings | None) -> CollisionGua
     return CollisionGuard(pf.actions_deg_s, settings, wall_side=followed_wall_side(pf.task))
 
 
+def policy_search(pf: PolicyFile, settings: WallSearchSettings | None) -> WallSearch | None:
+    """The lost-wall rule for ``pf``: wall-following policies only (None: off)."""
+    if settings is None or followed_wall_side(pf.task) is None:
+        return None
+    return WallSearch(settings)
+
+
 def policy_step(
     pf: PolicyFile,
     map_spec: MapSpec,
@@ -67,6 +75,7 @@ def policy_step(
     start: Pose,
     can_place: bool,
     guard: GuardSettings | None,
+    search: WallSearchSettings | None = None,
     backoff: bool = True,
 ) -> TickStep:
     """The tick's safety rules for driving ``pf`` in ``map_spec``, scored by its task.
@@ -77,6 +86,7 @@ def policy_step(
         start: where the drive starts (the score's first episode).
         can_place: the body can be placed (the twin): a crossed door restarts there.
         guard: the collision guard's settings (None: no guard).
+        search: the lost-wall rule's settings (None: off; wall following only).
         backoff: back away from a contact that holds the robot (False: stay stopped).
     """
     score = TaskScore(TaskMonitor(pf.task, door_of(pf.task, map_spec)))
@@ -84,6 +94,7 @@ def policy_step(
     return TickStep(
         can_place=can_place,
         guard=policy_guard(pf, guard),
+        search=policy_search(pf, search),
         backoff=BackOffSettings() if backoff else None,
         stuck_after_ticks=None,
         score=score,
@@ -115,6 +126,8 @@ class EvalResult:
         guarded: the collision guard checked every turn.
         guard_turns: ticks the guard replaced the policy's turn by the nearest clear one.
         guard_stops: ticks the guard stopped the robot and turned it in place.
+        searches: times the lost-wall rule drove the robot on to find a wall.
+        search_ticks: ticks it drove.
     """
 
     map: str
@@ -132,6 +145,8 @@ class EvalResult:
     guarded: bool = False
     guard_turns: int = 0
     guard_stops: int = 0
+    searches: int = 0
+    search_ticks: int = 0
 
 
 def twin_for_drive(map_spec: MapSpec, seed: int, *, noise: bool = True) -> SimDriver:
@@ -155,6 +170,7 @@ def evaluate_policy(
     hits: list[npt.NDArray[np.float64]] | None = None,
     backoff: bool = True,
     guard: GuardSettings | None = None,
+    search: WallSearchSettings | None = None,
     watchers: Sequence[Watcher] = (),
 ) -> EvalResult:
     """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
@@ -175,12 +191,19 @@ def evaluate_policy(
         hits: if given, the sonar echo points after every tick (for plots).
         backoff: back away from a contact that holds the robot.
         guard: the collision guard's settings (None: the policy's turns as chosen).
+        search: the lost-wall rule's settings (None: a lost policy drives on as it chose).
         watchers: sinks made for the drive's loop (the live view, a recording).
     """
     drv = twin_for_drive(map_spec, seed)
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
     step = policy_step(
-        pf, map_spec, start=Pose.from_deg(x, y, h), can_place=True, guard=guard, backoff=backoff
+        pf,
+        map_spec,
+        start=Pose.from_deg(x, y, h),
+        can_place=True,
+        guard=guard,
+        search=search,
+        backoff=backoff,
     )
     n = round(minutes * 60.0 / TICK_S)
     sinks = []
@@ -221,6 +244,8 @@ def evaluate_policy(
         guarded=step.guard is not None,
         guard_turns=stats.guard_turns,
         guard_stops=stats.guard_stops,
+        searches=0 if step.search is None else step.search.searches,
+        search_ticks=0 if step.search is None else step.search.ticks,
     )
 
 

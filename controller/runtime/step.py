@@ -22,7 +22,10 @@ and the Gymnasium env apply its commands to a body. The rules, in the order they
    a finite number ends the run (:class:`BrainError`): a broken policy is not driven.
 5. **Bumper stop**: a closed bumper stops the robot in the same tick, whatever the
    brain chose.
-6. **Guard**: a policy's turn (never a learner's: learning stays the paper's) passes
+6. **Wall search**: a wall-following policy that has been out of reach of its wall for
+   too long is driven straight ahead until it finds one
+   (:mod:`controller.runtime.wall_search`); never a learner.
+7. **Guard**: a policy's turn (never a learner's: learning stays the paper's) passes
    the collision guard (:mod:`controller.runtime.guard`): bent to the nearest clear
    turn, or replaced by a stop and a turn in place.
 """
@@ -45,6 +48,7 @@ from controller.runtime.brain import Brain
 from controller.runtime.guard import CollisionGuard
 from controller.runtime.retrace import Retracer, RetraceSettings
 from controller.runtime.score import TaskScore
+from controller.runtime.wall_search import WallSearch
 from drivers.base import LINEAR_SPEED_M_S, MAX_TURN_DEG_S, DriverError, Observation, Pose
 from drivers.errors import NomadLearnError
 
@@ -68,6 +72,7 @@ class Event(StrEnum):
     BACKOFF_FREE = "backoff_free"
     GUARD_TURN = "guard_turn"
     GUARD_STOP = "guard_stop"
+    WALL_SEARCH = "wall_search"
     PLACED = "placed"
     RETRACE_START = "retrace_start"
     START_HERE = "start_here"
@@ -162,6 +167,8 @@ class TickStep:
     Args:
         can_place: the body can be placed (the twin); else relocations are retraced.
         guard: the collision guard a policy's turns pass (None: commanded as chosen).
+        search: the lost-wall rule of a wall-following policy (None: the policy's turns
+            only).
         backoff: how a robot held by a contact is backed away (None: it stays stopped).
         retrace: settings of the odometry retrace on bodies that cannot be placed.
         stuck_after_ticks: with ``backoff`` None, a contact lasting this many ticks
@@ -177,6 +184,7 @@ class TickStep:
         *,
         can_place: bool,
         guard: CollisionGuard | None = None,
+        search: WallSearch | None = None,
         backoff: BackOffSettings | None = DEFAULT_BACKOFF,
         retrace: RetraceSettings | None = None,
         stuck_after_ticks: int | None = 20,
@@ -186,6 +194,7 @@ class TickStep:
     ) -> None:
         self.can_place = can_place
         self.guard = guard
+        self.search = search
         self.backoff_settings = backoff
         self.retrace_settings = retrace or RetraceSettings()
         self.stuck_after_ticks = stuck_after_ticks
@@ -266,7 +275,7 @@ class TickStep:
             or self._backoff is not None
             or self._retracer is not None
             or self.score is not None
-            or (brain.guarded and self.guard is not None)
+            or (brain.guarded and (self.guard is not None or self.search is not None))
             or obs.bumped
         ):
             # The common tick with nothing for a safety rule to do, in one pass: the
@@ -386,12 +395,22 @@ class TickStep:
                 extra={"event": "bumper_clear", "tick": tick},
             )
             self._bumper_latched = False
+        if guarded and self.search is not None:
+            turn, speed = self.search.check(obs, turn)
+            if self.search.searching:
+                events.append(Event.WALL_SEARCH)
+                if speed == 0.0:
+                    # A turn in place sweeps nothing (the body is round): no guard to pass.
+                    commands.append(Move(turn, speed))
+                    return turn
         if guarded and self.guard is not None:
             chosen = turn
             turn, speed = self.guard.check(obs, chosen)
             if speed == 0.0:
                 events.append(Event.GUARD_STOP)
                 self.stats.guard_stops += 1
+                if self.search is not None:
+                    self.search.blocked()
             elif turn != chosen:
                 events.append(Event.GUARD_TURN)
                 self.stats.guard_turns += 1
@@ -570,6 +589,8 @@ class TickStep:
         score.reset(pose)
         if self.guard is not None:
             self.guard.reset()
+        if self.search is not None:
+            self.search.reset()
         self._prev_bumped = False
         self._backoff = None
         self._bumper_latched = False

@@ -13,6 +13,7 @@ from controller.cli.observe_flags import add_observe_flags, check_observe_args, 
 from controller.policy.file import load_policy
 from controller.runtime.evaluation import evaluate_policy
 from controller.runtime.guard import GuardSettings
+from controller.runtime.wall_search import WallSearchSettings
 from controller.tasks import default_test_map
 from sim.maps import load_map
 from sim.plot import plot_run
@@ -36,6 +37,12 @@ def register(subparsers: Any) -> None:
         help="pass every turn through the sonar collision guard, as a robot running a "
         "policy does (default: the policy alone)",
     )
+    parser.add_argument(
+        "--no-search",
+        action="store_true",
+        help="let a wall-following policy that lost its wall drive on as it chose (default: "
+        "the search a robot runs drives it to a wall again, as `run` does)",
+    )
     add_observe_flags(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
@@ -48,6 +55,7 @@ def handler(args: argparse.Namespace) -> int:
         arguments.check_plot_file(args.plot, "--plot")
     check_observe_args(args)
     pf = load_policy(args.policy)
+    search = None if args.no_search else WallSearchSettings()
     spec = load_map(args.map or default_test_map(pf.task))
     poses: list[tuple[float, float, float]] = []
     hits: list[Any] = []
@@ -61,6 +69,7 @@ def handler(args: argparse.Namespace) -> int:
             record=poses if args.plot else None,
             hits=hits if args.plot else None,
             guard=GuardSettings() if args.guard else None,
+            search=search,
             watchers=() if session is None else (session.watch,),
         )
     if args.plot:
@@ -70,7 +79,12 @@ def handler(args: argparse.Namespace) -> int:
             # start and noise, so what the guard changed can be seen.
             alone: list[tuple[float, float, float]] = []
             evaluate_policy(
-                pf, spec, minutes=float(args.minutes), seed=int(args.seed), record=alone
+                pf,
+                spec,
+                minutes=float(args.minutes),
+                seed=int(args.seed),
+                record=alone,
+                search=search,
             )
             others.append(("policy alone", alone))
         plot_run(
@@ -95,6 +109,11 @@ def handler(args: argparse.Namespace) -> int:
                 f"; the guard bent {res.guard_turns} turns and turned in place on "
                 f"{res.guard_stops} ticks"
                 if res.guarded
+                else ""
+            )
+            + (
+                f"; lost its wall {res.searches} times, searched {res.search_ticks} ticks"
+                if res.searches
                 else ""
             )
         )

@@ -48,6 +48,7 @@ from controller.runtime.loop import (
     prefer_the_loop_thread,
 )
 from controller.runtime.step import TickStep
+from controller.runtime.wall_search import WallSearchSettings
 from drivers.base import Driver, Pose
 from sim.driver import SimDriver
 from sim.maps import load_map
@@ -99,6 +100,13 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="command a policy's turns as chosen, without the sonar collision guard "
         "([robot] guard = false)",
+    )
+    parser.add_argument(
+        "--no-search",
+        dest="no_search",
+        action="store_true",
+        help="let a wall-following policy that lost its wall drive on as it chose, without "
+        "the search that finds one again ([robot] wall_search = false)",
     )
     parser.add_argument("--mqtt", metavar="URL", help="broker, e.g. mqtts://host:8883")
     parser.add_argument("--robot-id", metavar="ID", help="robot id used in MQTT topics")
@@ -154,6 +162,7 @@ def config_from_args(args: argparse.Namespace) -> Config:
             "trust",
             "no_place",
             "no_guard",
+            "no_search",
         )
     }
     return resolve(args.config, flags)
@@ -389,6 +398,7 @@ def _make_step(config: Config, driver: Driver, brain: Any) -> TickStep:
         start=start,
         can_place=driver.capabilities.place,
         guard=GuardSettings() if config.robot.guard else None,
+        search=WallSearchSettings() if config.robot.wall_search else None,
     )
 
 

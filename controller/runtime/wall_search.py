@@ -1,0 +1,148 @@
+"""Finding a lost wall again: cross open floor to a wall and put it on the right.
+
+A tabular policy has no memory: the state a right-wall follower sees when the wall has
+just fallen away at a convex corner (turn right, round the corner) is the state it sees
+on open floor long after it lost the wall. A policy that learnt the corner's right turn
+then circles open floor for as long as it is driven, and the failure rule that ends a
+learning episode after a few negative ticks never lets the learner meet that place.
+
+So where a wall-following policy is driven (``evaluate``, ``run``, every bench drive), the
+tick watches the right-wall estimate the task's reinforcement uses. Once it has been past
+the band's far edge for ``lost_after_ticks`` in a row (longer than any convex corner takes:
+a corner costs a few negative ticks) with nothing close ahead, the robot is lost, and the
+search drives instead of the policy:
+
+1. straight ahead, which crosses open floor to the next wall, until a front sonar reads
+   less than ``front_m`` (or the right-wall estimate is back within the band's far edge:
+   the search ends there);
+2. then it turns in place to the left, away from the side the wall is followed on, until
+   the estimate is within the far edge and nothing is within ``front_m`` ahead: the wall
+   is then on the right, in the states the policy learnt in, and the policy drives again.
+
+The streak then starts again from zero, so a policy that loses the wall once more gets its
+``lost_after_ticks`` before the next search; a turn that finds no such heading in
+``max_turn_ticks`` hands back all the same. A policy's choice, never a learner's: the
+learner meets the paper's failure rule. The collision guard checks the straight line like
+any turn (a turn in place sweeps nothing: the body is round). ``--no-search``
+(``evaluate``, ``bench learning``) and ``[robot] wall_search = false`` drive the policy
+without it. Written here: a few lines over the task's own estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from controller.tasks import TaskSettings, right_wall_distance_m
+from drivers.base import LINEAR_SPEED_M_S, SONAR_RING_RADIUS_M, Observation
+
+# Sonars 15, 0 and 1 look 22.5 deg right, straight ahead and 22.5 deg left.
+_FRONT_SONARS = (15, 0, 1)
+
+
+@dataclass(frozen=True, slots=True)
+class WallSearchSettings:
+    """When a wall-following robot counts as lost, and when it has found a wall.
+
+    Attributes:
+        lost_after_ticks: ticks in a row with the right-wall estimate past the band's far
+            edge before the search drives: 40 (12 s, 1.8 m of travel) is a full circle at
+            30 deg/s, so a robot that has turned round once without meeting its wall is
+            circling. A convex corner costs a few such ticks, a recess crossed some dozens;
+            20 cut the crossing of recesses short and sent guarded robots across rooms.
+        front_m: a wall ahead, from the robot's centre: the straight run ends nearer than
+            this, and the turn ends with nothing this near ahead (0.6: about the band's
+            middle, so that the wall ends up on the right inside the band).
+        turn_deg_s: the turn in place (counter-clockwise: away from a right-hand wall).
+        max_turn_ticks: the turn hands back to the policy after this many ticks whatever
+            it found (two turns round at 40 deg/s).
+    """
+
+    lost_after_ticks: int = 40
+    front_m: float = 0.6
+    turn_deg_s: float = 40.0
+    max_turn_ticks: int = 60
+
+    def __post_init__(self) -> None:
+        if self.lost_after_ticks < 1 or self.max_turn_ticks < 1:
+            raise ValueError("wall search: lost_after_ticks and max_turn_ticks must be >= 1")
+        if not self.front_m > 0.0 or not self.turn_deg_s > 0.0:
+            raise ValueError("wall search: front_m and turn_deg_s must be positive")
+
+
+class Phase(StrEnum):
+    """What the search is doing."""
+
+    OFF = "off"
+    CROSS = "cross"
+    TURN = "turn"
+
+
+class WallSearch:
+    """The lost-wall rule of one drive (see the module's docstring).
+
+    Args:
+        settings: when the robot is lost and when it has found a wall.
+        task: the task's band (the right-wall estimate's limits).
+    """
+
+    def __init__(
+        self, settings: WallSearchSettings | None = None, task: TaskSettings | None = None
+    ) -> None:
+        self.settings = settings or WallSearchSettings()
+        self._far_edge_m = (task or TaskSettings()).band_m[1]
+        self._far_ticks = 0
+        self._turn_ticks = 0
+        self.phase = Phase.OFF
+        #: Searches begun and ticks driven by the search in this drive.
+        self.searches = 0
+        self.ticks = 0
+
+    @property
+    def searching(self) -> bool:
+        """The search, not the policy, drives this tick."""
+        return self.phase is not Phase.OFF
+
+    def reset(self) -> None:
+        """Forget the streak (a new episode, a placed robot)."""
+        self._far_ticks = 0
+        self.phase = Phase.OFF
+
+    def check(self, obs: Observation, turn_deg_s: float) -> tuple[float, float]:
+        """The turn and speed to command this tick; ``turn_deg_s`` is the policy's."""
+        settings = self.settings
+        within_reach = right_wall_distance_m(obs.sonar_m) <= self._far_edge_m
+        sonar = np.asarray(obs.sonar_m)
+        blocked = SONAR_RING_RADIUS_M + float(np.min(sonar[list(_FRONT_SONARS)])) < settings.front_m
+        if self.phase is Phase.OFF:
+            self._far_ticks = 0 if within_reach else self._far_ticks + 1
+            if self._far_ticks < settings.lost_after_ticks or blocked:
+                return turn_deg_s, LINEAR_SPEED_M_S
+            self.phase = Phase.CROSS
+            self.searches += 1
+        if self.phase is Phase.CROSS:
+            if within_reach:
+                return self._hand_back(turn_deg_s)
+            if not blocked:
+                self.ticks += 1
+                return 0.0, LINEAR_SPEED_M_S
+            self.phase = Phase.TURN
+            self._turn_ticks = 0
+        if (within_reach and not blocked) or self._turn_ticks >= settings.max_turn_ticks:
+            return self._hand_back(turn_deg_s)
+        self._turn_ticks += 1
+        self.ticks += 1
+        return settings.turn_deg_s, 0.0
+
+    def blocked(self) -> None:
+        """The collision guard stopped the straight run: something is near, so turn."""
+        if self.phase is Phase.CROSS:
+            self.phase = Phase.TURN
+            self._turn_ticks = 0
+
+    def _hand_back(self, turn_deg_s: float) -> tuple[float, float]:
+        self.phase = Phase.OFF
+        self._far_ticks = 0
+        return turn_deg_s, LINEAR_SPEED_M_S

@@ -1,0 +1,172 @@
+"""The lost-wall search: when it takes over from a policy, what it drives, when it hands back."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.cli.config import apply_flags, parse_config
+from controller.policy.file import policy_from_bytes
+from controller.policy.greedy import GreedyPolicy
+from controller.runtime.brain import PolicyBrain
+from controller.runtime.evaluation import evaluate_policy, policy_search
+from controller.runtime.step import Event, Move, TickStep
+from controller.runtime.wall_search import Phase, WallSearch, WallSearchSettings
+from controller.tasks import right_wall_distance_m
+from drivers.base import LINEAR_SPEED_M_S, Observation, Pose
+from sim.maps import parse_map
+
+from ..fakes import perception_model, turning_policy
+
+FAR_M = 6.48
+ORIGIN = Pose(0.0, 0.0, 0.0)
+# An empty 8 x 8 m room, the start in its middle: 4 m from every wall, out of the band.
+OPEN_ROOM = parse_map(
+    {
+        "name": "open-room",
+        "walls": [[0, 0, 8, 0], [8, 0, 8, 8], [8, 8, 0, 8], [0, 8, 0, 0]],
+        "starts": [[4.0, 4.0, 0.0]],
+    }
+)
+
+
+def _obs(sonar: dict[int, float]) -> Observation:
+    ranges = np.full(16, FAR_M)
+    for i, r in sonar.items():
+        ranges[i] = r
+    return Observation(ranges, np.zeros(20, dtype=bool), ORIGIN, 0.0)
+
+
+OPEN = _obs({})
+WALL_AHEAD = _obs({0: 0.3, 15: 0.35, 1: 0.35})
+WALL_ON_RIGHT = _obs({12: 0.3, 11: 0.32, 13: 0.32})
+
+
+def test_the_policy_drives_until_the_wall_has_been_out_of_reach_long_enough() -> None:
+    search = WallSearch(WallSearchSettings(lost_after_ticks=5))
+    assert [search.check(OPEN, -30.0) for _ in range(4)] == [(-30.0, LINEAR_SPEED_M_S)] * 4
+    assert not search.searching
+    # The fifth tick out of reach: the robot is lost, and crosses the floor straight ahead.
+    assert search.check(OPEN, -30.0) == (0.0, LINEAR_SPEED_M_S)
+    assert search.phase is Phase.CROSS and search.searches == 1
+
+
+def test_a_wall_in_reach_resets_the_count() -> None:
+    search = WallSearch(WallSearchSettings(lost_after_ticks=5))
+    for _ in range(4):
+        search.check(OPEN, -30.0)
+    search.check(WALL_ON_RIGHT, 10.0)
+    for _ in range(4):
+        assert search.check(OPEN, -30.0) == (-30.0, LINEAR_SPEED_M_S)
+    assert search.searches == 0
+
+
+def test_a_wall_ahead_is_turned_from_in_place_until_it_is_on_the_right() -> None:
+    search = WallSearch(WallSearchSettings(lost_after_ticks=1, turn_deg_s=40.0))
+    assert search.check(OPEN, -30.0) == (0.0, LINEAR_SPEED_M_S)
+    # The wall comes up ahead: turn left in place, away from the side the wall is kept on.
+    assert search.check(WALL_AHEAD, -30.0) == (40.0, 0.0)
+    assert search.phase is Phase.TURN
+    assert search.check(WALL_AHEAD, -30.0) == (40.0, 0.0)
+    # The wall on the right, in reach, nothing ahead: the policy drives again.
+    assert search.check(WALL_ON_RIGHT, -30.0) == (-30.0, LINEAR_SPEED_M_S)
+    assert not search.searching and search.ticks == 3
+    # ...and has the whole allowance again before the next search.
+    assert search.check(OPEN, -30.0) == (0.0, LINEAR_SPEED_M_S)
+    assert search.searches == 2
+
+
+def test_a_turn_that_finds_no_wall_on_the_right_hands_back_after_its_limit() -> None:
+    search = WallSearch(WallSearchSettings(lost_after_ticks=1, max_turn_ticks=3))
+    search.check(OPEN, 0.0)
+    assert [search.check(WALL_AHEAD, -30.0)[1] for _ in range(3)] == [0.0, 0.0, 0.0]
+    assert search.check(WALL_AHEAD, -30.0) == (-30.0, LINEAR_SPEED_M_S)
+    assert not search.searching
+
+
+def test_nothing_near_ahead_is_required_to_start_a_search() -> None:
+    # Out of reach of the right-hand wall but facing one: a concave corner's approach, the
+    # policy's to take.
+    search = WallSearch(WallSearchSettings(lost_after_ticks=1))
+    assert search.check(WALL_AHEAD, 20.0) == (20.0, LINEAR_SPEED_M_S)
+    assert not search.searching
+
+
+@pytest.mark.parametrize(
+    "bad", [{"lost_after_ticks": 0}, {"max_turn_ticks": 0}, {"front_m": 0.0}, {"turn_deg_s": -5}]
+)
+def test_settings_that_cannot_work_are_refused(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError, match="wall search"):
+        WallSearchSettings(**bad)  # type: ignore[arg-type]
+
+
+def test_the_tick_searches_for_a_policy_only_never_for_a_learner() -> None:
+    pf = policy_from_bytes(turning_policy(perception_model(), -30.0))
+    step = TickStep(can_place=True, search=WallSearch(WallSearchSettings(lost_after_ticks=1)))
+    result = step.tick(OPEN, PolicyBrain(GreedyPolicy(pf)), 0)
+    assert result.commands == (Move(0.0),) and Event.WALL_SEARCH in result.events
+
+    class Learner:
+        """A learner's turns are its own: the tick passes them on as proposed."""
+
+        guarded = False
+        policy_id = ""
+
+        def propose(self, obs: Observation) -> float:
+            return -30.0
+
+        def report(self) -> tuple[int | None, float | None, str]:
+            return None, None, "learn"
+
+        def note_unseen_ticks(self, n: int) -> None:
+            pass
+
+    learner_step = TickStep(
+        can_place=True, search=WallSearch(WallSearchSettings(lost_after_ticks=1))
+    )
+    for tick in range(5):
+        assert learner_step.tick(OPEN, Learner(), tick).commands == (Move(-30.0),)
+
+
+def test_a_circling_policy_on_open_floor_finds_a_wall_and_keeps_finding_it() -> None:
+    # A policy that turns right hard in every state: a convex corner's answer, and on
+    # open floor a circle for ever.
+    pf = policy_from_bytes(turning_policy(perception_model(), -30.0))
+    alone = evaluate_policy(pf, OPEN_ROOM, minutes=5.0, seed=0)
+    assert alone.longest_negative == alone.ticks  # never once in the band
+    trace: list[tuple[float, float, float]] = []
+    found = evaluate_policy(
+        pf, OPEN_ROOM, minutes=5.0, seed=0, search=WallSearchSettings(), record=trace
+    )
+    assert found.searches >= 1 and found.search_ticks > 0
+    # Crossing 3.7 m of floor at 15.24 cm/s takes some 80 ticks; after that the wall is
+    # on the right again, each time the circle loses it.
+    assert found.longest_negative < 150
+    assert found.fraction_ok > 0.2
+    xs, ys = np.array([p[0] for p in trace]), np.array([p[1] for p in trace])
+    edge = np.minimum.reduce([xs, ys, 8.0 - xs, 8.0 - ys])
+    assert edge.min() < 0.8  # it reached a wall
+
+
+def test_door_traversal_policies_get_no_search() -> None:
+    model = perception_model()
+    door = policy_from_bytes(turning_policy(model, 0.0, task="door-traversal"))
+    walls = policy_from_bytes(turning_policy(model, 0.0))
+    assert policy_search(door, WallSearchSettings()) is None
+    assert policy_search(walls, WallSearchSettings()) is not None
+    assert policy_search(walls, None) is None
+
+
+def test_the_robot_config_and_run_flag_turn_the_search_off() -> None:
+    assert parse_config("", source="x").robot.wall_search is True
+    off = parse_config("[robot]\nwall_search = false\n", source="x")
+    assert off.robot.wall_search is False
+    flagged = apply_flags(parse_config("", source="x"), {"no_search": True})
+    assert flagged.robot.wall_search is False
+
+
+def test_the_search_reads_the_task_estimate() -> None:
+    # The hand-back rule and the reinforcement read one estimate of the right-hand wall.
+    assert (
+        right_wall_distance_m(WALL_ON_RIGHT.sonar_m) <= 0.75 < right_wall_distance_m(OPEN.sonar_m)
+    )
