@@ -51,6 +51,10 @@ class TaskSettings:
         search_ticks: wall following: ticks an episode that starts outside the band has to
             reach it before negative ticks count towards a failure (0: none, the streak
             counts from the first tick; the paper's starts are all beside a wall).
+        door_leave_deg: door traversal, after crossing: negative while the heading is more
+            than this from the door line's outward normal, so that a robot through the door
+            drives on away from it rather than turning along the wall's far side (None:
+            every tick after crossing is 0 but a contact, the paper's rules read literally).
     """
 
     band_m: tuple[float, float] = (0.35, 0.75)
@@ -59,6 +63,7 @@ class TaskSettings:
     door_facing_deg: float = 90.0
     door_beyond_m: float = 1.0
     search_ticks: int = 0
+    door_leave_deg: float | None = None
 
 
 def followed_wall_side(task: str) -> str | None:
@@ -105,13 +110,27 @@ class DoorGeometry:
 
 
 def door_reinforcement(
-    pose: Pose, bumped: bool, door: DoorGeometry, crossed: bool, settings: TaskSettings
+    pose: Pose,
+    bumped: bool,
+    door: DoorGeometry,
+    crossed: bool,
+    settings: TaskSettings,
+    side: float = 0.0,
 ) -> float:
-    """Door traversal: -1 on contact, or before crossing when too far or not facing."""
+    """Door traversal: -1 on contact, or before crossing when too far or not facing; with
+    ``door_leave_deg``, after crossing when not heading away from the door line (``side``:
+    the sign of :meth:`DoorGeometry.signed_distance` where the episode began)."""
     if bumped:
         return -1.0
     if crossed:
-        return 0.0
+        if settings.door_leave_deg is None or side == 0.0:
+            return 0.0
+        (ax, ay), (bx, by) = door.a, door.b
+        length = math.hypot(bx - ax, by - ay)
+        # The unit normal on the far side: signed distances grow along (-dy, dx).
+        nx, ny = -side * -(by - ay) / length, -side * (bx - ax) / length
+        along = math.cos(pose.heading) * nx + math.sin(pose.heading) * ny
+        return 0.0 if along >= math.cos(math.radians(settings.door_leave_deg)) else -1.0
     cx, cy = door.centre
     if math.hypot(cx - pose.x, cy - pose.y) > settings.door_far_m:
         return -1.0
@@ -129,6 +148,7 @@ def reinforcement(
     door: DoorGeometry | None = None,
     crossed: bool = False,
     settings: TaskSettings = TaskSettings(),
+    side: float = 0.0,
 ) -> float:
     """The reinforcement of one observation: 0 or -1.
 
@@ -138,6 +158,7 @@ def reinforcement(
         door: the door (door traversal only).
         crossed: door traversal: the robot has already crossed the door line.
         settings: band and door constants.
+        side: door traversal: the side of the door line the episode began on.
     """
     if task == Task.WALL_FOLLOWING:
         if obs.bumped:
@@ -148,7 +169,7 @@ def reinforcement(
     if task == Task.DOOR_TRAVERSAL:
         if door is None:
             raise TaskError("door traversal needs the door's posts (map 'door' or config)")
-        return door_reinforcement(obs.pose, obs.bumped, door, crossed, settings)
+        return door_reinforcement(obs.pose, obs.bumped, door, crossed, settings, side)
     raise TaskError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
 
 
@@ -218,7 +239,12 @@ class TaskMonitor:
             if self.crossed and beyond >= self.settings.door_beyond_m:
                 succeeded = True
         r = reinforcement(
-            self.task, obs, door=self.door, crossed=self.crossed, settings=self.settings
+            self.task,
+            obs,
+            door=self.door,
+            crossed=self.crossed,
+            settings=self.settings,
+            side=self._side,
         )
         self.streak = self.streak + 1 if r < 0 else 0
         if self.searching and r == 0:

@@ -12,10 +12,12 @@ the band's far edge for ``lost_after_ticks`` in a row (longer than any convex co
 a corner costs a few negative ticks) with nothing close ahead, the robot is lost, and the
 search drives instead of the policy:
 
-1. straight ahead, which crosses open floor to the next wall, until a front sonar reads
-   less than ``front_m`` (or the right-wall estimate is back within the band's far edge:
-   the search ends there);
-2. then it turns in place to the left, away from the side the wall is followed on, until
+1. it turns in place to face the nearest echo, the nearest wall (a robot lost in the middle
+   of a corridor would otherwise drive its length);
+2. straight ahead, across the floor to that wall, until a front sonar reads less than
+   ``front_m`` (or the right-wall estimate is back within the band's far edge: the search
+   ends there);
+3. then it turns in place to the left, away from the side the wall is followed on, until
    the estimate is within the far edge and nothing is within ``front_m`` ahead: the wall
    is then on the right, in the states the policy learnt in, and the policy drives again.
 
@@ -30,16 +32,25 @@ without it. Written here: a few lines over the task's own estimate.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
 
 from controller.tasks import TaskSettings, right_wall_distance_m
-from drivers.base import LINEAR_SPEED_M_S, SONAR_RING_RADIUS_M, Observation
+from drivers.base import (
+    LINEAR_SPEED_M_S,
+    SONAR_MAX_M,
+    SONAR_RING_RADIUS_M,
+    SONAR_SPACING_DEG,
+    Observation,
+)
 
 # Sonars 15, 0 and 1 look 22.5 deg right, straight ahead and 22.5 deg left.
 _FRONT_SONARS = (15, 0, 1)
+# Aimed at the nearest echo once within half the sonars' spacing of its bearing.
+_AIMED_RAD = math.radians(SONAR_SPACING_DEG / 2.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +87,7 @@ class Phase(StrEnum):
     """What the search is doing."""
 
     OFF = "off"
+    AIM = "aim"
     CROSS = "cross"
     TURN = "turn"
 
@@ -95,6 +107,7 @@ class WallSearch:
         self._far_edge_m = (task or TaskSettings()).band_m[1]
         self._far_ticks = 0
         self._turn_ticks = 0
+        self._target = 0.0
         self.phase = Phase.OFF
         #: Searches begun and ticks driven by the search in this drive.
         self.searches = 0
@@ -120,27 +133,45 @@ class WallSearch:
             self._far_ticks = 0 if within_reach else self._far_ticks + 1
             if self._far_ticks < settings.lost_after_ticks or blocked:
                 return turn_deg_s, LINEAR_SPEED_M_S
-            self.phase = Phase.CROSS
             self.searches += 1
+            self._turn_ticks = 0
+            nearest = int(np.argmin(sonar))
+            if sonar[nearest] < SONAR_MAX_M:
+                self.phase = Phase.AIM
+                self._target = obs.pose.heading + math.radians(nearest * SONAR_SPACING_DEG)
+            else:
+                self.phase = Phase.CROSS
+        if self.phase is Phase.AIM:
+            error = math.remainder(self._target - obs.pose.heading, math.tau)
+            if blocked:
+                self._turn()
+            elif abs(error) <= _AIMED_RAD or self._turn_ticks >= settings.max_turn_ticks:
+                self.phase = Phase.CROSS
+            else:
+                self._turn_ticks += 1
+                self.ticks += 1
+                return math.copysign(settings.turn_deg_s, error), 0.0
         if self.phase is Phase.CROSS:
             if within_reach:
                 return self._hand_back(turn_deg_s)
             if not blocked:
                 self.ticks += 1
                 return 0.0, LINEAR_SPEED_M_S
-            self.phase = Phase.TURN
-            self._turn_ticks = 0
+            self._turn()
         if (within_reach and not blocked) or self._turn_ticks >= settings.max_turn_ticks:
             return self._hand_back(turn_deg_s)
         self._turn_ticks += 1
         self.ticks += 1
         return settings.turn_deg_s, 0.0
 
+    def _turn(self) -> None:
+        self.phase = Phase.TURN
+        self._turn_ticks = 0
+
     def blocked(self) -> None:
         """The collision guard stopped the straight run: something is near, so turn."""
         if self.phase is Phase.CROSS:
-            self.phase = Phase.TURN
-            self._turn_ticks = 0
+            self._turn()
 
     def _hand_back(self, turn_deg_s: float) -> tuple[float, float]:
         self.phase = Phase.OFF

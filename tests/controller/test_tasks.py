@@ -101,3 +101,19 @@ def test_door_traversal() -> None:
         TaskMonitor(Task.DOOR_TRAVERSAL)
     with pytest.raises(TaskError):
         reinforcement("juggling", obs())
+
+
+@pytest.mark.parametrize("start_y", [2.0, 5.0])
+def test_after_crossing_a_robot_heading_back_or_along_the_wall_is_told_so(start_y: float) -> None:
+    door = DoorGeometry((2.55, 3.5), (3.45, 3.5))
+    away = math.pi / 2 if start_y < 3.5 else -math.pi / 2  # the far side's outward normal
+    for leave, expected in ((None, [0.0, 0.0, 0.0]), (60.0, [0.0, -1.0, -1.0])):
+        mon = TaskMonitor(Task.DOOR_TRAVERSAL, door, TaskSettings(door_leave_deg=leave))
+        mon.reset(Pose(3.0, start_y, away))
+        beyond = 3.5 + (0.3 if start_y < 3.5 else -0.3)
+        assert mon.step(obs(pose=Pose(3.0, beyond, away))).reward == 0.0  # crossed
+        assert mon.crossed
+        # Straight on away from the door, then along the dividing wall, then back at it.
+        headings = [away + math.radians(30.0), away + math.radians(90.0), away + math.pi]
+        rewards = [mon.step(obs(pose=Pose(3.0, beyond, h))).reward for h in headings]
+        assert rewards == expected, (leave, rewards)
