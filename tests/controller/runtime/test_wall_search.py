@@ -30,11 +30,11 @@ OPEN_ROOM = parse_map(
 )
 
 
-def _obs(sonar: dict[int, float]) -> Observation:
+def _obs(sonar: dict[int, float], heading_deg: float = 0.0) -> Observation:
     ranges = np.full(16, FAR_M)
     for i, r in sonar.items():
         ranges[i] = r
-    return Observation(ranges, np.zeros(20, dtype=bool), ORIGIN, 0.0)
+    return Observation(ranges, np.zeros(20, dtype=bool), Pose.from_deg(0, 0, heading_deg), 0.0)
 
 
 OPEN = _obs({})
@@ -74,6 +74,22 @@ def test_a_wall_ahead_is_turned_from_in_place_until_it_is_on_the_right() -> None
     # ...and has the whole allowance again before the next search.
     assert search.check(OPEN, -30.0) == (0.0, LINEAR_SPEED_M_S)
     assert search.searches == 2
+
+
+def test_a_lost_robot_first_faces_the_nearest_wall() -> None:
+    # Lost in a corridor's middle: walls 1.2 m away on either side, the left one nearer.
+    # Straight ahead would drive the corridor's length; the search turns to face the wall.
+    search = WallSearch(WallSearchSettings(lost_after_ticks=1, turn_deg_s=40.0))
+    sides = {4: 1.0, 12: 1.1}
+    assert search.check(_obs(sides), -30.0) == (40.0, 0.0)  # sonar 4: 90 deg to the left
+    assert search.phase is Phase.AIM
+    # Odometry says how far it has turned: at 60 deg it goes on, at 85 it is aimed.
+    assert search.check(_obs({4: 1.0}, heading_deg=60.0), -30.0) == (40.0, 0.0)
+    assert search.check(_obs({0: 1.0}, heading_deg=85.0), -30.0) == (0.0, LINEAR_SPEED_M_S)
+    assert search.phase is Phase.CROSS
+    # A nearest echo on the right is turned to clockwise, the shorter way.
+    right = WallSearch(WallSearchSettings(lost_after_ticks=1, turn_deg_s=40.0))
+    assert right.check(_obs({13: 1.0}, heading_deg=170.0), 0.0) == (-40.0, 0.0)
 
 
 def test_a_turn_that_finds_no_wall_on_the_right_hands_back_after_its_limit() -> None:
