@@ -9,6 +9,7 @@ same policy, map, seed and ticks reports the same figures.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -123,6 +124,9 @@ class EvalResult:
             count as negative.
         contacts: where the robot's centre was, ``(x, y)`` in metres, at each tick a
             bumper closed after a tick it was open: the places a policy meets walls.
+        contact_states: for each contact, the policy's states in the ticks before it (up to
+            :data:`APPROACH_TICKS`, oldest first): which of its table's states lead into
+            walls (the policy file's ``learner_state`` says which were pinned or met).
         guarded: the collision guard checked every turn.
         guard_turns: ticks the guard replaced the policy's turn by the nearest clear one.
         guard_stops: ticks the guard stopped the robot and turned it in place.
@@ -142,11 +146,32 @@ class EvalResult:
     backoffs: int = 0
     stuck_ticks: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
+    contact_states: list[list[int]] = field(default_factory=list)
     guarded: bool = False
     guard_turns: int = 0
     guard_stops: int = 0
     searches: int = 0
     search_ticks: int = 0
+
+
+#: Ticks before a contact whose states :class:`EvalResult` lists.
+APPROACH_TICKS = 5
+
+
+class _ContactStates:
+    """A sink keeping the policy's last states, and the list of them at each contact."""
+
+    def __init__(self) -> None:
+        self.recent: deque[int] = deque(maxlen=APPROACH_TICKS)
+        self.before: list[list[int]] = []
+        self._bumped = False
+
+    def __call__(self, record: TickRecord) -> None:
+        if record.bumped and not self._bumped:
+            self.before.append(list(self.recent))
+        self._bumped = record.bumped
+        if record.state is not None and not record.bumped:
+            self.recent.append(int(record.state))
 
 
 def twin_for_drive(map_spec: MapSpec, seed: int, *, noise: bool = True) -> SimDriver:
@@ -206,7 +231,8 @@ def evaluate_policy(
         backoff=backoff,
     )
     n = round(minutes * 60.0 / TICK_S)
-    sinks = []
+    approach = _ContactStates()
+    sinks: list[Callable[[TickRecord], None]] = [approach]
     if record is not None or hits is not None:
 
         def trace(_record: TickRecord) -> None:
@@ -241,6 +267,7 @@ def evaluate_policy(
         backoffs=stats.backoffs,
         stuck_ticks=stuck,
         contacts=score.contacts,
+        contact_states=approach.before,
         guarded=step.guard is not None,
         guard_turns=stats.guard_turns,
         guard_stops=stats.guard_stops,

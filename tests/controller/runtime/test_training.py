@@ -161,6 +161,10 @@ def test_evaluate_says_where_the_robot_met_walls(
     assert len(ev.contacts) == ev.collisions > 1
     for x, y in ev.contacts:
         assert _wall_distance(test_map, x, y) <= ROBOT_RADIUS_M + 0.05, (x, y)
+    # The states the policy drove through into each wall, as the perception sees them.
+    assert len(ev.contact_states) == len(ev.contacts)
+    assert all(1 <= len(states) <= 5 for states in ev.contact_states)
+    assert all(0 <= s < small_perception.n_states for ss in ev.contact_states for s in ss)
     clear = evaluate_policy(pf, test_map, minutes=2.0, backoff=False)
     assert len(clear.contacts) == 1  # pressed against one wall: a single onset
 
