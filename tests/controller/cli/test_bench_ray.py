@@ -22,6 +22,8 @@ import pytest
 
 from controller.cli.main import main
 
+from .worker_kills import assert_one_failed_row, kill_twice
+
 pytest.importorskip("ray")
 
 # Short runs: seed 2 converges in 16 robot-minutes (so a test drive and a re-drive
@@ -162,18 +164,6 @@ def test_a_run_whose_worker_dies_twice_is_a_failed_row(tmp_path: Path) -> None:
     out, md = tmp_path / "ray.json", tmp_path / "ray.md"
     argv = ["--methods", "rlga", "--seeds", "1", "--workers", "1", "--ray"]
     proc = _bench(*argv, "--json", str(out), "--markdown", str(md))
-    try:
-        first = _running_run(proc.pid, set(), proc)
-        os.kill(first, signal.SIGKILL)
-        second = _running_run(proc.pid, {first}, proc)
-        os.kill(second, signal.SIGKILL)
-        _, err = proc.communicate(timeout=300)
-    finally:
-        proc.kill()
+    err = kill_twice(proc, lambda skip: _running_run(proc.pid, skip, proc))
     # The table is written, and the exit code says a run failed.
-    assert proc.returncode == 1, err
-    result = json.loads(out.read_text())
-    (run,) = result["runs"]["rlga"]
-    assert run["failed"] and run["seed"] == 2 and "Worker" in run["error"], run
-    assert result["methods"]["rlga"]["runs"] == 1 and result["methods"]["rlga"]["failed"] == 1
-    assert "| rlga | 1 (1 failed) | 0 |" in md.read_text()
+    assert_one_failed_row(proc, err, out, md, "Worker")

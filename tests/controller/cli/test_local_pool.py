@@ -18,6 +18,8 @@ from typing import Any
 
 from controller.cli.main import main
 
+from .worker_kills import assert_one_failed_row, kill_twice
+
 # Short runs: seed 2 converges in 16 robot-minutes, seeds 3 and 4 reach the 30-minute cap.
 BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "2", "--max-minutes", "30"]
 BENCH += ["--redrives", "1", "--quiet", "--methods", "rlga"]
@@ -82,15 +84,5 @@ def test_a_killed_worker_has_its_run_retried(tmp_path: Path) -> None:
 def test_a_run_whose_worker_dies_twice_is_a_failed_row(tmp_path: Path) -> None:
     out, md = tmp_path / "pool.json", tmp_path / "pool.md"
     bench = _bench("--seeds", "1", "--workers", "1", "--json", str(out), "--markdown", str(md))
-    try:
-        first = _busy_worker(bench, set())
-        os.kill(first, signal.SIGKILL)
-        os.kill(_busy_worker(bench, {first}), signal.SIGKILL)
-        _, err = bench.communicate(timeout=300)
-    finally:
-        bench.kill()
-    assert bench.returncode == 1, err
-    result = json.loads(out.read_text())
-    (run,) = result["runs"]["rlga"]
-    assert run["failed"] and run["seed"] == 2 and "died" in run["error"], run
-    assert "| rlga | 1 (1 failed) | 0 |" in md.read_text()
+    err = kill_twice(bench, lambda skip: _busy_worker(bench, skip))
+    assert_one_failed_row(bench, err, out, md, "died")
