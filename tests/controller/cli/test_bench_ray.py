@@ -22,7 +22,7 @@ import pytest
 
 from controller.cli.main import main
 
-from .worker_kills import assert_one_failed_row, kill_twice
+from .worker_kills import assert_one_failed_row, kill_twice, start_bench
 
 pytest.importorskip("ray")
 
@@ -64,13 +64,7 @@ def local_result(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 
 def _bench(*extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "controller.cli.main", *BENCH, *extra],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, **RAY_ENV},
-    )
+    return start_bench([*BENCH, *extra], RAY_ENV)
 
 
 def _descendants(root: int) -> list[int]:

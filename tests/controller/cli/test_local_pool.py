@@ -11,14 +11,13 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from controller.cli.main import main
 
-from .worker_kills import assert_one_failed_row, kill_twice
+from .worker_kills import assert_one_failed_row, kill_twice, start_bench
 
 # Short runs: seed 2 converges in 16 robot-minutes, seeds 3 and 4 reach the 30-minute cap.
 BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "2", "--max-minutes", "30"]
@@ -57,12 +56,7 @@ def _busy_worker(bench: subprocess.Popen[str], skip: set[int]) -> int:
 
 
 def _bench(*extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "controller.cli.main", *BENCH, *extra],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    return start_bench([*BENCH, *extra])
 
 
 def test_a_killed_worker_has_its_run_retried(tmp_path: Path) -> None:

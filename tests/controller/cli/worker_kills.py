@@ -6,8 +6,20 @@ import json
 import os
 import signal
 import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
+
+
+def start_bench(argv: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+    """``nomad-learn`` with ``argv`` in a process of its own, its output piped."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "controller.cli.main", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **(env or {})},
+    )
 
 
 def kill_twice(bench: subprocess.Popen[str], busy_worker: Callable[[set[int]], int]) -> str:
