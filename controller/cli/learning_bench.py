@@ -264,7 +264,14 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         "Test runs: 10 minutes of the converged greedy policy; a contact that holds the "
         "robot is backed away from as the control loop does (back-offs: count, and in "
-        "brackets runs the back-off could not free). With the guard: the same drive with "
+        "brackets runs the back-off could not free); "
+        + (
+            "a wall-following robot that lost its wall is driven to one again as a robot's "
+            "loop does (controller.runtime.wall_search). "
+            if result.get("wall_search", True)
+            else "no lost-wall search (--no-search). "
+        )
+        + "With the guard: the same drive with "
         "every turn checked by the sonar collision guard a deployed robot runs "
         "(controller.runtime.guard), which bends a turn or stops and turns in place before a "
         "contact it can see. Re-drives: each converged policy "
@@ -392,6 +399,7 @@ def learning_result(
         "progress_m": settings.cycle.progress_m,
         "methods": {m: run_stats(rs) for m, rs in by_method.items()},
         "rooms": inputs.rooms,
+        "wall_search": not args.no_search,
     }
     for m, rs in by_method.items():
         result["methods"][m]["rooms"] = rooms_stats(rs, inputs.rooms)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,8 +16,11 @@ from pathlib import Path
 
 import pytest
 
+import controller
+import drivers
+import sim
 from controller.cli.bench_progress import BenchProgress
-from controller.cli.bench_runs import RunSpec, failed_record, map_digest
+from controller.cli.bench_runs import RunSpec, code_digest, failed_record, map_digest
 from controller.cli.main import main
 from controller.cli.settings_grid import GridError, grid_cells, parse_grid
 from controller.learning.api import LearnerSettings, SettingsError, default_settings
@@ -122,6 +126,7 @@ def test_a_runs_fingerprint_is_every_input_it_depends_on(tmp_path: Path) -> None
         _spec(redrives=0),
         _spec(map_digest=map_digest(load_map("room"))),
         _spec(perception_hash="0" * 16),
+        _spec(wall_search=False),
         _spec(settings=dataclasses.replace(settings, use_markov=False)),
         _spec(
             settings=dataclasses.replace(
@@ -131,6 +136,31 @@ def test_a_runs_fingerprint_is_every_input_it_depends_on(tmp_path: Path) -> None
     ]
     prints = {s.fingerprint for s in others}
     assert len(prints) == len(others) and same not in prints
+
+
+def test_a_runs_fingerprint_counts_the_code(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A copy of the packages with one module changed by a byte: the same run is a new one.
+    tree = tmp_path / "tree"
+    for package in (controller, drivers, sim):
+        root = Path(next(iter(package.__path__)))
+        shutil.copytree(root, tree / root.name, ignore=shutil.ignore_patterns("__pycache__"))
+    probe = (
+        "import sys; sys.path.insert(0, sys.argv[1]); "
+        "from controller.cli.bench_runs import code_digest; print(code_digest())"
+    )
+    digest = subprocess.run(
+        [sys.executable, "-c", probe, str(tree)], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    assert digest == code_digest()
+    (tree / "controller" / "tasks.py").write_text(
+        (tree / "controller" / "tasks.py").read_text() + "\n"
+    )
+    changed = subprocess.run(
+        [sys.executable, "-c", probe, str(tree)], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    assert changed != digest
 
 
 def test_a_sweep_writes_a_row_per_cell_and_shares_runs_with_bench_learning(
