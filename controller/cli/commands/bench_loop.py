@@ -47,7 +47,9 @@ from controller.runtime.loop import (
     freeze_startup_objects,
     prefer_the_loop_thread,
 )
+from controller.runtime.step import TickStep
 from controller.runtime.training import drive
+from controller.runtime.wall_search import WallSearch
 from controller.tasks import ACTIONS_DEG_S
 from drivers.base import Pose
 from drivers.errors import NomadLearnError
@@ -87,9 +89,9 @@ def register(subparsers: Any) -> None:
         "--brain",
         choices=("learner", "policy", "table"),
         help="learner: an online learner acting and learning (default in real time); "
-        "policy: a state-lookup policy with the collision guard, the tick of a robot "
-        "running a policy (default with --fast); table: bench sim's tick to the letter "
-        "(a contact relocates, no guard)",
+        "policy: a state-lookup policy with the lost-wall search and the collision guard, "
+        "the tick of a robot running a policy (default with --fast); table: bench sim's "
+        "tick to the letter (a contact relocates, no guard)",
     )
     parser.add_argument(
         "--background",
@@ -212,8 +214,8 @@ async def interleaved_comparison(
 
     async def looped() -> float:
         drv = SimDriver(map_spec, seed=seed)
-        chosen, guard = _brain(brain, map_spec, seed)
-        loop = ControlLoop(drv, FastClock(), chosen, max_ticks=ticks_per_round, guard=guard)
+        chosen, step = _brain(brain, map_spec, seed)
+        loop = ControlLoop(drv, FastClock(), chosen, max_ticks=ticks_per_round, step=step)
         t0 = time.perf_counter()
         await loop.run()
         return time.perf_counter() - t0
@@ -313,14 +315,20 @@ class TableLearner(TablePolicy):
         """No robot time to keep."""
 
 
-def _brain(kind: str, map_spec: Any, seed: int) -> tuple[Brain, CollisionGuard | None]:
-    """A table brain of ``kind`` and its guard: ``table`` is ``bench sim``'s tick
-    (a contact relocates, no guard), ``policy`` the tick of a robot running a policy
-    (bumper stop, back-off, the collision guard)."""
+def _brain(kind: str, map_spec: Any, seed: int) -> tuple[Brain, TickStep | None]:
+    """A table brain of ``kind`` and its tick: ``table`` is ``bench sim``'s tick
+    (a contact relocates, no guard), ``policy`` the tick of a robot running a
+    wall-following policy (bumper stop, back-off, the lost-wall search, the collision
+    guard); None: the loop's default tick."""
     rng = np.random.default_rng(seed)
     if kind == "table":
         return LearnerBrain(TableLearner(map_spec, rng)), None
-    return PolicyBrain(TablePolicy(map_spec, rng)), CollisionGuard(ACTIONS_DEG_S)
+    step = TickStep(
+        can_place=True,
+        guard=CollisionGuard(ACTIONS_DEG_S, wall_side="right"),
+        search=WallSearch(),
+    )
+    return PolicyBrain(TablePolicy(map_spec, rng)), step
 
 
 async def bench_loop(
@@ -345,12 +353,12 @@ async def bench_loop(
 
     map_spec = load_map(map_name)
     learner: Any = None
-    guard: CollisionGuard | None = None
+    step: TickStep | None = None
     if brain == "learner":
         learner = make_learner(task, method, seed, map_spec)
         chosen: Any = learner
     else:
-        chosen, guard = _brain(brain, map_spec, seed)
+        chosen, step = _brain(brain, map_spec, seed)
     driver = SimDriver(map_spec, seed=seed)
     clock: Clock = FastClock() if fast else RealClock()
     timing = _Timing()
@@ -363,14 +371,14 @@ async def bench_loop(
         sinks=[] if fast else [timing.sink],
         on_tick_start=[] if fast else [timing.on_tick_start],
         max_ticks=ticks,
-        guard=guard,
+        step=step,
     )
     # Warm up on a throwaway twin first, as bench sim does: the compiled sonar kernels
     # load on first use, and that is not the loop's cost.
     warm = SimDriver(map_spec, seed=seed)
     async with warm:
-        warm_brain, warm_guard = _brain("policy", map_spec, seed)
-        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200, guard=warm_guard).run()
+        warm_brain, warm_step = _brain("policy", map_spec, seed)
+        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200, step=warm_step).run()
     if not fast:
         prefer_the_loop_thread()
     freeze_startup_objects()
@@ -399,7 +407,7 @@ async def bench_loop(
         "map": map_name,
         "seed": seed,
         "brain": brain,
-        "guarded": guard is not None,
+        "guarded": step is not None and step.guard is not None,
         "load_avg_1m": [round(load_before[0], 2), round(load_after[0], 2)],
         "cpus": os.cpu_count(),
         "python": sys.version.split()[0],
@@ -455,8 +463,8 @@ async def view_comparison(
     warm = SimDriver(map_spec, seed=seed)
     async with warm:
         # The compiled sonar kernels load on first use: not the loop's cost, nor the view's.
-        warm_brain, warm_guard = _brain("policy", map_spec, seed)
-        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200, guard=warm_guard).run()
+        warm_brain, warm_step = _brain("policy", map_spec, seed)
+        await ControlLoop(warm, FastClock(), warm_brain, max_ticks=200, step=warm_step).run()
     prefer_the_loop_thread()
     with tempfile.TemporaryDirectory() as tmp:
         session = ObserveSession(
