@@ -32,6 +32,10 @@ ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
 # right-hand normal while the robot is within about 35 deg of parallel to the wall, and
 # the nearest echo in a cone that holds the normal is the perpendicular distance.
 RIGHT_SONARS = (10, 11, 12, 13, 14)
+# The same sonars as a slice: the estimate runs every tick (learning, driving, the search),
+# and the minimum of a five-element slice as Python floats costs a tenth of numpy's.
+_RIGHT = slice(RIGHT_SONARS[0], RIGHT_SONARS[-1] + 1)
+assert tuple(range(16)[_RIGHT]) == RIGHT_SONARS
 
 
 class TaskError(ValueError):
@@ -73,7 +77,7 @@ def followed_wall_side(task: str) -> str | None:
 
 def right_wall_distance_m(sonar_m: npt.NDArray[np.float64]) -> float:
     """Distance from the robot centre to the wall on its right, from the sonars."""
-    return SONAR_RING_RADIUS_M + float(np.min(np.asarray(sonar_m)[list(RIGHT_SONARS)]))
+    return SONAR_RING_RADIUS_M + float(min(np.asarray(sonar_m)[_RIGHT].tolist()))
 
 
 @dataclass(frozen=True)

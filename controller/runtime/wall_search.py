@@ -128,7 +128,9 @@ class WallSearch:
         settings = self.settings
         within_reach = right_wall_distance_m(obs.sonar_m) <= self._far_edge_m
         sonar = np.asarray(obs.sonar_m)
-        blocked = SONAR_RING_RADIUS_M + float(np.min(sonar[list(_FRONT_SONARS)])) < settings.front_m
+        right, front, left = _FRONT_SONARS
+        ahead = float(min(sonar[right], sonar[front], sonar[left]))
+        blocked = SONAR_RING_RADIUS_M + ahead < settings.front_m
         if self.phase is Phase.OFF:
             self._far_ticks = 0 if within_reach else self._far_ticks + 1
             if self._far_ticks < settings.lost_after_ticks or blocked:
