@@ -186,6 +186,11 @@ class CycleSettings:
             ``max_fitness`` ticks, after which the greedy policy drives again from the
             problem's start. On by default for wall following only
             (:func:`default_settings`).
+        window_corners_deg: wall following: 0 (any window of ``converge_ticks`` clean
+            ticks converges), or a window converges only once it has also taken a left
+            and a right turn of this many degrees within 30 ticks, a concave and a convex
+            corner, and moves to a random start every 500 clean ticks until it has
+            (:mod:`controller.learning.corners`; ours).
         local_genes: a chromosome's genes are the states of its local problem (the
             failure's last ticks and the states first met while exploring it), those the
             steady vector keeps and not learnt (ours). False: every state the steady
@@ -209,6 +214,7 @@ class CycleSettings:
     window_segment_ticks: int = 0
     adopt_at_progress: bool = False
     local_genes: bool = True
+    window_corners_deg: float = 0.0
 
 
 @dataclass(frozen=True)

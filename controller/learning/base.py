@@ -26,6 +26,7 @@ from controller.learning.api import (
     check_actions,
     settings_to_dict,
 )
+from controller.learning.corners import MOVE_EVERY_TICKS, CornerCertificate
 from controller.learning.markov import TransitionCounts
 from controller.learning.snapshot import (
     StateReader,
@@ -104,6 +105,9 @@ class LearnerBase:
         if task == Task.DOOR_TRAVERSAL and map_spec.door is not None:
             door = DoorGeometry(tuple(map_spec.door.a), tuple(map_spec.door.b))  # type: ignore[arg-type]
         self.monitor = TaskMonitor(task, door, settings.task)
+        self.corners = CornerCertificate(
+            settings.cycle.window_corners_deg if task == Task.WALL_FOLLOWING else 0.0
+        )
         if not map_spec.starts:
             raise PolicyFileError(f"map {map_spec.name!r} has no start poses")
         self.ticks = 0
@@ -228,14 +232,22 @@ class LearnerBase:
 
     def window_moves_now(self, s: int) -> Relocate | None:
         """Put the greedy window at a random start, every ``window_segment_ticks`` clean
-        ticks (see :class:`~controller.learning.api.CycleSettings`); None otherwise."""
+        ticks, or every 500 once a window that must take both corners has its ticks
+        without them (see :class:`~controller.learning.api.CycleSettings`); None
+        otherwise."""
+        if self.converged or self.clean_run == 0:
+            return None
         n = self.settings.cycle.window_segment_ticks
-        if n <= 0 or self.converged or self.clean_run == 0 or self.clean_run % n:
+        beyond = self.clean_run - self.settings.cycle.converge_ticks
+        segment = n > 0 and self.clean_run % n == 0
+        corners = not self.corners.certified and beyond >= 0 and beyond % MOVE_EVERY_TICKS == 0
+        if not (segment or corners):
             return None
         if not self.ep_actions:
             return None  # the first tick after the move: the segment has not begun
         # The move is not a failure: the episode is cut and the window goes on.
         self.end_cut(s)
+        self.corners.moved()
         return self.relocate(self.random_start())
 
     def mark_converged(self, window_start_s: float) -> None:
@@ -372,6 +384,7 @@ class LearnerBase:
             "pending_pose": pose_out(self.pending_pose),
             "window_pose": pose_out(self.window_pose),
             "converged_from": pose_out(self.converged_from),
+            "corners": self.corners.state(),
             "monitor": {
                 "streak": streak,
                 "crossed": crossed,
@@ -421,6 +434,9 @@ class LearnerBase:
         self.pending_pose = r.opt_pose("pending_pose")
         self.window_pose = r.opt_pose("window_pose")
         self.converged_from = r.opt_pose("converged_from")
+        # A checkpoint from before the corner rule has no record of it: a fresh one.
+        if isinstance(raw, dict) and "corners" in raw:
+            self.corners.restore(raw["corners"])
         mon = r.map("monitor")
         self.monitor.restore_episode(
             mon.integer("streak"), mon.flag("crossed"), mon.number("side"), mon.flag("searching")

@@ -462,7 +462,12 @@ class RLGALearner(LearnerBase):
             if out.succeeded:
                 self.end_success()
                 return self.relocate(self.random_start())
-            if not self.converged and self.clean_run >= self.settings.cycle.converge_ticks:
+            self.corners.step(self.window_start_s, obs.pose.heading)
+            if (
+                not self.converged
+                and self.clean_run >= self.settings.cycle.converge_ticks
+                and self.corners.certified
+            ):
                 self.mark_converged(self.window_start_s)
             moved = self.window_moves_now(s)
             if moved is not None:

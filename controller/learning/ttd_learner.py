@@ -39,7 +39,12 @@ class TTDLearner(LearnerBase):
             self.end_success()
             return self.relocate(self.random_start())
         if trial:
-            if not self.converged and self.clean_run >= self.settings.cycle.converge_ticks:
+            self.corners.step(self._trial_start_s, obs.pose.heading)
+            if (
+                not self.converged
+                and self.clean_run >= self.settings.cycle.converge_ticks
+                and self.corners.certified
+            ):
                 self.mark_converged(self._trial_start_s)
             moved = self.window_moves_now(s)
             if moved is not None:

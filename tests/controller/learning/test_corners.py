@@ -1,0 +1,115 @@
+"""A convergence window that must take a concave and a convex corner."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+
+from controller.learning.api import default_settings
+from controller.learning.corners import CORNER_TICKS, CornerCertificate
+from controller.policy.file import CHECKPOINT, PolicyFileError, load_policy
+from controller.runtime.training import run_learning
+
+TASK = "wall-following"
+
+
+def _turn(cert: CornerCertificate, start_deg: float, deg_per_tick: float, ticks: int) -> float:
+    heading = start_deg
+    for _ in range(ticks):
+        cert.step(0.0, math.radians(heading))
+        heading += deg_per_tick
+    return heading
+
+
+def test_off_certifies_every_window() -> None:
+    cert = CornerCertificate(0.0)
+    assert not cert.enabled and cert.certified
+    cert.step(0.0, 1.0)
+    assert cert.certified
+
+
+def test_a_window_needs_a_left_and_a_right_turn_within_the_span() -> None:
+    cert = CornerCertificate(70.0)
+    # Straight on, then 90 deg to the right over 15 ticks: a convex corner only.
+    heading = _turn(cert, 0.0, 0.0, 50)
+    heading = _turn(cert, heading, -6.0, 15)
+    assert cert.right and not cert.left and not cert.certified
+    # Left at 2 deg a tick: 60 deg within the span, not a corner; then one sharp enough.
+    heading = _turn(cert, heading, 0.0, CORNER_TICKS)
+    heading = _turn(cert, heading, 2.0, CORNER_TICKS)
+    assert not cert.left
+    _turn(cert, heading, 5.0, 20)
+    assert cert.left and cert.certified
+
+
+def test_turns_across_the_heading_wrap_count_as_turns() -> None:
+    cert = CornerCertificate(70.0)
+    # From 170 deg, 10 deg a tick to the left: through 180 / -180 without a jump.
+    _turn(cert, 170.0, 10.0, 9)
+    assert cert.left and not cert.right
+
+
+def test_a_new_window_or_a_move_starts_over() -> None:
+    cert = CornerCertificate(70.0)
+    _turn(cert, 0.0, -10.0, 10)
+    assert cert.right
+    cert.step(5.0, 0.0)  # another window began
+    assert not cert.right
+    # A move between two headings is not a turn.
+    cert.step(5.0, 0.0)
+    cert.moved()
+    cert.step(5.0, math.radians(120.0))
+    assert not cert.left
+
+
+def test_its_state_goes_on_exactly_or_is_refused() -> None:
+    a = CornerCertificate(70.0)
+    _turn(a, 10.0, 3.3, 17)
+    b = CornerCertificate(70.0)
+    b.restore(a.state())
+    for cert in (a, b):
+        _turn(cert, 66.1, -4.7, 25)
+    assert a.state() == b.state()
+    for bad in (None, {"deltas": []}, {**a.state(), "left": 1}, {**a.state(), "turned": "x"}):
+        with pytest.raises(PolicyFileError, match="corners"):
+            CornerCertificate(70.0).restore(bad)
+
+
+def test_a_run_with_the_rule_resumes_exactly(tmp_path: Path) -> None:
+    base = default_settings(TASK)
+    settings = dataclasses.replace(
+        base, cycle=dataclasses.replace(base.cycle, window_corners_deg=70.0)
+    )
+    whole = run_learning(TASK, "rlga", 1, max_minutes=120.0, settings=settings)
+    assert whole.converged
+    # Stopped inside the window that converges, and resumed from its checkpoint.
+    stop = whole.ticks - 300
+    run_learning(
+        TASK,
+        "rlga",
+        1,
+        max_minutes=120.0,
+        settings=settings,
+        out_dir=tmp_path,
+        stop_after_ticks=stop,
+    )
+    checkpoint = load_policy(tmp_path / CHECKPOINT)
+    assert checkpoint.run_state is not None
+    assert "corners" in checkpoint.run_state["learner"]
+    resumed = run_learning(
+        TASK,
+        "rlga",
+        1,
+        max_minutes=120.0,
+        settings=settings,
+        out_dir=tmp_path,
+        resume=checkpoint,
+    )
+    assert (resumed.learning_time_s, resumed.ticks, resumed.generations) == (
+        whole.learning_time_s,
+        whole.ticks,
+        whole.generations,
+    )
