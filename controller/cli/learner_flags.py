@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from typing import Any
 
 from controller.learning.api import (
@@ -62,6 +63,16 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         help="put the robot at a random start every N clean ticks of a greedy window, so "
         "that the 2000-tick window must hold in several places (twin; default 0: one "
         "stretch, the paper's)",
+    )
+    parser.add_argument(
+        "--window-corners",
+        type=float,
+        default=None,
+        metavar="DEG",
+        help="wall following: a greedy window converges only once it has also taken a "
+        "left and a right turn of DEG degrees within 30 ticks (a concave and a convex "
+        "corner), moving to a random start every 500 clean ticks until it has (default 0: "
+        "any window, the paper's)",
     )
     parser.add_argument(
         "--all-genes",
@@ -129,6 +140,11 @@ def learner_settings_from_flags(
         if args.window_segment < 0:
             raise SettingsError("--window-segment must be 0 (off) or a number of ticks")
         cycle["window_segment_ticks"] = int(args.window_segment)
+    corners = args.window_corners
+    if corners is not None:
+        if not (math.isfinite(corners) and 0.0 <= corners < 360.0):
+            raise SettingsError("--window-corners must be 0 (off) or a turn in degrees, < 360")
+        cycle["window_corners_deg"] = float(corners)
     if cycle:
         base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **cycle))
     search = args.search_ticks

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 from pathlib import Path
 
 import pytest
 
-from controller.learning.api import default_settings
+from controller.cli.learner_flags import add_learner_flags, learner_settings_from_flags
+from controller.learning.api import SettingsError, default_settings
 from controller.learning.corners import CORNER_TICKS, CornerCertificate
 from controller.policy.file import CHECKPOINT, PolicyFileError, load_policy
 from controller.runtime.training import run_learning
@@ -113,3 +115,15 @@ def test_a_run_with_the_rule_resumes_exactly(tmp_path: Path) -> None:
         whole.ticks,
         whole.generations,
     )
+
+
+def test_the_flag_sets_the_rule_and_refuses_a_turn_that_cannot_be() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--task", default=TASK)
+    add_learner_flags(parser)
+    args = parser.parse_args(["--window-corners", "70"])
+    assert learner_settings_from_flags(args, None).cycle.window_corners_deg == 70.0
+    assert learner_settings_from_flags(parser.parse_args([]), None).cycle.window_corners_deg == 0
+    for bad in ("-5", "400", "nan"):
+        with pytest.raises(SettingsError, match="--window-corners"):
+            learner_settings_from_flags(parser.parse_args(["--window-corners", bad]), None)
