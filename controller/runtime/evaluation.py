@@ -159,18 +159,18 @@ APPROACH_TICKS = 5
 
 
 class _ContactStates:
-    """A sink keeping the policy's last states, and the list of them at each contact."""
+    """A sink keeping the policy's last states, and the list of them at each contact the
+    drive's score counts (its rule for a contact's onset, not another)."""
 
-    def __init__(self) -> None:
+    def __init__(self, score: TaskScore) -> None:
+        self.score = score
         self.recent: deque[int] = deque(maxlen=APPROACH_TICKS)
         self.before: list[list[int]] = []
-        self._bumped = False
 
     def __call__(self, record: TickRecord) -> None:
-        if record.bumped and not self._bumped:
+        if len(self.score.contacts) > len(self.before):
             self.before.append(list(self.recent))
-        self._bumped = record.bumped
-        if record.state is not None and not record.bumped:
+        elif record.state is not None and not record.bumped:
             self.recent.append(int(record.state))
 
 
@@ -231,7 +231,9 @@ def evaluate_policy(
         backoff=backoff,
     )
     n = round(minutes * 60.0 / TICK_S)
-    approach = _ContactStates()
+    score = step.score
+    assert score is not None
+    approach = _ContactStates(score)
     sinks: list[Callable[[TickRecord], None]] = [approach]
     if record is not None or hits is not None:
 
@@ -242,8 +244,6 @@ def evaluate_policy(
                 hits.append(drv.twin.last_sonar_hits().copy())
 
         sinks.append(trace)
-    score = step.score
-    assert score is not None
     try:
         stats = drive(drv, GreedyPolicy(pf), max_ticks=n, sinks=sinks, step=step, watchers=watchers)
         stuck = 0
