@@ -25,8 +25,8 @@ The streak then starts again from zero, so a policy that loses the wall once mor
 ``lost_after_ticks`` before the next search; a turn that finds no such heading in
 ``max_turn_ticks`` hands back all the same. A policy's choice, never a learner's: the
 learner meets the paper's failure rule. The collision guard checks the straight line like
-any turn (a turn in place sweeps nothing: the body is round). ``--no-search``
-(``evaluate``, ``bench learning``) and ``[robot] wall_search = false`` drive the policy
+any turn (a turn in place sweeps nothing: the body is round). ``--no-search`` (``run``,
+``evaluate``, ``bench learning``) and ``[robot] wall_search = false`` drive the policy
 without it. Written here: a few lines over the task's own estimate.
 """
 
