@@ -12,24 +12,12 @@ import argparse
 import importlib
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from importlib import metadata
 
 from controller.cli.arguments import OneLineParser
+from controller.cli.commands import SUMMARIES
 from drivers.errors import NomadLearnError
-
-# Order is the order of `nomad-learn --help`.
-COMMAND_MODULES = (
-    "train",
-    "evaluate",
-    "bench",
-    "perception",
-    "run",
-    "sim",
-    "deploy",
-    "monitor",
-    "keygen",
-)
 
 
 def _version() -> str:
@@ -40,8 +28,10 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Build the full argument parser (every subcommand registered)."""
+def build_parser(commands: Collection[str] | None = None) -> argparse.ArgumentParser:
+    """Build the argument parser: every subcommand registered in full, or only those in
+    ``commands``, the others listed by name and help alone (a command's module brings
+    its dependencies: ``nomad-learn --version`` need not load numba or MQTT)."""
     # Every subparser takes its parent's class, so every usage error is one line.
     parser = OneLineParser(
         prog="nomad-learn",
@@ -52,8 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--version", action="version", version=f"nomad-learn {_version()}", help="the version"
     )
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(f"controller.cli.commands.{name}").register(subparsers)
+    for name, summary in SUMMARIES.items():
+        if commands is None or name in commands:
+            importlib.import_module(f"controller.cli.commands.{name}").register(subparsers)
+        else:
+            subparsers.add_parser(name, help=summary)
     _describe(parser)
     return parser
 
@@ -78,9 +71,17 @@ def _command_name(args: argparse.Namespace) -> str:
     return f"{args.command} {sub}" if isinstance(sub, str) else str(args.command)
 
 
+def _named_command(argv: Sequence[str]) -> set[str]:
+    """The command ``argv`` names: its first word that is not an option (the top level's
+    options take no value); none for ``--help`` or ``--version`` alone."""
+    words = [a for a in argv if not a.startswith("-")]
+    return {words[0]} if words else set()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_named_command(argv))
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,

@@ -6,14 +6,14 @@ import argparse
 import importlib
 from typing import Any
 
+from controller.cli.commands import SUMMARIES
+
 BENCH_MODULES = ("bench_sim", "bench_learning", "bench_sweep", "bench_loop", "bench_deploy")
 
 
 def register(subparsers: Any) -> None:
     """Add ``bench`` and its subcommands."""
-    parser: argparse.ArgumentParser = subparsers.add_parser(
-        "bench", help="measure the twin, the learner or the control loop"
-    )
+    parser: argparse.ArgumentParser = subparsers.add_parser("bench", help=SUMMARIES["bench"])
     bench_sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
     for name in BENCH_MODULES:
         importlib.import_module(f"controller.cli.commands.{name}").register(bench_sub)

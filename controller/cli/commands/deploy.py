@@ -13,6 +13,7 @@ from typing import Any
 
 import aiomqtt
 
+from controller.cli.commands import SUMMARIES
 from controller.fleet.mqtt_link import (
     STATUS_LOST,
     STATUS_OFFLINE,
@@ -40,7 +41,7 @@ def register(subparsers: Any) -> None:
     """Add ``deploy``."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "deploy",
-        help="send a signed policy to a robot over MQTT and wait for its answer",
+        help=SUMMARIES["deploy"],
         description=(
             "Sign FILE with the operator key and publish it on nomad/<robot-id>/deploy. "
             "Exit 0 when the robot runs it (accepted; with --wait-commit: committed after "

@@ -9,6 +9,7 @@ from dataclasses import asdict
 from typing import Any
 
 from controller.cli import arguments
+from controller.cli.commands import SUMMARIES
 from controller.cli.observe_flags import add_observe_flags, check_observe_args, observe_session
 from controller.policy.file import load_policy
 from controller.runtime.evaluation import evaluate_policy
@@ -21,9 +22,7 @@ from sim.plot import plot_run
 
 def register(subparsers: Any) -> None:
     """Add ``evaluate`` to the CLI."""
-    parser: argparse.ArgumentParser = subparsers.add_parser(
-        "evaluate", help="score a policy file in a map (clean ticks, failures, collisions)"
-    )
+    parser: argparse.ArgumentParser = subparsers.add_parser("evaluate", help=SUMMARIES["evaluate"])
     parser.add_argument("--policy", required=True, metavar="FILE", help="policy file")
     parser.add_argument("--map", default=None, metavar="M", help="map (default: test map)")
     parser.add_argument(

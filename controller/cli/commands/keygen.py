@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from controller.cli.commands import SUMMARIES
 from controller.fleet.signing import generate_keypair, key_id, load_public_key
 
 
@@ -15,7 +16,7 @@ def register(subparsers: Any) -> None:
     """Add ``keygen``."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "keygen",
-        help="create an Ed25519 key pair for signing deployments",
+        help=SUMMARIES["keygen"],
         description=(
             "Write DIR/deploy.key (private, mode 600: keep it on the operator's machine) "
             "and DIR/deploy.pub (give it to robots: run --trust DIR/deploy.pub)."

@@ -19,6 +19,7 @@ import aiomqtt
 from rich.console import Console
 from rich.live import Live
 
+from controller.cli.commands import SUMMARIES
 from controller.fleet.fleet_view import FLEET_TOPICS, FleetState, render_fleet
 from controller.fleet.monitor_view import MonitorState, render
 from controller.fleet.mqtt_link import MqttSettings, check_robot_id, unpack
@@ -33,7 +34,7 @@ def register(subparsers: Any) -> None:
     """Add ``monitor``."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "monitor",
-        help="live view of a robot or the fleet: status, tick rate, stage, policy, deployments",
+        help=SUMMARIES["monitor"],
         description=(
             "Subscribe to nomad/<robot-id>/# (or, without --robot-id, every robot's status, "
             "telemetry and deployment results) and show it live (Ctrl-C to quit). With "

@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from controller.cli import arguments
+from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
 from controller.perception.check import check_command, fit_command
 
@@ -27,7 +28,7 @@ def _map_side(text: str) -> int:
 def register(subparsers: Any) -> None:
     """Add ``perception`` and its subcommands."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
-        "perception", help="check or refit the sonar-to-state perception"
+        "perception", help=SUMMARIES["perception"]
     )
     sub = parser.add_subparsers(dest="perception", required=True, metavar="ACTION")
     check = sub.add_parser(

@@ -26,6 +26,7 @@ from typing import Any
 
 from controller.cli import arguments, logs
 from controller.cli.bodies import make_driver
+from controller.cli.commands import SUMMARIES
 from controller.cli.config import Config, ConfigError, describe, resolve
 from controller.cli.observe_flags import add_observe_flags, check_observe_args, observe_session
 from controller.fleet.deployment import DeploymentManager, PolicyShape, load_deployed_version
@@ -60,7 +61,7 @@ def register(subparsers: Any) -> None:
     """Add ``run`` to the CLI."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "run",
-        help="run a policy or learn online on the twin or a Nomad 200",
+        help=SUMMARIES["run"],
         description=(
             "Run the 300 ms control loop on a body. Settings come from --config (TOML), "
             "flags override them; MQTT_USERNAME / MQTT_PASSWORD override the broker login "

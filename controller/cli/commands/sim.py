@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.cli import arguments
+from controller.cli.commands import SUMMARIES
 from drivers.errors import NomadLearnError
 from sim.maps import load_map
 from sim.twin import Twin
@@ -33,9 +34,7 @@ class SimCommandError(NomadLearnError):
 
 def register(subparsers: Any) -> None:
     """Add ``sim`` and its subcommands to the CLI."""
-    parser: argparse.ArgumentParser = subparsers.add_parser(
-        "sim", help="the twin as a device: a virtual Nomad 200 on a serial line"
-    )
+    parser: argparse.ArgumentParser = subparsers.add_parser("sim", help=SUMMARIES["sim"])
     sim_sub = parser.add_subparsers(dest="sim", required=True, metavar="SIM")
     serve = sim_sub.add_parser(
         "serve-serial",

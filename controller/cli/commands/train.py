@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.cli import arguments
+from controller.cli.commands import SUMMARIES
 from controller.cli.learner_flags import (
     actions_from_flags,
     add_learner_flags,
@@ -52,9 +53,7 @@ class RunFolderError(NomadLearnError):
 
 def register(subparsers: Any) -> None:
     """Add ``train`` to the CLI."""
-    parser: argparse.ArgumentParser = subparsers.add_parser(
-        "train", help="learn wall following or door traversal on the twin"
-    )
+    parser: argparse.ArgumentParser = subparsers.add_parser("train", help=SUMMARIES["train"])
     parser.add_argument(
         "--task",
         choices=TASKS,
