@@ -1,5 +1,8 @@
 """The CLI tree: every subcommand registers and answers --help."""
 
+import subprocess
+import sys
+
 import pytest
 
 from controller.cli.main import build_parser, main
@@ -65,3 +68,27 @@ def test_help_shows_the_defaults_of_numbers(capsys: pytest.CaptureFixture[str]) 
     with pytest.raises(SystemExit):
         main(["evaluate", "--help"])
     assert "(default: 10.0)" in capsys.readouterr().out  # --minutes
+
+
+def test_a_command_loads_only_its_own_module() -> None:
+    # `--version` and `keygen` need neither the twin's compiled kernels nor MQTT; `train`
+    # needs the kernels but not MQTT. Each in a fresh interpreter, as a shell starts it.
+    code = (
+        "import sys\n"
+        "from controller.cli.main import main\n"
+        "try:\n"
+        "    main(sys.argv[1:])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "names = sorted(m for m in ('numba', 'aiomqtt', 'foxglove') if m in sys.modules)\n"
+        "print(' '.join(names), file=sys.stderr)\n"
+    )
+    loaded = {
+        argv: subprocess.run(
+            [sys.executable, "-c", code, *argv.split()], capture_output=True, text=True, check=True
+        ).stderr.split()
+        for argv in ("--version", "keygen --help", "train --help", "deploy --help")
+    }
+    assert loaded["--version"] == [] and loaded["keygen --help"] == []
+    assert "numba" in loaded["train --help"] and "aiomqtt" not in loaded["train --help"]
+    assert "aiomqtt" in loaded["deploy --help"]
