@@ -364,6 +364,30 @@ def write_outputs(
         plot(result, args.plot)
 
 
+def bench_header(
+    args: argparse.Namespace, inputs: BenchInputs, runs: BenchRuns, failed_runs: int
+) -> dict[str, Any]:
+    """What ``bench learning`` and ``bench sweep`` say first in their JSON: the bench, the
+    pool it ran in, the machine, the perception model, whether the drives searched."""
+    return {
+        "task": args.task,
+        "map": inputs.train_map.name,
+        "seeds": args.seeds,
+        "first_seed": args.first_seed,
+        "max_minutes": float(args.max_minutes),
+        "workers": args.workers,
+        "pool": runs.pool,
+        "wall_s": runs.wall_s,
+        "ran_runs": runs.ran,
+        "stored_runs": runs.stored,
+        "failed_runs": failed_runs,
+        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
+        f"Python {platform.python_version()}",
+        "perception_hash": inputs.perception.content_hash,
+        "wall_search": not args.no_search,
+    }
+
+
 def learning_result(
     args: argparse.Namespace,
     inputs: BenchInputs,
@@ -377,21 +401,9 @@ def learning_result(
         m: sorted((runs.of(s) for s in specs if s.method == m), key=lambda r: r["seed"])
         for m in methods
     }
+    failed = sum(r.get("failed", False) for rs in by_method.values() for r in rs)
     result: dict[str, Any] = {
-        "task": args.task,
-        "map": inputs.train_map.name,
-        "seeds": args.seeds,
-        "first_seed": args.first_seed,
-        "max_minutes": float(args.max_minutes),
-        "workers": args.workers,
-        "pool": runs.pool,
-        "wall_s": runs.wall_s,
-        "ran_runs": runs.ran,
-        "stored_runs": runs.stored,
-        "failed_runs": sum(r.get("failed", False) for rs in by_method.values() for r in rs),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
-        f"Python {platform.python_version()}",
-        "perception_hash": inputs.perception.content_hash,
+        **bench_header(args, inputs, runs, failed),
         "actions_deg_s": list(inputs.actions or LearnerSettings().actions_deg_s),
         "window_segment_ticks": int(args.window_segment or 0),
         "extend_pins": settings.cycle.extend_pins,
@@ -399,7 +411,6 @@ def learning_result(
         "progress_m": settings.cycle.progress_m,
         "methods": {m: run_stats(rs) for m, rs in by_method.items()},
         "rooms": inputs.rooms,
-        "wall_search": not args.no_search,
     }
     for m, rs in by_method.items():
         result["methods"][m]["rooms"] = rooms_stats(rs, inputs.rooms)

@@ -9,8 +9,6 @@ in the same pool, kept in the same ``--out`` folder, so a cell that equals an ea
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +17,7 @@ from controller.cli.bench_progress import fmt_minutes
 from controller.cli.bench_runner import run_bench
 from controller.cli.bench_runs import RunSpec, run_row
 from controller.cli.learning_bench import (
+    bench_header,
     run_stats,
     runs_text,
     test_figures,
@@ -57,25 +56,12 @@ def bench_sweep_command(args: argparse.Namespace) -> int:
             rows.append({"settings": setting, "method": method, **run_stats(records)})
             run_rows += [{"settings": setting, "method": method, **run_row(r)} for r in records]
     result: dict[str, Any] = {
-        "task": args.task,
-        "map": inputs.train_map.name,
-        "seeds": args.seeds,
-        "first_seed": args.first_seed,
-        "max_minutes": float(args.max_minutes),
+        **bench_header(args, inputs, runs, sum(1 for r in run_rows if r["failed"])),
         "methods": inputs.methods,
         "grid": [
             {"name": a.name, "setting": a.path, "values": [_jsonable(v) for v in a.values]}
             for a in axes
         ],
-        "workers": args.workers,
-        "pool": runs.pool,
-        "wall_s": runs.wall_s,
-        "ran_runs": runs.ran,
-        "stored_runs": runs.stored,
-        "failed_runs": sum(1 for r in run_rows if r["failed"]),
-        "machine": f"{platform.machine()}, {os.cpu_count()} cpus, "
-        f"Python {platform.python_version()}",
-        "perception_hash": inputs.perception.content_hash,
         "cells": rows,
         "runs": run_rows,
     }
