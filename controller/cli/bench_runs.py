@@ -181,32 +181,27 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     out["rooms"] = {}
     if res.converged and pf is not None:
         search = WallSearchSettings() if spec.wall_search else None
+
+        def drive(room_map: MapSpec, guard: GuardSettings | None) -> dict[str, Any]:
+            """10 minutes of the policy in ``room_map``, with the lost-wall search a robot
+            runs (unless the spec says not), alone (``guard`` None) or guarded."""
+            return asdict(
+                evaluate_policy(
+                    pf, room_map, minutes=10.0, seed=spec.seed, guard=guard, search=search
+                )
+            )
+
         for room in spec.rooms:
             room_map = load_map(room)
             out["rooms"][room] = {
-                "alone": asdict(
-                    evaluate_policy(pf, room_map, minutes=10.0, seed=spec.seed, search=search)
-                ),
-                "guarded": asdict(
-                    evaluate_policy(
-                        pf,
-                        room_map,
-                        minutes=10.0,
-                        seed=spec.seed,
-                        guard=GuardSettings(),
-                        search=search,
-                    )
-                ),
+                "alone": drive(room_map, None),
+                "guarded": drive(room_map, GuardSettings()),
             }
         test_map = load_map(default_test_map(spec.task))
-        ev = evaluate_policy(pf, test_map, minutes=10.0, seed=spec.seed, search=search)
-        out["test"] = asdict(ev)
+        out["test"] = drive(test_map, None)
         # The same drive with the collision guard a deployed robot runs: the policy
         # alone stays the figure the paper's method is judged by.
-        guarded = evaluate_policy(
-            pf, test_map, minutes=10.0, seed=spec.seed, guard=GuardSettings(), search=search
-        )
-        out["test_guarded"] = asdict(guarded)
+        out["test_guarded"] = drive(test_map, GuardSettings())
         if spec.redrives > 0 and res.window_start is not None:
             rd = redrive_policy(
                 pf,
