@@ -27,7 +27,12 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.names import Task
-from controller.perception.model import Perception, default_perception, fit_perception
+from controller.perception.model import (
+    SONAR_GROUPS,
+    Perception,
+    default_perception,
+    fit_perception,
+)
 from controller.tasks import ACTIONS_DEG_S, DoorGeometry, TaskMonitor, right_wall_distance_m
 from drivers.base import Pose
 from sim.driver import SimDriver
@@ -272,7 +277,13 @@ def fit_command(args: argparse.Namespace) -> int:
         scans, _ = gather_scans(spec, int(args.ticks), int(args.seed), disturb=float(args.disturb))
     n = int(args.l1_units)
     model = fit_perception(
-        scans, np.random.default_rng(args.seed), layers=int(args.layers), l1_shape=(n, n)
+        scans,
+        np.random.default_rng(args.seed),
+        layers=int(args.layers),
+        l1_shape=(n, n),
+        groups=SONAR_GROUPS[args.groups],
+        n_states=args.state_grid[0] * args.state_grid[1],
+        l2_shape=args.state_grid,
     )
     model.save(Path(args.out))
     out = {

@@ -1,7 +1,8 @@
 """Perception: sonar ranges to one of 220 states through two layers of Kohonen maps.
 
 Layer 1 is one self-organising map per sonar group (front: sonars 2, 1, 0, 15, 14;
-right: 14, 13, 12, 11, 10); each passes on its winning unit's weights (a quantised,
+right: 14, 13, 12, 11, 10; for a task that needs both sides, left: 6, 5, 4, 3, 2 as well);
+each passes on its winning unit's weights (a quantised,
 denoised copy of the group's scan) or, as an option, the unit's two grid coordinates.
 Layer 2 is a 220-unit map over the layer-1 outputs; its winner is the state. Ranges are
 clipped to [0.15, 3.0] m and scaled as ``0.15 / range`` so that the near readings, which
@@ -41,12 +42,23 @@ MIN_RANGE_M = 0.15
 MAX_RANGE_M = 3.0
 FRONT_SONARS = (2, 1, 0, 15, 14)
 RIGHT_SONARS = (14, 13, 12, 11, 10)
+LEFT_SONARS = (6, 5, 4, 3, 2)
+#: The sonar groups of layer 1, by the sides a task looks to: a right-wall follower needs
+#: the front and the right (the paper's); a robot passing between two posts sees the one
+#: on its left only through sonars 2 to 6.
+SONAR_GROUPS: dict[str, tuple[tuple[int, ...], ...]] = {
+    "front-right": (FRONT_SONARS, RIGHT_SONARS),
+    "all-round": (LEFT_SONARS, FRONT_SONARS, RIGHT_SONARS),
+}
 DEFAULT_MODEL = "perception.msgpack"
 # One shipped model per task, each fitted on scans of that task's training map.
 TASK_MODELS: dict[str, str] = {
     Task.WALL_FOLLOWING: DEFAULT_MODEL,
     Task.DOOR_TRAVERSAL: "perception-door.msgpack",
 }
+
+
+_TABLE_BLOCK = 16384
 
 
 class PerceptionError(NomadLearnError):
@@ -245,8 +257,15 @@ class Perception:
                 per_unit = g.gain * grid(g.rows, g.cols) / span
             outputs.append(per_unit[combos[:, k]])
         x = np.concatenate(outputs, axis=1)
-        table = np.argmin(self._w2_sq[None, :] - 2.0 * x @ self._w2.T, axis=1)
-        return tuple(groups), table.astype(np.int64)
+        # In blocks: three groups of 64 units are 262,144 combinations, whose distances to
+        # every state at once would take 460 MB.
+        table = np.empty(len(x), dtype=np.int64)
+        for i in range(0, len(x), _TABLE_BLOCK):
+            block = x[i : i + _TABLE_BLOCK]
+            table[i : i + _TABLE_BLOCK] = np.argmin(
+                self._w2_sq[None, :] - 2.0 * block @ self._w2.T, axis=1
+            )
+        return tuple(groups), table
 
     @property
     def n_states(self) -> int:
@@ -338,8 +357,7 @@ def fit_perception(
     n_states: int = N_STATES,
     l1_shape: tuple[int, int] = (8, 8),
     l2_shape: tuple[int, int] = (20, 11),
-    front: tuple[int, ...] = FRONT_SONARS,
-    right: tuple[int, ...] = RIGHT_SONARS,
+    groups: tuple[tuple[int, ...], ...] = SONAR_GROUPS["front-right"],
     epochs: int = 30,
     l1_output: str = "codebook",
 ) -> Perception:
@@ -352,8 +370,8 @@ def fit_perception(
         n_states: states; must equal ``l2_shape[0] * l2_shape[1]``.
         l1_shape: grid of each layer-1 map.
         l2_shape: grid of the state map.
-        front: sonars of the front group.
-        right: sonars of the right group.
+        groups: the sonars of each layer-1 map (:data:`SONAR_GROUPS`); a one-layer
+            model takes their union.
         epochs: batch SOM epochs per map.
         l1_output: what layer 1 passes on: ``"codebook"`` (the winning unit's weights,
             a quantised, denoised scan) or ``"grid"`` (its two grid coordinates).
@@ -362,7 +380,7 @@ def fit_perception(
         raise PerceptionError(f"state grid {l2_shape} does not hold {n_states} states")
     scaled = scale_ranges(scans)
     if layers == 1:
-        sonars = tuple(dict.fromkeys(front + right))
+        sonars = tuple(dict.fromkeys(i for g in groups for i in g))
         w2 = fit_som(scaled[:, list(sonars)], *l2_shape, rng, epochs=epochs)
         return Perception(
             {
@@ -373,13 +391,13 @@ def fit_perception(
                 "max_m": MAX_RANGE_M,
             }
         )
-    groups: list[dict[str, Any]] = []
+    maps: list[dict[str, Any]] = []
     outs = []
-    for sonars in (front, right):
+    for sonars in groups:
         w1 = fit_som(scaled[:, list(sonars)], *l1_shape, rng, epochs=epochs)
         layer = _Layer1(tuple(sonars), w1, l1_shape[0], l1_shape[1], 1.0, l1_output)
         outs.append(layer.outputs(scaled))
-        groups.append(
+        maps.append(
             {
                 "sonars": list(sonars),
                 "weights": _enc(w1),
@@ -394,7 +412,7 @@ def fit_perception(
     return Perception(
         {
             "layers": 2,
-            "groups": groups,
+            "groups": maps,
             "states": _enc(w2),
             "min_m": MIN_RANGE_M,
             "max_m": MAX_RANGE_M,

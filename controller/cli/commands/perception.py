@@ -9,6 +9,7 @@ from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
 from controller.perception.check import check_command, fit_command
+from controller.perception.model import SONAR_GROUPS
 
 
 def _probability(text: str) -> float:
@@ -23,6 +24,13 @@ def _map_side(text: str) -> int:
     if not 2 <= value <= 32:
         raise argparse.ArgumentTypeError(f"{text} units a side: expected 2 to 32")
     return value
+
+
+def _state_grid(text: str) -> tuple[int, int]:
+    rows, sep, cols = text.partition("x")
+    if not sep or not rows.isdigit() or not cols.isdigit() or int(rows) < 2 or int(cols) < 2:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected ROWSxCOLS such as 20x11")
+    return int(rows), int(cols)
 
 
 def register(subparsers: Any) -> None:
@@ -71,6 +79,19 @@ def register(subparsers: Any) -> None:
         metavar="M",
         help="wall following: gather the scans in this map (built-in name or file) "
         "instead of the task's training map",
+    )
+    fit.add_argument(
+        "--groups",
+        choices=tuple(SONAR_GROUPS),
+        default="front-right",
+        help="layer 1's sonar groups: the front and the right (the paper's), or the left as well",
+    )
+    fit.add_argument(
+        "--state-grid",
+        type=_state_grid,
+        default=(20, 11),
+        metavar="RxC",
+        help="the state map's grid: R x C states (default 20x11, the paper's 220)",
     )
     fit.add_argument("--json", action="store_true", help="print one JSON object")
     fit.set_defaults(func=fit_handler)

@@ -59,9 +59,17 @@ def test_fit_command_writes_the_model_it_is_asked_for(tmp_path: Path) -> None:
     assert model.n_states == 220
     assert [(g["rows"], g["cols"]) for g in model.params["groups"]] == [(5, 5), (5, 5)]
     assert fit(tmp_path / "again.msgpack").content_hash == model.content_hash
+    door = tmp_path / "door.msgpack"
+    argv = ["perception", "fit", "--out", str(door), "--ticks", "1500", "--l1-units", "4"]
+    assert main([*argv, "--task", "door-traversal", "--groups", "all-round"]) == 0
+    assert [g["sonars"][0] for g in Perception.load(door).params["groups"]] == [6, 2, 14]
+    assert main([*argv, "--state-grid", "20x22"]) == 0
+    assert Perception.load(door).n_states == 440
 
 
-@pytest.mark.parametrize("bad", [["--disturb", "1.5"], ["--l1-units", "1"]])
+@pytest.mark.parametrize(
+    "bad", [["--disturb", "1.5"], ["--l1-units", "1"], ["--state-grid", "220"]]
+)
 def test_fit_command_refuses_bad_options(tmp_path: Path, bad: list[str]) -> None:
     from controller.cli.main import main
 
