@@ -50,7 +50,10 @@ class TaskSettings:
         band_m: wall-following band of the right-wall distance from the robot centre.
         fail_streak: consecutive negative reinforcements that make a failure.
         door_far_m: too far from the door centre (before crossing).
-        door_facing_deg: "not facing": bearing to the door centre beyond this.
+        door_facing_deg: "not facing": bearing to the door centre beyond this. 45 deg
+            rather than the widest reading, 90 (the door no longer ahead at all): learning
+            takes a quarter less robot time, with as many runs touching the frame
+            (docs/experiments/competence.md#door-traversal).
         door_beyond_m: success: this far past the door line after crossing it.
         search_ticks: wall following: ticks an episode that starts outside the band has to
             reach it before negative ticks count towards a failure (0: none, the streak
@@ -64,7 +67,7 @@ class TaskSettings:
     band_m: tuple[float, float] = (0.35, 0.75)
     fail_streak: int = 5
     door_far_m: float = 2.0
-    door_facing_deg: float = 90.0
+    door_facing_deg: float = 45.0
     door_beyond_m: float = 1.0
     search_ticks: int = 0
     door_leave_deg: float | None = None
