@@ -38,6 +38,11 @@ _RIGHT = slice(RIGHT_SONARS[0], RIGHT_SONARS[-1] + 1)
 assert tuple(range(16)[_RIGHT]) == RIGHT_SONARS
 
 
+#: Door traversal: how near the door line ``TaskSettings.door_offset_m`` applies (the
+#: last 0.6 m, 13 ticks at 15.24 cm/s: room to come back to the middle).
+DOOR_APPROACH_M = 0.6
+
+
 class TaskError(ValueError):
     """An unknown task name or a task without what it needs (a door)."""
 
@@ -62,6 +67,10 @@ class TaskSettings:
             than this from the door line's outward normal, so that a robot through the door
             drives on away from it rather than turning along the wall's far side (None:
             every tick after crossing is 0 but a contact, the paper's rules read literally).
+        door_offset_m: door traversal, before crossing: negative within
+            :data:`DOOR_APPROACH_M` of the door line while the robot's centre is more than
+            this off the door's centre along the line, so that the robot is told to come
+            through the middle before a post tells it (None: off).
     """
 
     band_m: tuple[float, float] = (0.35, 0.75)
@@ -71,6 +80,7 @@ class TaskSettings:
     door_beyond_m: float = 1.0
     search_ticks: int = 0
     door_leave_deg: float | None = None
+    door_offset_m: float | None = None
 
 
 def followed_wall_side(task: str) -> str | None:
@@ -107,6 +117,15 @@ class DoorGeometry:
         length = math.hypot(bx - ax, by - ay)
         return ((bx - ax) * (y - ay) - (by - ay) * (x - ax)) / length
 
+    def offset_from_centre(self, x: float, y: float) -> float:
+        """Signed distance along the door line from the door's centre to the point's
+        projection on it."""
+        ax, ay = self.a
+        bx, by = self.b
+        cx, cy = self.centre
+        length = math.hypot(bx - ax, by - ay)
+        return ((x - cx) * (bx - ax) + (y - cy) * (by - ay)) / length
+
     def within_posts(self, x: float, y: float) -> bool:
         """True when the point's projection on the door line falls between the posts."""
         ax, ay = self.a
@@ -140,6 +159,12 @@ def door_reinforcement(
         return 0.0 if along >= math.cos(math.radians(settings.door_leave_deg)) else -1.0
     cx, cy = door.centre
     if math.hypot(cx - pose.x, cy - pose.y) > settings.door_far_m:
+        return -1.0
+    if (
+        settings.door_offset_m is not None
+        and abs(door.signed_distance(pose.x, pose.y)) < DOOR_APPROACH_M
+        and abs(door.offset_from_centre(pose.x, pose.y)) > settings.door_offset_m
+    ):
         return -1.0
     bearing = math.atan2(cy - pose.y, cx - pose.x) - pose.heading
     bearing = (bearing + math.pi) % (2.0 * math.pi) - math.pi

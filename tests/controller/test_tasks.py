@@ -117,3 +117,24 @@ def test_after_crossing_a_robot_heading_back_or_along_the_wall_is_told_so(start_
         headings = [away + math.radians(30.0), away + math.radians(90.0), away + math.pi]
         rewards = [mon.step(obs(pose=Pose(3.0, beyond, h))).reward for h in headings]
         assert rewards == expected, (leave, rewards)
+
+
+def test_door_offset_asks_for_the_middle_only_near_the_door_line() -> None:
+    door = DoorGeometry((2.55, 3.5), (3.45, 3.5))
+    up = math.pi / 2
+
+    def r(x: float, y: float, offset: float | None) -> float:
+        settings = TaskSettings(door_offset_m=offset)
+        return reinforcement(
+            Task.DOOR_TRAVERSAL, obs(pose=Pose(x, y, up)), door=door, settings=settings
+        )
+
+    assert door.offset_from_centre(2.8, 1.0) == pytest.approx(-0.2)
+    assert door.offset_from_centre(3.1, 3.4) == pytest.approx(0.1)
+    # 0.2 m left of the centre, 0.3 m before the door line: negative only with the setting.
+    assert r(2.8, 3.2, None) == 0.0
+    assert r(2.8, 3.2, 0.15) == -1.0
+    assert r(2.8, 3.2, 0.25) == 0.0
+    # Farther than DOOR_APPROACH_M from the line, or in the middle, it does not apply.
+    assert r(2.8, 2.7, 0.15) == 0.0
+    assert r(3.05, 3.2, 0.15) == 0.0
