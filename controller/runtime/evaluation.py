@@ -197,6 +197,7 @@ def evaluate_policy(
     guard: GuardSettings | None = None,
     search: WallSearchSettings | None = None,
     watchers: Sequence[Watcher] = (),
+    noise: bool = True,
 ) -> EvalResult:
     """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
 
@@ -218,8 +219,10 @@ def evaluate_policy(
         guard: the collision guard's settings (None: the policy's turns as chosen).
         search: the lost-wall rule's settings (None: a lost policy drives on as it chose).
         watchers: sinks made for the drive's loop (the live view, a recording).
+        noise: sonar noise and drop-outs (False: the exact geometry, quantised as the
+            robot reports it; the seed then gives only the start).
     """
-    drv = twin_for_drive(map_spec, seed)
+    drv = twin_for_drive(map_spec, seed, noise=noise)
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
     step = policy_step(
         pf,

@@ -42,6 +42,12 @@ def register(subparsers: Any) -> None:
         help="let a wall-following policy that lost its wall drive on as it chose (default: "
         "the search a robot runs drives it to a wall again, as `run` does)",
     )
+    parser.add_argument(
+        "--no-noise",
+        action="store_true",
+        help="drive the twin without sonar noise and drop-outs, to tell what the noise does "
+        "to a policy (the seed then gives only the start)",
+    )
     add_observe_flags(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=handler)
@@ -70,6 +76,7 @@ def handler(args: argparse.Namespace) -> int:
             guard=GuardSettings() if args.guard else None,
             search=search,
             watchers=() if session is None else (session.watch,),
+            noise=not args.no_noise,
         )
     if args.plot:
         others: list[tuple[str, list[tuple[float, float, float]]]] = []
@@ -84,6 +91,7 @@ def handler(args: argparse.Namespace) -> int:
                 seed=int(args.seed),
                 record=alone,
                 search=search,
+                noise=not args.no_noise,
             )
             others.append(("policy alone", alone))
         plot_run(
