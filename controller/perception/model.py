@@ -2,9 +2,9 @@
 
 Layer 1 is one self-organising map per sonar group (front: sonars 2, 1, 0, 15, 14;
 right: 14, 13, 12, 11, 10; for a task that needs both sides, left: 6, 5, 4, 3, 2 as well);
-each passes on its winning unit's weights (a quantised,
-denoised copy of the group's scan) or, as an option, the unit's two grid coordinates.
-Layer 2 is a 220-unit map over the layer-1 outputs; its winner is the state. Ranges are
+each passes on its winning unit's weights (a quantised, denoised copy of the group's scan)
+or, as an option, the unit's two grid coordinates. Layer 2 is a map of 220 units (the
+paper's; another grid is an option) over the layer-1 outputs; its winner is the state. Ranges are
 clipped to [0.15, 3.0] m and scaled as ``0.15 / range`` so that the near readings, which
 decide a move, get the resolution.
 
@@ -58,6 +58,7 @@ TASK_MODELS: dict[str, str] = {
 }
 
 
+#: Rows of the winner table computed at once when a model is loaded.
 _TABLE_BLOCK = 16384
 
 
