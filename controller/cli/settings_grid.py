@@ -107,6 +107,8 @@ def _check(path: str, value: Any, what: str) -> Any:
         return check_actions(value, what)
     if path == "cycle.progress_m":
         return check_progress(value, what)
+    if path == "cycle.perception_noise" and value < 0.0:
+        raise GridError(f"{what}: a noise fraction of 0 or more, got {value}")
     return value
 
 

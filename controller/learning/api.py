@@ -191,6 +191,11 @@ class CycleSettings:
             and a right turn of this many degrees within 30 ticks, a concave and a convex
             corner, and moves to a random start every 500 clean ticks until it has
             (:mod:`controller.learning.corners`; ours).
+        perception_noise: while learning, the sonar ranges the learner's perception turns
+            into states are multiplied by ``1 + perception_noise * N(0, 1)``, drawn afresh
+            each tick and sonar from a generator of their own; the reinforcement reads the
+            ranges as sensed (0: off). On the twin and on a robot alike, a policy so learnt
+            has met the states its own readings' noise can put it in (ours).
         local_genes: a chromosome's genes are the states of its local problem (the
             failure's last ticks and the states first met while exploring it), those the
             steady vector keeps and not learnt (ours). False: every state the steady
@@ -215,6 +220,7 @@ class CycleSettings:
     adopt_at_progress: bool = False
     local_genes: bool = True
     window_corners_deg: float = 0.0
+    perception_noise: float = 0.0
 
 
 @dataclass(frozen=True)

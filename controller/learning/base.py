@@ -46,6 +46,8 @@ from sim.rng_state import rng_state_in, rng_state_out
 
 #: The stages a learner's run state may be in.
 STAGES = ("greedy", "explore", "ttd", "trial")
+#: The second word of the perception-noise generator's seed (the first is the run's).
+NOISE_STREAM = 0x5E0
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,8 @@ class LearnerBase:
         self.map_spec = map_spec
         self.settings = settings
         self.rng = np.random.default_rng(seed)
+        # A stream of its own, so that the setting off leaves every other draw as it was.
+        self.noise_rng = np.random.default_rng([seed, NOISE_STREAM])
         self.perception = perception or default_perception(task)
         self.n_states = self.perception.n_states
         self.actions = check_actions(settings.actions_deg_s, "settings.actions_deg_s")
@@ -197,7 +201,7 @@ class LearnerBase:
         """Score ``obs``, learn from the last move, and record it in the episode."""
         if not self.ep_poses:
             self.monitor.reset(self.pending_pose or obs.pose)
-        s = self.perception.state(obs.sonar_m)
+        s = self.perception.state(self._perceived(obs.sonar_m))
         out = self.monitor.step(obs)
         if self.prev is not None:
             ps, pa = self.prev
@@ -209,6 +213,13 @@ class LearnerBase:
         self.last_state = s
         self.last_reward = out.reward
         return s, out
+
+    def _perceived(self, sonar_m: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """The ranges the perception sees: as sensed, or with ``perception_noise``."""
+        sigma = self.settings.cycle.perception_noise
+        if sigma <= 0.0:
+            return sonar_m
+        return sonar_m * (1.0 + sigma * self.noise_rng.standard_normal(sonar_m.shape[0]))
 
     def command(self, s: int, a: int) -> float:
         """Commit action ``a`` in state ``s`` for this tick."""
@@ -290,6 +301,7 @@ class LearnerBase:
             "generation": self.generation,
             "counts": encode_array(self.counts.counts),
             "rng": rng_state_out(self.rng.bit_generator.state),
+            "noise_rng": rng_state_out(self.noise_rng.bit_generator.state),
             "failures": [[f.robot_time_s, f.run_ticks, f.greedy] for f in self.failures],
             "converged": self.converged,
             "learning_time_s": self.learning_time_s,
@@ -350,6 +362,9 @@ class LearnerBase:
                 raise PolicyFileError("learner_state.counts has the wrong shape")
             self.counts = TransitionCounts(self.n_states, counts)
             rng_state_in(self.rng, st["rng"])
+            # A checkpoint from before perception noise has no stream of it: a fresh one.
+            if "noise_rng" in st:
+                rng_state_in(self.noise_rng, st["noise_rng"])
             self.failures = [FailureRecord(float(t), int(n), bool(g)) for t, n, g in st["failures"]]
             self.converged = bool(st["converged"])
             lt = st["learning_time_s"]
