@@ -12,8 +12,10 @@ import pytest
 from controller.cli.learner_flags import add_learner_flags, learner_settings_from_flags
 from controller.learning.api import SettingsError, default_settings
 from controller.learning.corners import CORNER_TICKS, CornerCertificate
-from controller.policy.file import CHECKPOINT, PolicyFileError, load_policy
+from controller.policy.file import PolicyFileError
 from controller.runtime.training import run_learning
+
+from .stop_and_resume import stop_and_resume
 
 TASK = "wall-following"
 
@@ -88,28 +90,11 @@ def test_a_run_with_the_rule_resumes_exactly(tmp_path: Path) -> None:
     whole = run_learning(TASK, "rlga", 1, max_minutes=120.0, settings=settings)
     assert whole.converged
     # Stopped inside the window that converges, and resumed from its checkpoint.
-    stop = whole.ticks - 300
-    run_learning(
-        TASK,
-        "rlga",
-        1,
-        max_minutes=120.0,
-        settings=settings,
-        out_dir=tmp_path,
-        stop_after_ticks=stop,
+    checkpoint, resumed = stop_and_resume(
+        TASK, 1, settings, tmp_path, stop_after_ticks=whole.ticks - 300, max_minutes=120.0
     )
-    checkpoint = load_policy(tmp_path / CHECKPOINT)
     assert checkpoint.run_state is not None
     assert "corners" in checkpoint.run_state["learner"]
-    resumed = run_learning(
-        TASK,
-        "rlga",
-        1,
-        max_minutes=120.0,
-        settings=settings,
-        out_dir=tmp_path,
-        resume=checkpoint,
-    )
     assert (resumed.learning_time_s, resumed.ticks, resumed.generations) == (
         whole.learning_time_s,
         whole.ticks,

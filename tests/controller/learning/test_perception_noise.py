@@ -8,11 +8,13 @@ import pytest
 
 from controller.cli.settings_grid import GridError, parse_grid
 from controller.learning.api import LearnerSettings, default_settings
+from controller.learning.base import LearnerBase
 from controller.learning.methods import make_learner
-from controller.policy.file import CHECKPOINT, load_policy
 from controller.runtime.training import run_learning
 from drivers.base import Observation, Pose
 from sim.maps import load_map
+
+from .stop_and_resume import stop_and_resume
 
 TASK = "door-traversal"
 
@@ -26,6 +28,7 @@ def test_the_noise_reaches_the_states_and_not_the_reinforcement() -> None:
     spec = load_map("door")
     quiet = make_learner(TASK, "rlga", 3, spec, _noisy(0.0))
     noisy = make_learner(TASK, "rlga", 3, spec, _noisy(0.05))
+    assert isinstance(quiet, LearnerBase) and isinstance(noisy, LearnerBase)
     rng = np.random.default_rng(0)
     differ = 0
     for _ in range(200):
@@ -52,26 +55,10 @@ def test_a_run_with_perception_noise_resumes_exactly(tmp_path: Path) -> None:
     assert whole.converged
     plain = run_learning(TASK, "rlga", 2, max_minutes=150.0)
     assert (plain.ticks, plain.learning_time_s) != (whole.ticks, whole.learning_time_s)
-    run_learning(
-        TASK,
-        "rlga",
-        2,
-        max_minutes=150.0,
-        settings=settings,
-        out_dir=tmp_path,
-        stop_after_ticks=whole.ticks // 2,
+    checkpoint, resumed = stop_and_resume(
+        TASK, 2, settings, tmp_path, stop_after_ticks=whole.ticks // 2, max_minutes=150.0
     )
-    checkpoint = load_policy(tmp_path / CHECKPOINT)
     assert checkpoint.learner_state is not None and "noise_rng" in checkpoint.learner_state
-    resumed = run_learning(
-        TASK,
-        "rlga",
-        2,
-        max_minutes=150.0,
-        settings=settings,
-        out_dir=tmp_path,
-        resume=checkpoint,
-    )
     assert (resumed.learning_time_s, resumed.ticks, resumed.generations) == (
         whole.learning_time_s,
         whole.ticks,
