@@ -128,11 +128,8 @@ class DoorGeometry:
 
     def within_posts(self, x: float, y: float) -> bool:
         """True when the point's projection on the door line falls between the posts."""
-        ax, ay = self.a
-        bx, by = self.b
-        dx, dy = bx - ax, by - ay
-        t = ((x - ax) * dx + (y - ay) * dy) / (dx * dx + dy * dy)
-        return 0.0 <= t <= 1.0
+        half_width = math.hypot(self.b[0] - self.a[0], self.b[1] - self.a[1]) / 2.0
+        return abs(self.offset_from_centre(x, y)) <= half_width
 
 
 def door_reinforcement(
