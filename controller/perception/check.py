@@ -9,6 +9,12 @@ and running the table in ``training`` and ``test`` says whether that is enough: 
 space whose best table cannot run 2000 ticks without a failure cannot converge by the
 paper's criterion, whatever the learner.
 
+Door traversal has a gate of its own: the door scans' wanderer steers at the door centre
+by odometry, a controller no sonar state sees; projected onto the door states and driven
+through door episodes from the map's starts, it says how well a table over those states
+can cross at all, as failures per crossing, against which a learnt door policy's table
+(``--policy``) is measured the same way.
+
 The same wandering scans fit the perception maps (``nomad-learn perception fit``).
 """
 
@@ -19,6 +25,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -30,11 +37,10 @@ from controller.names import Task
 from controller.perception.model import (
     SONAR_GROUPS,
     Perception,
-    default_perception,
     fit_perception,
 )
 from controller.tasks import ACTIONS_DEG_S, DoorGeometry, TaskMonitor, right_wall_distance_m
-from drivers.base import Pose
+from drivers.base import Observation, Pose
 from sim.driver import SimDriver
 from sim.maps import MapError, MapSpec, load_map
 
@@ -42,6 +48,8 @@ FOLLOW_GAIN = 3.5  # rad/s per metre of distance error
 ALIGN_GAIN = 2.0  # rad/s per metre of back-right minus front-right range
 FRONT_TURN_M = 0.9  # turn left hard when something is this close in front
 TARGET_M = 0.55
+DOOR_STEER_GAIN = 2.0  # deg/s of turn per degree of bearing to the door centre
+DOOR_MAP = "door"
 
 
 def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
@@ -52,6 +60,16 @@ def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
         return max(ACTIONS_DEG_S)
     w = -FOLLOW_GAIN * (right_wall_distance_m(s) - TARGET_M) + ALIGN_GAIN * (s[11] - s[13])
     return float(np.clip(math.degrees(w), min(ACTIONS_DEG_S), max(ACTIONS_DEG_S)))
+
+
+def door_steering_deg_s(pose: Pose, door: DoorGeometry, crossed: bool) -> float:
+    """Steer at the door centre by odometry, and straight on once the door is crossed
+    (deg/s): the door scans' wanderer, and the controller the door gate projects."""
+    cx, cy = door.centre
+    target = math.atan2(cy - pose.y, cx - pose.x) if not crossed else pose.heading
+    err = (target - pose.heading + math.pi) % (2 * math.pi) - math.pi
+    turn = DOOR_STEER_GAIN * math.degrees(err)
+    return float(np.clip(turn, min(ACTIONS_DEG_S), max(ACTIONS_DEG_S)))
 
 
 def nearest_action(turn_deg_s: float) -> int:
@@ -110,21 +128,28 @@ def gather_scans(
     return scans, labels
 
 
-def gather_door_scans(n: int, seed: int, *, disturb: float = 0.25) -> npt.NDArray[np.float64]:
-    """Scans of a robot heading for the door of the ``door`` map, with disturbances.
+def _door_map() -> tuple[MapSpec, DoorGeometry]:
+    spec = load_map(DOOR_MAP)
+    assert spec.door is not None
+    return spec, DoorGeometry(spec.door.a, spec.door.b)
+
+
+def gather_door_scans(
+    n: int, seed: int, *, disturb: float = 0.25
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    """Scans of a robot heading for the door of the ``door`` map, with disturbances, and
+    for each the door steering's action (:func:`door_steering_deg_s`, nearest turn rate).
 
     The wanderer steers at the door centre by odometry (what a door-traversal episode
     sees), holding a random turn now and then; every episode starts from a map start
     with some jitter and ends past the door or on a failure.
     """
     rng = np.random.default_rng(seed)
-    drv = SimDriver("door", rng=np.random.default_rng(seed + 1))
-    spec = drv.map_spec
-    assert spec.door is not None
-    door = DoorGeometry(spec.door.a, spec.door.b)
-    cx, cy = door.centre
+    spec, door = _door_map()
+    drv = SimDriver(spec, rng=np.random.default_rng(seed + 1))
     mon = TaskMonitor(Task.DOOR_TRAVERSAL, door)
     scans = np.zeros((n, 16))
+    labels = np.zeros(n, dtype=np.int64)
     disturbance = _Disturbance(rng, disturb)
 
     def restart() -> None:
@@ -142,18 +167,16 @@ def gather_door_scans(n: int, seed: int, *, disturb: float = 0.25) -> npt.NDArra
         obs = drv.observe_sync()
         out = mon.step(obs)
         scans[i] = obs.sonar_m
+        steer = door_steering_deg_s(obs.pose, door, mon.crossed)
+        labels[i] = nearest_action(steer)
         if out.failed or out.succeeded:
             restart()
             continue
         held = disturbance.turn()
-        if held is not None:
-            drv.command_sync(held)
-            continue
-        p = obs.pose
-        target = math.atan2(cy - p.y, cx - p.x) if not mon.crossed else p.heading
-        err = (target - p.heading + math.pi) % (2 * math.pi) - math.pi
-        drv.command_sync(float(np.clip(math.degrees(2.0 * err), -40, 40)))
-    return scans
+        # The wanderer steers at the rate itself, not the nearest turn rate: the scans
+        # a fit sees stay those of every earlier fit with the same seed.
+        drv.command_sync(steer if held is None else held)
+    return scans, labels
 
 
 def project(
@@ -171,6 +194,26 @@ def project(
     return table, purity, int((~unseen).sum())
 
 
+@dataclass(frozen=True)
+class StateTable:
+    """A table of actions over a perception's states: a controller projected onto them,
+    or a policy file's greedy table over the model it embeds.
+
+    Attributes:
+        perception: the states.
+        table: action index per state.
+        actions: the turn rates (deg/s) the indices stand for.
+    """
+
+    perception: Perception
+    table: npt.NDArray[np.int64]
+    actions: tuple[float, ...] = ACTIONS_DEG_S
+
+    def turn(self, sonar_m: npt.NDArray[np.float64]) -> float:
+        """The table's turn rate (deg/s) for a scan."""
+        return float(self.actions[int(self.table[self.perception.state(sonar_m)])])
+
+
 @dataclass
 class TableRun:
     """How a tabular policy drove in one map."""
@@ -183,9 +226,7 @@ class TableRun:
     collisions: int
 
 
-def run_table(
-    perception: Perception, table: npt.NDArray[np.int64], map_name: str, ticks: int, seed: int
-) -> TableRun:
+def run_table(own: StateTable, map_name: str, ticks: int, seed: int) -> TableRun:
     """Drive a state -> action table; after a failure start again from a map start."""
     rng = np.random.default_rng(seed)
     drv = SimDriver(map_name, rng=np.random.default_rng(seed + 7))
@@ -205,7 +246,7 @@ def run_table(
             mon.reset()
             continue
         run += 1
-        drv.command_sync(ACTIONS_DEG_S[table[perception.state(obs.sonar_m)]])
+        drv.command_sync(own.turn(obs.sonar_m))
     longest = max(longest, run)
     return TableRun(
         ticks=ticks,
@@ -217,45 +258,135 @@ def run_table(
     )
 
 
-def gate(perception: Perception, ticks: int, seed: int) -> dict[str, Any]:
-    """Purity and projected-table runs in ``training`` and ``test``."""
-    scans, labels = gather_scans("training", max(ticks * 3, 10_000), seed)
-    table, purity, used = project(perception, scans, labels)
-    maps = {m: asdict(run_table(perception, table, m, ticks, seed)) for m in ("training", "test")}
+@dataclass
+class DoorRun:
+    """How a controller crossed the door in door episodes from the map's starts.
+
+    Attributes:
+        ticks: ticks driven.
+        crossings: episodes ended by a success (the door crossed and left behind).
+        failures: episodes ended by the failure rule.
+        failures_per_100_episodes: failures per hundred ended episodes.
+        longest_run: most ticks in a row without a failure.
+        collisions: contact onsets.
+        negative_fraction: share of ticks with a negative reinforcement.
+    """
+
+    ticks: int
+    crossings: int
+    failures: int
+    failures_per_100_episodes: float
+    longest_run: int
+    collisions: int
+    negative_fraction: float
+
+
+def run_door(choose: Callable[[Observation, bool], float], ticks: int, seed: int) -> DoorRun:
+    """Drive door episodes with ``choose(observation, crossed) -> deg/s``.
+
+    Each episode starts at the next of the ``door`` map's starts, beginning with start
+    ``seed``, and ends at a success or a failure: a policy's evaluation restarts the
+    same way after a success, and here a failure restarts it too, so that every episode
+    counts alike.
+    """
+    spec, door = _door_map()
+    drv = SimDriver(spec, rng=np.random.default_rng(seed + 7))
+    mon = TaskMonitor(Task.DOOR_TRAVERSAL, door)
+    episode = seed
+
+    def restart() -> None:
+        nonlocal episode
+        x, y, h = spec.starts[episode % len(spec.starts)]
+        episode += 1
+        pose = Pose.from_deg(x, y, h)
+        drv.place_sync(pose)
+        mon.reset(pose)
+
+    restart()
+    crossings = failures = neg = run = longest = 0
+    for _ in range(ticks):
+        obs = drv.observe_sync()
+        out = mon.step(obs)
+        neg += out.reward < 0
+        if out.failed or out.succeeded:
+            crossings += out.succeeded
+            failures += out.failed
+            longest = max(longest, run)
+            run = 0 if out.failed else run + 1
+            restart()
+            continue
+        run += 1
+        drv.command_sync(choose(obs, mon.crossed))
+    longest = max(longest, run)
+    return DoorRun(
+        ticks=ticks,
+        crossings=crossings,
+        failures=failures,
+        failures_per_100_episodes=100.0 * failures / max(1, crossings + failures),
+        longest_run=longest,
+        collisions=int(drv.twin.collisions),
+        negative_fraction=neg / ticks,
+    )
+
+
+def _gate_header(perception: Perception, purity: float, used: int) -> dict[str, Any]:
     return {
         "n_states": perception.n_states,
         "states_used": used,
         "purity": purity,
         "perception_hash": perception.content_hash,
         "layers": perception.layers,
+    }
+
+
+def gate(
+    perception: Perception, ticks: int, seed: int, policy: StateTable | None = None
+) -> dict[str, Any]:
+    """Wall following: purity and projected-table runs in ``training`` and ``test``
+    (and, with ``policy``, that table's runs beside them)."""
+    scans, labels = gather_scans("training", max(ticks * 3, 10_000), seed)
+    table, purity, used = project(perception, scans, labels)
+    projected = StateTable(perception, table)
+    maps = {m: asdict(run_table(projected, m, ticks, seed)) for m in ("training", "test")}
+    out = _gate_header(perception, purity, used) | {
+        "task": Task.WALL_FOLLOWING,
         "maps": maps,
         "training": maps["training"],
         "test": maps["test"],
         "passes": all(v["longest_run"] >= 2000 for v in maps.values()) if ticks >= 2000 else None,
     }
+    if policy is not None:
+        out["policy"] = {
+            "maps": {m: asdict(run_table(policy, m, ticks, seed)) for m in ("training", "test")}
+        }
+    return out
 
 
-def check_command(args: argparse.Namespace) -> int:
-    """``nomad-learn perception check``."""
-    perception = Perception.load(args.model) if args.model else default_perception()
-    t0 = time.perf_counter()
-    result = gate(perception, int(args.ticks), int(args.seed))
-    result["wall_s"] = time.perf_counter() - t0
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(
-            f"perception {result['perception_hash']} ({result['layers']} layer(s)): "
-            f"{result['n_states']} states, {result['states_used']} used, "
-            f"action purity {100 * result['purity']:.1f} %"
-        )
-        for m, v in result["maps"].items():
-            print(
-                f"  {m:9s} longest run {v['longest_run']:5d} ticks, "
-                f"{v['failures_per_1000_ticks']:.2f} failures / 1000 ticks, "
-                f"{100 * v['negative_fraction']:.1f} % negative, {v['collisions']} collisions"
-            )
-    return 0
+def door_gate(
+    perception: Perception, ticks: int, seed: int, policy: StateTable | None = None
+) -> dict[str, Any]:
+    """Door traversal: the door steering itself (at the nearest turn rates), its table
+    projected onto the states, and with ``policy`` that table, each driven ``ticks``
+    ticks of door episodes (:func:`run_door`)."""
+    _, door = _door_map()
+    scans, labels = gather_door_scans(max(ticks * 3, 30_000), seed)
+    table, purity, used = project(perception, scans, labels)
+    projected = StateTable(perception, table)
+
+    def steering(obs: Observation, crossed: bool) -> float:
+        return ACTIONS_DEG_S[nearest_action(door_steering_deg_s(obs.pose, door, crossed))]
+
+    runs = {
+        "steering": run_door(steering, ticks, seed),
+        "table": run_door(lambda obs, crossed: projected.turn(obs.sonar_m), ticks, seed),
+    }
+    if policy is not None:
+        runs["policy"] = run_door(lambda obs, crossed: policy.turn(obs.sonar_m), ticks, seed)
+    return _gate_header(perception, purity, used) | {
+        "task": Task.DOOR_TRAVERSAL,
+        "runs": {name: asdict(run) for name, run in runs.items()},
+        "passes": runs["table"].longest_run >= 2000 if ticks >= 2000 else None,
+    }
 
 
 def fit_command(args: argparse.Namespace) -> int:
@@ -267,7 +398,7 @@ def fit_command(args: argparse.Namespace) -> int:
             # The door scans come from the door scenario's own start poses, not from a map.
             print("nomad-learn: --map is for wall following only", file=sys.stderr)
             return 2
-        scans = gather_door_scans(int(args.ticks), int(args.seed), disturb=float(args.disturb))
+        scans, _ = gather_door_scans(int(args.ticks), int(args.seed), disturb=float(args.disturb))
     else:
         try:
             spec = load_map(map_name)

@@ -1,15 +1,18 @@
-"""``nomad-learn perception check|fit``: can the states hold a wall follower?"""
+"""``nomad-learn perception check|fit``: can the states hold the task's controller?"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import time
 from typing import Any
 
 from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
-from controller.perception.check import check_command, fit_command
-from controller.perception.model import SONAR_GROUPS
+from controller.perception.check import StateTable, door_gate, fit_command, gate
+from controller.perception.model import SONAR_GROUPS, Perception, default_perception
+from controller.policy.file import load_policy
 
 
 def _probability(text: str) -> float:
@@ -41,10 +44,30 @@ def register(subparsers: Any) -> None:
     sub = parser.add_subparsers(dest="perception", required=True, metavar="ACTION")
     check = sub.add_parser(
         "check",
-        help="project a hand-written wall follower onto the states and run that table",
+        help="project a hand-written controller onto the states and run that table",
     )
-    check.add_argument("--model", default=None, metavar="FILE", help="perception model file")
-    check.add_argument("--ticks", type=int, default=6000, metavar="N", help="ticks per map")
+    check.add_argument(
+        "--task",
+        choices=TASKS,
+        default=Task.WALL_FOLLOWING,
+        help="wall following: a sonar wall follower in training and test; door traversal: "
+        "the door steering by odometry, in door episodes from the door map's starts",
+    )
+    check.add_argument(
+        "--model",
+        default=None,
+        metavar="FILE",
+        help="perception model file (default: the task's shipped model)",
+    )
+    check.add_argument(
+        "--policy",
+        default=None,
+        metavar="FILE",
+        help="also drive this policy file's greedy table (over its own perception) the same way",
+    )
+    check.add_argument(
+        "--ticks", type=arguments.positive_int, default=6000, metavar="N", help="ticks per run"
+    )
     check.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
     check.add_argument("--json", action="store_true", help="print one JSON object")
     check.set_defaults(func=check_handler)
@@ -98,9 +121,47 @@ def register(subparsers: Any) -> None:
 
 
 def check_handler(args: argparse.Namespace) -> int:
-    """Run the perception gate."""
-
-    return check_command(args)
+    """Run the perception gate of ``--task`` (and drive ``--policy``'s table beside it)."""
+    task = str(args.task)
+    policy = None
+    if args.policy is not None:
+        pf = load_policy(args.policy, expect_task=task)
+        policy = StateTable(Perception.from_params(pf.perception), pf.greedy, pf.actions_deg_s)
+    perception = Perception.load(args.model) if args.model else default_perception(task)
+    t0 = time.perf_counter()
+    check = door_gate if task == Task.DOOR_TRAVERSAL else gate
+    result = check(perception, int(args.ticks), int(args.seed), policy)
+    result["wall_s"] = time.perf_counter() - t0
+    if policy is not None:
+        result["policy_id"] = pf.policy_id
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(
+        f"perception {result['perception_hash']} ({result['layers']} layer(s)): "
+        f"{result['n_states']} states, {result['states_used']} used, "
+        f"action purity {100 * result['purity']:.1f} %"
+    )
+    if task == Task.DOOR_TRAVERSAL:
+        names = {"steering": "door steering", "table": "projected", "policy": "policy"}
+        for name, v in result["runs"].items():
+            print(
+                f"  {names[name]:13s} {v['crossings']:5d} crossings, {v['failures']:4d} failures "
+                f"({v['failures_per_100_episodes']:.2f} per 100 episodes), longest run "
+                f"{v['longest_run']:6d} ticks, {v['collisions']} collisions"
+            )
+        return 0
+    tables = [("projected", result["maps"])]
+    if policy is not None:
+        tables.append(("policy", result["policy"]["maps"]))
+    for name, maps in tables:
+        for m, v in maps.items():
+            print(
+                f"  {name:9s} {m:9s} longest run {v['longest_run']:5d} ticks, "
+                f"{v['failures_per_1000_ticks']:.2f} failures / 1000 ticks, "
+                f"{100 * v['negative_fraction']:.1f} % negative, {v['collisions']} collisions"
+            )
+    return 0
 
 
 def fit_handler(args: argparse.Namespace) -> int:
