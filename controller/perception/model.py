@@ -423,7 +423,8 @@ def fit_perception(
 
 @functools.cache
 def default_perception(task: str = Task.WALL_FOLLOWING) -> Perception:
-    """The fitted model shipped with the package for ``task`` (``controller/models/``)."""
+    """The fitted model shipped with the package for ``task``
+    (``controller/perception/models/``)."""
     name = TASK_MODELS.get(task)
     if name is None:
         raise PerceptionError(f"no perception model for task {task!r}")
@@ -432,7 +433,7 @@ def default_perception(task: str = Task.WALL_FOLLOWING) -> Perception:
         data = ref.read_bytes()
     except (FileNotFoundError, OSError):
         raise PerceptionError(
-            f"the shipped perception model controller/models/{name} is missing; "
+            f"the shipped perception model controller/perception/models/{name} is missing; "
             "fit one with `nomad-learn perception fit --out FILE`"
         ) from None
     return Perception.from_bytes(data)
