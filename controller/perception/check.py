@@ -12,8 +12,8 @@ paper's criterion, whatever the learner.
 Door traversal has a gate of its own: the door scans' wanderer steers at the door centre
 by odometry, a controller no sonar state sees; projected onto the door states and driven
 through door episodes from the map's starts, it says how well a table over those states
-can cross at all, as failures per crossing, against which a learnt door policy's table
-(``--policy``) is measured the same way.
+can cross at all, as failures per 100 episodes, against which a learnt door policy's
+table (``--policy``) is measured the same way.
 
 The same wandering scans fit the perception maps (``nomad-learn perception fit``).
 """
