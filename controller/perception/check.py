@@ -39,7 +39,13 @@ from controller.perception.model import (
     Perception,
     fit_perception,
 )
-from controller.tasks import ACTIONS_DEG_S, DoorGeometry, TaskMonitor, right_wall_distance_m
+from controller.tasks import (
+    ACTIONS_DEG_S,
+    DoorGeometry,
+    TaskMonitor,
+    default_map,
+    right_wall_distance_m,
+)
 from drivers.base import Observation, Pose
 from sim.driver import SimDriver
 from sim.maps import MapError, MapSpec, load_map
@@ -49,7 +55,6 @@ ALIGN_GAIN = 2.0  # rad/s per metre of back-right minus front-right range
 FRONT_TURN_M = 0.9  # turn left hard when something is this close in front
 TARGET_M = 0.55
 DOOR_STEER_GAIN = 2.0  # deg/s of turn per degree of bearing to the door centre
-DOOR_MAP = "door"
 
 
 def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
@@ -129,7 +134,7 @@ def gather_scans(
 
 
 def _door_map() -> tuple[MapSpec, DoorGeometry]:
-    spec = load_map(DOOR_MAP)
+    spec = load_map(default_map(Task.DOOR_TRAVERSAL))
     assert spec.door is not None
     return spec, DoorGeometry(spec.door.a, spec.door.b)
 
