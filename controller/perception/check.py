@@ -199,24 +199,18 @@ def project(
     return table, purity, int((~unseen).sum())
 
 
-@dataclass(frozen=True)
-class StateTable:
-    """A table of actions over a perception's states: a controller projected onto them,
-    or a policy file's greedy table over the model it embeds.
+#: A controller by its turn rate (deg/s) for an observation: a projected table, or the
+#: greedy policy a robot runs (``controller.policy.greedy.GreedyPolicy.decide``).
+Turn = Callable[[Observation], float]
 
-    Attributes:
-        perception: the states.
-        table: action index per state.
-        actions: the turn rates (deg/s) the indices stand for.
-    """
 
-    perception: Perception
-    table: npt.NDArray[np.int64]
-    actions: tuple[float, ...] = ACTIONS_DEG_S
+def projected_turn(perception: Perception, table: npt.NDArray[np.int64]) -> Turn:
+    """The turn rate of a projected table (indices into the default turn rates)."""
 
-    def turn(self, sonar_m: npt.NDArray[np.float64]) -> float:
-        """The table's turn rate (deg/s) for a scan."""
-        return float(self.actions[int(self.table[self.perception.state(sonar_m)])])
+    def turn(obs: Observation) -> float:
+        return float(ACTIONS_DEG_S[int(table[perception.state(obs.sonar_m)])])
+
+    return turn
 
 
 @dataclass
@@ -231,8 +225,8 @@ class TableRun:
     collisions: int
 
 
-def run_table(own: StateTable, map_name: str, ticks: int, seed: int) -> TableRun:
-    """Drive a state -> action table; after a failure start again from a map start."""
+def run_table(turn: Turn, map_name: str, ticks: int, seed: int) -> TableRun:
+    """Drive a controller; after a failure start again from a map start."""
     rng = np.random.default_rng(seed)
     drv = SimDriver(map_name, rng=np.random.default_rng(seed + 7))
     spec = drv.map_spec
@@ -251,7 +245,7 @@ def run_table(own: StateTable, map_name: str, ticks: int, seed: int) -> TableRun
             mon.reset()
             continue
         run += 1
-        drv.command_sync(own.turn(obs.sonar_m))
+        drv.command_sync(turn(obs))
     longest = max(longest, run)
     return TableRun(
         ticks=ticks,
@@ -345,13 +339,13 @@ def _gate_header(perception: Perception, purity: float, used: int) -> dict[str, 
 
 
 def gate(
-    perception: Perception, ticks: int, seed: int, policy: StateTable | None = None
+    perception: Perception, ticks: int, seed: int, policy: Turn | None = None
 ) -> dict[str, Any]:
     """Wall following: purity and projected-table runs in ``training`` and ``test``
-    (and, with ``policy``, that table's runs beside them)."""
+    (and, with ``policy``, its runs beside them)."""
     scans, labels = gather_scans("training", max(ticks * 3, 10_000), seed)
     table, purity, used = project(perception, scans, labels)
-    projected = StateTable(perception, table)
+    projected = projected_turn(perception, table)
     maps = {m: asdict(run_table(projected, m, ticks, seed)) for m in ("training", "test")}
     out = _gate_header(perception, purity, used) | {
         "task": Task.WALL_FOLLOWING,
@@ -368,25 +362,25 @@ def gate(
 
 
 def door_gate(
-    perception: Perception, ticks: int, seed: int, policy: StateTable | None = None
+    perception: Perception, ticks: int, seed: int, policy: Turn | None = None
 ) -> dict[str, Any]:
     """Door traversal: the door steering itself (at the nearest turn rates), its table
-    projected onto the states, and with ``policy`` that table, each driven ``ticks``
+    projected onto the states, and with ``policy`` that controller, each driven ``ticks``
     ticks of door episodes (:func:`run_door`)."""
     _, door = _door_map()
     scans, labels = gather_door_scans(max(ticks * 3, 30_000), seed)
     table, purity, used = project(perception, scans, labels)
-    projected = StateTable(perception, table)
+    projected = projected_turn(perception, table)
 
     def steering(obs: Observation, crossed: bool) -> float:
         return ACTIONS_DEG_S[nearest_action(door_steering_deg_s(obs.pose, door, crossed))]
 
     runs = {
         "steering": run_door(steering, ticks, seed),
-        "table": run_door(lambda obs, crossed: projected.turn(obs.sonar_m), ticks, seed),
+        "table": run_door(lambda obs, crossed: projected(obs), ticks, seed),
     }
     if policy is not None:
-        runs["policy"] = run_door(lambda obs, crossed: policy.turn(obs.sonar_m), ticks, seed)
+        runs["policy"] = run_door(lambda obs, crossed: policy(obs), ticks, seed)
     return _gate_header(perception, purity, used) | {
         "task": Task.DOOR_TRAVERSAL,
         "runs": {name: asdict(run) for name, run in runs.items()},

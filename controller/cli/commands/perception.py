@@ -10,9 +10,10 @@ from typing import Any
 from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
-from controller.perception.check import StateTable, door_gate, fit_command, gate
+from controller.perception.check import door_gate, fit_command, gate
 from controller.perception.model import SONAR_GROUPS, Perception, default_perception
 from controller.policy.file import load_policy
+from controller.policy.greedy import GreedyPolicy
 
 
 def _probability(text: str) -> float:
@@ -126,7 +127,8 @@ def check_handler(args: argparse.Namespace) -> int:
     policy = None
     if args.policy is not None:
         pf = load_policy(args.policy, expect_task=task)
-        policy = StateTable(Perception.from_params(pf.perception), pf.greedy, pf.actions_deg_s)
+        # The policy's figures come from the greedy policy a robot runs, over its own model.
+        policy = GreedyPolicy(pf).decide
     perception = Perception.load(args.model) if args.model else default_perception(task)
     t0 = time.perf_counter()
     check = door_gate if task == Task.DOOR_TRAVERSAL else gate
