@@ -25,7 +25,7 @@ import drivers
 import sim
 from controller.learning.api import LearnerSettings
 from controller.perception.model import Perception
-from controller.runtime.evaluation import evaluate_policy, redrive_policy
+from controller.runtime.evaluation import BAR_MINUTES, evaluate_policy, redrive_policy
 from controller.runtime.guard import GuardSettings
 from controller.runtime.training import run_learning
 from controller.runtime.wall_search import WallSearchSettings
@@ -187,7 +187,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
             runs (unless the spec says not), alone (``guard`` None) or guarded."""
             return asdict(
                 evaluate_policy(
-                    pf, room_map, minutes=10.0, seed=spec.seed, guard=guard, search=search
+                    pf, room_map, minutes=BAR_MINUTES, seed=spec.seed, guard=guard, search=search
                 )
             )
 

@@ -30,6 +30,7 @@ from controller.cli.bench_runner import BenchRuns, run_bench
 from controller.cli.bench_runs import RunSpec, run_row
 from controller.learning.api import LearnerSettings
 from controller.names import Method, Task
+from controller.runtime.evaluation import BAR_CLEAN, room_stats
 
 PAPER = {
     Task.WALL_FOLLOWING: {Method.RLGA: (19, 25 * 60 + 9), Method.TTD: (6, 97 * 60 + 30)},
@@ -49,31 +50,11 @@ def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-#: A policy meets the competence bar in a room: 10 minutes with no contact and at least
-#: this share of clean ticks.
-BAR_CLEAN = 0.95
-
-
-def _room_stats(drives: list[dict[str, Any]]) -> dict[str, Any]:
-    """A room's drives of the converged policies: how many meet the bar, and how they fail."""
-    return {
-        "drives": len(drives),
-        "meeting_bar": sum(
-            1 for d in drives if d["collisions"] == 0 and d["fraction_ok"] >= BAR_CLEAN
-        ),
-        "fraction_ok_mean": statistics.mean(d["fraction_ok"] for d in drives) if drives else None,
-        "fraction_ok_min": min(d["fraction_ok"] for d in drives) if drives else None,
-        "collisions_total": sum(d["collisions"] for d in drives),
-        "runs_with_collision": sum(1 for d in drives if d["collisions"] > 0),
-        "longest_negative_max": max((d.get("longest_negative", 0) for d in drives), default=0),
-    }
-
-
 def rooms_stats(runs: list[dict[str, Any]], rooms: list[str]) -> dict[str, Any]:
     """Per ``--test-maps`` room, the drives of the converged policies, alone and guarded."""
     return {
         room: {
-            how: _room_stats(
+            how: room_stats(
                 [r["rooms"][room][how] for r in runs if room in (r.get("rooms") or {})]
             )
             for how in ("alone", "guarded")

@@ -340,9 +340,9 @@ def _gate_header(perception: Perception, purity: float, used: int) -> dict[str, 
 
 def gate(
     perception: Perception, ticks: int, seed: int, policy: Turn | None = None
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], npt.NDArray[np.int64]]:
     """Wall following: purity and projected-table runs in ``training`` and ``test``
-    (and, with ``policy``, its runs beside them)."""
+    (and, with ``policy``, its runs beside them); and the projected table itself."""
     scans, labels = gather_scans("training", max(ticks * 3, 10_000), seed)
     table, purity, used = project(perception, scans, labels)
     projected = projected_turn(perception, table)
@@ -358,15 +358,15 @@ def gate(
         out["policy"] = {
             "maps": {m: asdict(run_table(policy, m, ticks, seed)) for m in ("training", "test")}
         }
-    return out
+    return out, table
 
 
 def door_gate(
     perception: Perception, ticks: int, seed: int, policy: Turn | None = None
-) -> dict[str, Any]:
+) -> tuple[dict[str, Any], npt.NDArray[np.int64]]:
     """Door traversal: the door steering itself (at the nearest turn rates), its table
     projected onto the states, and with ``policy`` that controller, each driven ``ticks``
-    ticks of door episodes (:func:`run_door`)."""
+    ticks of door episodes (:func:`run_door`); and the projected table itself."""
     _, door = _door_map()
     scans, labels = gather_door_scans(max(ticks * 3, 30_000), seed)
     table, purity, used = project(perception, scans, labels)
@@ -381,11 +381,12 @@ def door_gate(
     }
     if policy is not None:
         runs["policy"] = run_door(lambda obs, crossed: policy(obs), ticks, seed)
-    return _gate_header(perception, purity, used) | {
+    result = _gate_header(perception, purity, used) | {
         "task": Task.DOOR_TRAVERSAL,
         "runs": {name: asdict(run) for name, run in runs.items()},
         "passes": runs["table"].longest_run >= 2000 if ticks >= 2000 else None,
     }
+    return result, table
 
 
 def fit_command(args: argparse.Namespace) -> int:

@@ -125,6 +125,40 @@ class PolicyFile:
     run_state: dict[str, Any] | None = None
 
     @classmethod
+    def of_table(
+        cls,
+        model: Perception,
+        task: str,
+        actions_deg_s: tuple[float, ...],
+        table: npt.ArrayLike,
+        provenance: dict[str, Any] | None = None,
+    ) -> PolicyFile:
+        """A policy that takes ``table[s]`` (an action index) in each state ``s`` of
+        ``model``: a table not learnt, such as a hand-written controller projected onto
+        the states, to be driven as a learnt policy is.
+
+        Raises:
+            PolicyFileError: the table does not have one valid action per state.
+        """
+        n, n_actions = model.n_states, len(actions_deg_s)
+        greedy = np.asarray(table, dtype=np.int64)
+        if greedy.shape != (n,) or not ((greedy >= 0) & (greedy < n_actions)).all():
+            raise PolicyFileError(f"a table needs one action in 0..{n_actions - 1} per state ({n})")
+        q = np.full((n, n_actions), -1.0)
+        q[np.arange(n), greedy] = 0.0
+        return cls(
+            task=task,
+            actions_deg_s=actions_deg_s,
+            q=q,
+            greedy=greedy.copy(),
+            active=np.ones(n, dtype=bool),
+            learnt=np.ones(n, dtype=bool),
+            perception=model.params,
+            perception_hash=model.content_hash,
+            provenance=dict(provenance or {}),
+        )
+
+    @classmethod
     def constant(
         cls,
         model: Perception,
@@ -138,20 +172,8 @@ class PolicyFile:
         Deployment benchmarks and tests use it: its moves are known in advance (a full
         turn circles on the spot, clear of every wall on open floor).
         """
-        n, n_actions = model.n_states, len(actions_deg_s)
-        q = np.full((n, n_actions), -1.0)
-        q[:, action] = 0.0
-        return cls(
-            task=task,
-            actions_deg_s=actions_deg_s,
-            q=q,
-            greedy=np.full(n, action, dtype=np.int64),
-            active=np.ones(n, dtype=bool),
-            learnt=np.ones(n, dtype=bool),
-            perception=model.params,
-            perception_hash=model.content_hash,
-            provenance=dict(provenance or {}),
-        )
+        table = np.full(model.n_states, action, dtype=np.int64)
+        return cls.of_table(model, task, actions_deg_s, table, provenance)
 
     @property
     def n_states(self) -> int:

@@ -9,9 +9,11 @@ same policy, map, seed and ticks reports the same figures.
 
 from __future__ import annotations
 
+import statistics
 from collections import deque
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -29,7 +31,30 @@ from controller.runtime.wall_search import WallSearch, WallSearchSettings
 from controller.tasks import DoorGeometry, TaskMonitor, followed_wall_side
 from drivers.base import TICK_S, Pose
 from sim.driver import SimDriver
-from sim.maps import MapSpec
+from sim.maps import MapSpec, load_map
+
+#: The competence bar of a policy in a room: a drive of this many robot-minutes with no
+#: contact and at least :data:`BAR_CLEAN` of its ticks clean.
+BAR_MINUTES = 10.0
+BAR_CLEAN = 0.95
+
+
+def meets_bar(drive: Mapping[str, Any]) -> bool:
+    """A drive (:class:`EvalResult` as a dict) met the bar: no contact, clean enough."""
+    return bool(drive["collisions"] == 0 and drive["fraction_ok"] >= BAR_CLEAN)
+
+
+def room_stats(drives: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """A room's drives: how many meet the bar, and how the others fail it."""
+    return {
+        "drives": len(drives),
+        "meeting_bar": sum(1 for d in drives if meets_bar(d)),
+        "fraction_ok_mean": statistics.mean(d["fraction_ok"] for d in drives) if drives else None,
+        "fraction_ok_min": min(d["fraction_ok"] for d in drives) if drives else None,
+        "collisions_total": sum(d["collisions"] for d in drives),
+        "runs_with_collision": sum(1 for d in drives if d["collisions"] > 0),
+        "longest_negative_max": max((d.get("longest_negative", 0) for d in drives), default=0),
+    }
 
 
 def door_of(task: str, map_spec: MapSpec) -> DoorGeometry | None:
@@ -277,6 +302,34 @@ def evaluate_policy(
         searches=0 if step.search is None else step.search.searches,
         search_ticks=0 if step.search is None else step.search.ticks,
     )
+
+
+def room_drives(
+    pf: PolicyFile,
+    rooms: Sequence[str | MapSpec],
+    drives: int,
+    *,
+    guard: GuardSettings | None = None,
+    search: WallSearchSettings | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Drive ``pf`` ``drives`` times in each room, as a bench drives a converged policy:
+    :data:`BAR_MINUTES` each, with seeds 0 to ``drives - 1`` (the start and the sonar
+    noise), through :func:`evaluate_policy`; per room, :func:`room_stats`.
+
+    ``search`` is the lost-wall rule a robot runs (None: off); ``guard`` the collision
+    guard (None: the policy alone, as the bar is judged).
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for room in rooms:
+        spec = room if isinstance(room, MapSpec) else load_map(room)
+        runs = [
+            asdict(
+                evaluate_policy(pf, spec, minutes=BAR_MINUTES, seed=k, guard=guard, search=search)
+            )
+            for k in range(drives)
+        ]
+        out[spec.name] = room_stats(runs)
+    return out
 
 
 @dataclass

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import sys
 import time
 from typing import Any
 
@@ -12,8 +14,15 @@ from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
 from controller.perception.check import door_gate, fit_command, gate
 from controller.perception.model import SONAR_GROUPS, Perception, default_perception
-from controller.policy.file import load_policy
+from controller.policy.file import PolicyFile, load_policy
 from controller.policy.greedy import GreedyPolicy
+from controller.runtime.evaluation import BAR_CLEAN, BAR_MINUTES, room_drives
+from controller.runtime.wall_search import WallSearchSettings
+from controller.tasks import ACTIONS_DEG_S
+from sim.maps import MapError, MapSpec, load_map
+
+#: The rooms a wall follower's competence bar is judged in.
+BAR_ROOMS = "test,corridor,room"
 
 
 def _probability(text: str) -> float:
@@ -70,6 +79,22 @@ def register(subparsers: Any) -> None:
         "--ticks", type=arguments.positive_int, default=6000, metavar="N", help="ticks per run"
     )
     check.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
+    check.add_argument(
+        "--drives",
+        type=arguments.non_negative_int,
+        default=0,
+        metavar="N",
+        help=f"wall following: also drive the projected table (and --policy) N times for "
+        f"{BAR_MINUTES:.0f} minutes in each of --rooms, as a bench drives a converged policy "
+        f"(alone, with the lost-wall search, carrying on after a failure), and count the "
+        f"drives with no contact and at least {100 * BAR_CLEAN:.0f} %% clean ticks (0: none)",
+    )
+    check.add_argument(
+        "--rooms",
+        default=BAR_ROOMS,
+        metavar="LIST",
+        help="comma list of maps (built-in names or files) for --drives",
+    )
     check.add_argument("--json", action="store_true", help="print one JSON object")
     check.set_defaults(func=check_handler)
     fit = sub.add_parser("fit", help="gather scans in the training map (or --map) and fit the maps")
@@ -121,10 +146,38 @@ def register(subparsers: Any) -> None:
     fit.set_defaults(func=fit_handler)
 
 
+def _rooms(text: str) -> list[MapSpec]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise MapError("--rooms names no map")
+    return [load_map(n) for n in names]
+
+
+def _print_drives(name: str, drives: dict[str, dict[str, Any]]) -> None:
+    for room, v in drives.items():
+        print(
+            f"  {name:9s} {room:9s} {v['meeting_bar']:3d} of {v['drives']} drives meet the bar, "
+            f"clean {100 * v['fraction_ok_mean']:.1f} % (min {100 * v['fraction_ok_min']:.1f} %), "
+            f"{v['collisions_total']} contacts in {v['runs_with_collision']} drives"
+        )
+
+
 def check_handler(args: argparse.Namespace) -> int:
     """Run the perception gate of ``--task`` (and drive ``--policy``'s table beside it)."""
     task = str(args.task)
+    pf = None
     policy = None
+    if args.drives and task == Task.DOOR_TRAVERSAL:
+        print(
+            "nomad-learn: --drives is for wall following (door episodes are the gate's own)",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        rooms = _rooms(args.rooms) if args.drives else []
+    except MapError as exc:
+        print(f"nomad-learn: {exc}", file=sys.stderr)
+        return 2
     if args.policy is not None:
         pf = load_policy(args.policy, expect_task=task)
         # The policy's figures come from the greedy policy a robot runs, over its own model.
@@ -132,9 +185,26 @@ def check_handler(args: argparse.Namespace) -> int:
     perception = Perception.load(args.model) if args.model else default_perception(task)
     t0 = time.perf_counter()
     check = door_gate if task == Task.DOOR_TRAVERSAL else gate
-    result = check(perception, int(args.ticks), int(args.seed), policy)
+    result, table = check(perception, int(args.ticks), int(args.seed), policy)
+    if rooms:
+        # The table as a policy file, driven by the code that drives a learnt one.
+        projected = PolicyFile.of_table(
+            perception, task, ACTIONS_DEG_S, table, {"method": "projected"}
+        )
+        tables = [("projected", projected)] + ([("policy", pf)] if pf is not None else [])
+        # Each contact of a drive is the loop's warning; here only the counts are wanted.
+        runtime_log = logging.getLogger("controller.runtime")
+        level = runtime_log.level
+        runtime_log.setLevel(logging.ERROR)
+        try:
+            result["drives"] = {
+                name: room_drives(p, rooms, int(args.drives), search=WallSearchSettings())
+                for name, p in tables
+            }
+        finally:
+            runtime_log.setLevel(level)
     result["wall_s"] = time.perf_counter() - t0
-    if policy is not None:
+    if pf is not None:
         result["policy_id"] = pf.policy_id
     if args.json:
         print(json.dumps(result))
@@ -153,16 +223,18 @@ def check_handler(args: argparse.Namespace) -> int:
                 f"{v['longest_run']:6d} ticks, {v['collisions']} collisions"
             )
         return 0
-    tables = [("projected", result["maps"])]
+    runs = [("projected", result["maps"])]
     if policy is not None:
-        tables.append(("policy", result["policy"]["maps"]))
-    for name, maps in tables:
+        runs.append(("policy", result["policy"]["maps"]))
+    for name, maps in runs:
         for m, v in maps.items():
             print(
                 f"  {name:9s} {m:9s} longest run {v['longest_run']:5d} ticks, "
                 f"{v['failures_per_1000_ticks']:.2f} failures / 1000 ticks, "
                 f"{100 * v['negative_fraction']:.1f} % negative, {v['collisions']} collisions"
             )
+    for name, drives in result.get("drives", {}).items():
+        _print_drives(name, drives)
     return 0
 
 

@@ -93,3 +93,34 @@ def test_check_refuses_a_policy_of_the_other_task(
     argv = ["perception", "check", "--task", "door-traversal", "--policy", str(policy)]
     assert main(argv) == 2
     assert "not 'door-traversal'" in capsys.readouterr().err
+
+
+def test_wall_check_drives_the_tables_in_the_bar_rooms_as_a_bench_does(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    policy = _circling_policy(tmp_path, Task.WALL_FOLLOWING)
+    argv = ["perception", "check", "--ticks", "600", "--drives", "1", "--json"]
+    assert main([*argv, "--rooms", "room", "--policy", str(policy)]) == 0
+    drives = json.loads(capsys.readouterr().out)["drives"]
+    assert set(drives) == {"projected", "policy"}
+    # The projected follower goes round `room` without a contact; a table that turns on
+    # the spot never reaches a wall, and its ticks are all too far from one.
+    follower, circling = drives["projected"]["room"], drives["policy"]["room"]
+    assert follower["drives"] == 1 and follower["meeting_bar"] == 1
+    assert follower["collisions_total"] == 0 and follower["fraction_ok_min"] >= 0.95
+    assert circling["meeting_bar"] == 0 and circling["fraction_ok_mean"] < 0.5
+    assert main(["perception", "check", "--ticks", "600", "--drives", "1"]) == 0
+    text = capsys.readouterr().out
+    for room in ("test", "corridor", "room"):
+        assert f"projected {room}" in text
+    assert "drives meet the bar" in text
+
+
+def test_check_drives_refuse_the_door_task_and_an_unknown_room(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    door = ["perception", "check", "--task", "door-traversal", "--drives", "1"]
+    assert main(door) == 2
+    assert "wall following" in capsys.readouterr().err
+    assert main(["perception", "check", "--drives", "1", "--rooms", "nowhere"]) == 2
+    assert "nowhere" in capsys.readouterr().err

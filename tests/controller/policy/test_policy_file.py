@@ -269,3 +269,16 @@ def test_an_array_of_an_impossible_shape_is_refused(shape: list[object]) -> None
     # [2**26] * 3 has a size numpy's product wraps round to 0, which empty data would match.
     with pytest.raises(PolicyFileError, match="shape"):
         decode_array({"dtype": "<f8", "shape": shape, "data": b""}, "x", "<f8")
+
+
+def test_a_table_not_learnt_becomes_a_policy_that_drives_it(small_perception: Perception) -> None:
+    n = small_perception.n_states
+    table = np.arange(n) % len(ACTIONS_DEG_S)
+    pf = PolicyFile.of_table(small_perception, "wall-following", ACTIONS_DEG_S, table)
+    assert np.array_equal(pf.greedy, table)
+    # Its Q table agrees with it, so a reader of either sees the same policy.
+    assert np.array_equal(np.argmax(pf.q, axis=1), table)
+    assert policy_from_bytes(policy_to_bytes(pf)).policy_id == pf.policy_id
+    for bad in (table[:-1], np.full(n, len(ACTIONS_DEG_S)), np.full(n, -1)):
+        with pytest.raises(PolicyFileError, match="one action"):
+            PolicyFile.of_table(small_perception, "wall-following", ACTIONS_DEG_S, bad)
