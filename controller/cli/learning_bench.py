@@ -54,9 +54,7 @@ def rooms_stats(runs: list[dict[str, Any]], rooms: list[str]) -> dict[str, Any]:
     """Per ``--test-maps`` room, the drives of the converged policies, alone and guarded."""
     return {
         room: {
-            how: room_stats(
-                [r["rooms"][room][how] for r in runs if room in (r.get("rooms") or {})]
-            )
+            how: room_stats([r["rooms"][room][how] for r in runs if room in (r.get("rooms") or {})])
             for how in ("alone", "guarded")
         }
         for room in rooms
