@@ -585,12 +585,12 @@ def test_bench_refuses_a_bad_test_map_and_search_ticks_before_any_run(
 
 
 def test_room_table_counts_the_runs_meeting_the_bar() -> None:
-    from controller.cli.learning_bench import _room_stats
+    from controller.runtime.evaluation import room_stats
 
     def drive(clean: float, contacts: int, lost: int) -> dict[str, object]:
         return {"fraction_ok": clean, "collisions": contacts, "longest_negative": lost}
 
-    st = _room_stats([drive(0.99, 0, 3), drive(0.94, 0, 9), drive(0.999, 1, 2), drive(1.0, 0, 0)])
+    st = room_stats([drive(0.99, 0, 3), drive(0.94, 0, 9), drive(0.999, 1, 2), drive(1.0, 0, 0)])
     assert st["drives"] == 4 and st["meeting_bar"] == 2
     assert st["collisions_total"] == 1 and st["runs_with_collision"] == 1
     assert st["longest_negative_max"] == 9
