@@ -67,6 +67,18 @@ def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
     return float(np.clip(math.degrees(w), min(ACTIONS_DEG_S), max(ACTIONS_DEG_S)))
 
 
+class FollowerPolicy:
+    """The hand-written follower as a policy a drive can run, at the nearest of the
+    learner's turn rates (as its projection is), beside the tables projected from it."""
+
+    policy_id = "hand-follower"
+    last_state: int | None = None
+
+    def decide(self, obs: Observation) -> float:
+        """The follower's turn for this observation, at the nearest turn rate."""
+        return ACTIONS_DEG_S[nearest_action(hand_follower_deg_s(obs.sonar_m))]
+
+
 def door_steering_deg_s(pose: Pose, door: DoorGeometry, crossed: bool) -> float:
     """Steer at the door centre by odometry, and straight on once the door is crossed
     (deg/s): the door scans' wanderer, and the controller the door gate projects."""

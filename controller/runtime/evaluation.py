@@ -22,6 +22,7 @@ from controller.names import Task
 from controller.policy.file import PolicyFile, PolicyFileError
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.backoff import BackOffSettings
+from controller.runtime.brain import Policy
 from controller.runtime.guard import CollisionGuard, GuardSettings
 from controller.runtime.loop import ControlLoop, TickRecord, Watcher
 from controller.runtime.score import TaskScore
@@ -223,6 +224,7 @@ def evaluate_policy(
     search: WallSearchSettings | None = None,
     watchers: Sequence[Watcher] = (),
     noise: bool = True,
+    controller: Policy | None = None,
 ) -> EvalResult:
     """Drive ``pf``'s greedy policy for ``minutes`` of robot time and score it.
 
@@ -246,6 +248,9 @@ def evaluate_policy(
         watchers: sinks made for the drive's loop (the live view, a recording).
         noise: sonar noise and drop-outs (False: the exact geometry, quantised as the
             robot reports it; the seed then gives only the start).
+        controller: what decides the turns instead of ``pf``'s greedy table (a
+            hand-written controller set beside the tables it is projected to; ``pf``
+            still gives the task, the turn rates and the policy id).
     """
     drv = twin_for_drive(map_spec, seed, noise=noise)
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
@@ -273,7 +278,8 @@ def evaluate_policy(
 
         sinks.append(trace)
     try:
-        stats = drive(drv, GreedyPolicy(pf), max_ticks=n, sinks=sinks, step=step, watchers=watchers)
+        brain = GreedyPolicy(pf) if controller is None else controller
+        stats = drive(drv, brain, max_ticks=n, sinks=sinks, step=step, watchers=watchers)
         stuck = 0
     except RobotStuckError:
         # The loop ends a run the robot cannot be freed from; the ticks it could not
@@ -311,20 +317,30 @@ def room_drives(
     *,
     guard: GuardSettings | None = None,
     search: WallSearchSettings | None = None,
+    controller: Policy | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Drive ``pf`` ``drives`` times in each room, as a bench drives a converged policy:
     :data:`BAR_MINUTES` each, with seeds 0 to ``drives - 1`` (the start and the sonar
     noise), through :func:`evaluate_policy`; per room, :func:`room_stats`.
 
     ``search`` is the lost-wall rule a robot runs (None: off); ``guard`` the collision
-    guard (None: the policy alone, as the bar is judged).
+    guard (None: the policy alone, as the bar is judged); ``controller`` drives instead
+    of ``pf``'s table (:func:`evaluate_policy`).
     """
     out: dict[str, dict[str, Any]] = {}
     for room in rooms:
         spec = room if isinstance(room, MapSpec) else load_map(room)
         runs = [
             asdict(
-                evaluate_policy(pf, spec, minutes=BAR_MINUTES, seed=k, guard=guard, search=search)
+                evaluate_policy(
+                    pf,
+                    spec,
+                    minutes=BAR_MINUTES,
+                    seed=k,
+                    guard=guard,
+                    search=search,
+                    controller=controller,
+                )
             )
             for k in range(drives)
         ]

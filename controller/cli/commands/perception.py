@@ -12,7 +12,7 @@ from typing import Any
 from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
-from controller.perception.check import door_gate, fit_command, gate
+from controller.perception.check import FollowerPolicy, door_gate, fit_command, gate
 from controller.perception.model import SONAR_GROUPS, Perception, default_perception
 from controller.policy.file import PolicyFile, load_policy
 from controller.policy.greedy import GreedyPolicy
@@ -84,7 +84,8 @@ def register(subparsers: Any) -> None:
         type=arguments.non_negative_int,
         default=0,
         metavar="N",
-        help=f"wall following: also drive the projected table (and --policy) N times for "
+        help=f"wall following: also drive the follower, its projected table (and --policy) "
+        f"N times for "
         f"{BAR_MINUTES:.0f} minutes in each of --rooms, as a bench drives a converged policy "
         f"(alone, with the lost-wall search, carrying on after a failure), and count the "
         f"drives with no contact and at least {100 * BAR_CLEAN:.0f} %% clean ticks (0: none)",
@@ -197,10 +198,14 @@ def check_handler(args: argparse.Namespace) -> int:
         level = runtime_log.level
         runtime_log.setLevel(logging.ERROR)
         try:
+            search = WallSearchSettings()
             result["drives"] = {
-                name: room_drives(p, rooms, int(args.drives), search=WallSearchSettings())
-                for name, p in tables
-            }
+                # The follower itself, then the tables: what the controller does, what the
+                # states keep of it, what learning made of them.
+                "follower": room_drives(
+                    projected, rooms, int(args.drives), search=search, controller=FollowerPolicy()
+                )
+            } | {name: room_drives(p, rooms, int(args.drives), search=search) for name, p in tables}
         finally:
             runtime_log.setLevel(level)
     result["wall_s"] = time.perf_counter() - t0

@@ -102,17 +102,19 @@ def test_wall_check_drives_the_tables_in_the_bar_rooms_as_a_bench_does(
     argv = ["perception", "check", "--ticks", "600", "--drives", "1", "--json"]
     assert main([*argv, "--rooms", "room", "--policy", str(policy)]) == 0
     drives = json.loads(capsys.readouterr().out)["drives"]
-    assert set(drives) == {"projected", "policy"}
-    # The projected follower goes round `room` without a contact; a table that turns on
-    # the spot never reaches a wall, and its ticks are all too far from one.
-    follower, circling = drives["projected"]["room"], drives["policy"]["room"]
-    assert follower["drives"] == 1 and follower["meeting_bar"] == 1
-    assert follower["collisions_total"] == 0 and follower["fraction_ok_min"] >= 0.95
+    assert set(drives) == {"follower", "projected", "policy"}
+    # The follower and its projection go round `room` without a contact; a table that
+    # turns on the spot never reaches a wall, and its ticks are all too far from one.
+    for name in ("follower", "projected"):
+        room = drives[name]["room"]
+        assert room["drives"] == 1 and room["meeting_bar"] == 1, name
+        assert room["collisions_total"] == 0 and room["fraction_ok_min"] >= 0.95, name
+    circling = drives["policy"]["room"]
     assert circling["meeting_bar"] == 0 and circling["fraction_ok_mean"] < 0.5
     assert main(["perception", "check", "--ticks", "600", "--drives", "1"]) == 0
     text = capsys.readouterr().out
     for room in ("test", "corridor", "room"):
-        assert f"projected {room}" in text
+        assert f"projected {room}" in text and f"follower  {room}" in text
     assert "drives meet the bar" in text
 
 
