@@ -85,9 +85,9 @@ def register(subparsers: Any) -> None:
         default=0,
         metavar="N",
         help=f"wall following: also drive the follower, its projected table (and --policy) "
-        f"N times for "
-        f"{BAR_MINUTES:.0f} minutes in each of --rooms, as a bench drives a converged policy "
-        f"(alone, with the lost-wall search, carrying on after a failure), and count the "
+        f"N times for {BAR_MINUTES:.0f} minutes in each of --rooms, as a bench drives a "
+        f"converged policy (alone, with the lost-wall search, carrying on after a failure), "
+        f"and count the "
         f"drives with no contact and at least {100 * BAR_CLEAN:.0f} %% clean ticks (0: none)",
     )
     check.add_argument(
