@@ -43,28 +43,42 @@ from controller.tasks import (
     ACTIONS_DEG_S,
     DoorGeometry,
     TaskMonitor,
+    TaskSettings,
     default_map,
     right_wall_distance_m,
 )
-from drivers.base import Observation, Pose
+from drivers.base import SONAR_RING_RADIUS_M, Observation, Pose
 from sim.driver import SimDriver
 from sim.maps import MapError, MapSpec, load_map
 
-FOLLOW_GAIN = 3.5  # rad/s per metre of distance error
-ALIGN_GAIN = 2.0  # rad/s per metre of back-right minus front-right range
+# The follower's constants: the best of a grid over gains, target and turning distances
+# at the learner's nine turn rates, judged by the competence bar in `test`, `corridor` and
+# `room` (docs/experiments/competence.md#what-stops-a-policy-in-test).
+FOLLOW_GAIN = 5.0  # rad/s per metre of distance error
+ALIGN_GAIN = 4.0  # rad/s per metre of back-right minus front-right range
 FRONT_TURN_M = 0.9  # turn left hard when something is this close in front
+FRONT_RIGHT_TURN_M = 0.55  # ... or this close on sonar 14: a corner closing on the front right
+GAP_FAR_SIDE_M = 1.1  # the wall left the band but sonar 13 or 14 sees one within this ...
+GAP_TURN_DEG_S = -10.0  # ... so turn right no faster than this: a recess, to cross
 TARGET_M = 0.55
 DOOR_STEER_GAIN = 2.0  # deg/s of turn per degree of bearing to the door centre
 
 
 def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
-    """A proportional right-wall follower on the sonar distance estimate (deg/s)."""
+    """A proportional right-wall follower on the sonar distance estimate (deg/s).
+
+    Where the wall on the right falls away but its far side is in sight ahead-right (a
+    recess, a door's jamb), it crosses rather than turning in as at a convex corner.
+    """
     s = sonar_m
-    front = min(s[15], s[0], s[1]) + 0.225
-    if front < FRONT_TURN_M:
+    front = min(s[15], s[0], s[1]) + SONAR_RING_RADIUS_M
+    if front < FRONT_TURN_M or s[14] + SONAR_RING_RADIUS_M < FRONT_RIGHT_TURN_M:
         return max(ACTIONS_DEG_S)
-    w = -FOLLOW_GAIN * (right_wall_distance_m(s) - TARGET_M) + ALIGN_GAIN * (s[11] - s[13])
-    return float(np.clip(math.degrees(w), min(ACTIONS_DEG_S), max(ACTIONS_DEG_S)))
+    d = right_wall_distance_m(s)
+    w = math.degrees(-FOLLOW_GAIN * (d - TARGET_M) + ALIGN_GAIN * (s[11] - s[13]))
+    if d > TaskSettings().band_m[1] and min(s[13], s[14]) + SONAR_RING_RADIUS_M < GAP_FAR_SIDE_M:
+        w = max(w, GAP_TURN_DEG_S)
+    return float(np.clip(w, min(ACTIONS_DEG_S), max(ACTIONS_DEG_S)))
 
 
 class FollowerPolicy:
