@@ -61,6 +61,7 @@ FRONT_RIGHT_TURN_M = 0.55  # ... or this close on sonar 14: a corner closing on 
 GAP_FAR_SIDE_M = 1.1  # the wall left the band but sonar 13 or 14 sees one within this ...
 GAP_TURN_DEG_S = -10.0  # ... so turn right no faster than this: a recess, to cross
 TARGET_M = 0.55
+BAND_FAR_M = TaskSettings().band_m[1]  # beyond this the wall is out of the task's band
 DOOR_STEER_GAIN = 2.0  # deg/s of turn per degree of bearing to the door centre
 
 
@@ -76,7 +77,7 @@ def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
         return max(ACTIONS_DEG_S)
     d = right_wall_distance_m(s)
     w = math.degrees(-FOLLOW_GAIN * (d - TARGET_M) + ALIGN_GAIN * (s[11] - s[13]))
-    if d > TaskSettings().band_m[1] and min(s[13], s[14]) + SONAR_RING_RADIUS_M < GAP_FAR_SIDE_M:
+    if d > BAND_FAR_M and min(s[13], s[14]) + SONAR_RING_RADIUS_M < GAP_FAR_SIDE_M:
         w = max(w, GAP_TURN_DEG_S)
     return float(np.clip(w, min(ACTIONS_DEG_S), max(ACTIONS_DEG_S)))
 

@@ -87,8 +87,8 @@ def register(subparsers: Any) -> None:
         help=f"wall following: also drive the follower, its projected table (and --policy) "
         f"N times for {BAR_MINUTES:.0f} minutes in each of --rooms, as a bench drives a "
         f"converged policy (alone, with the lost-wall search, carrying on after a failure), "
-        f"and count the "
-        f"drives with no contact and at least {100 * BAR_CLEAN:.0f} %% clean ticks (0: none)",
+        f"and count the drives with no contact and at least {100 * BAR_CLEAN:.0f} %% clean "
+        f"ticks (0: none)",
     )
     check.add_argument(
         "--rooms",
