@@ -366,16 +366,26 @@ def _gate_header(perception: Perception, purity: float, used: int) -> dict[str, 
 
 
 def gate(
-    perception: Perception, ticks: int, seed: int, policy: Turn | None = None
+    perception: Perception,
+    ticks: int,
+    seed: int,
+    policy: Turn | None = None,
+    scans_map: str | MapSpec = "training",
 ) -> tuple[dict[str, Any], npt.NDArray[np.int64]]:
     """Wall following: purity and projected-table runs in ``training`` and ``test``
-    (and, with ``policy``, its runs beside them); and the projected table itself."""
-    scans, labels = gather_scans("training", max(ticks * 3, 10_000), seed)
+    (and, with ``policy``, its runs beside them); and the projected table itself.
+
+    The follower's scans, whose labels make the projection, are gathered in
+    ``scans_map``: a model fitted in another world is projected from that world's scans.
+    """
+    spec = scans_map if isinstance(scans_map, MapSpec) else load_map(scans_map)
+    scans, labels = gather_scans(spec, max(ticks * 3, 10_000), seed)
     table, purity, used = project(perception, scans, labels)
     projected = projected_turn(perception, table)
     maps = {m: asdict(run_table(projected, m, ticks, seed)) for m in ("training", "test")}
     out = _gate_header(perception, purity, used) | {
         "task": Task.WALL_FOLLOWING,
+        "scans_map": spec.name,
         "maps": maps,
         "training": maps["training"],
         "test": maps["test"],

@@ -96,6 +96,13 @@ def register(subparsers: Any) -> None:
         metavar="LIST",
         help="comma list of maps (built-in names or files) for --drives",
     )
+    check.add_argument(
+        "--map",
+        default=None,
+        metavar="M",
+        help="wall following: gather the follower's scans for the projection in this map "
+        "(built-in name or file; default training), such as the one a --model was fitted in",
+    )
     check.add_argument("--json", action="store_true", help="print one JSON object")
     check.set_defaults(func=check_handler)
     fit = sub.add_parser("fit", help="gather scans in the training map (or --map) and fit the maps")
@@ -168,14 +175,16 @@ def check_handler(args: argparse.Namespace) -> int:
     task = str(args.task)
     pf = None
     policy = None
-    if args.drives and task == Task.DOOR_TRAVERSAL:
+    if (args.drives or args.map is not None) and task == Task.DOOR_TRAVERSAL:
+        flag = "--drives" if args.drives else "--map"
         print(
-            "nomad-learn: --drives is for wall following (door episodes are the gate's own)",
+            f"nomad-learn: {flag} is for wall following (door episodes are the gate's own)",
             file=sys.stderr,
         )
         return 2
     try:
         rooms = _rooms(args.rooms) if args.drives else []
+        scans_map = load_map(args.map or "training")
     except MapError as exc:
         print(f"nomad-learn: {exc}", file=sys.stderr)
         return 2
@@ -185,8 +194,10 @@ def check_handler(args: argparse.Namespace) -> int:
         policy = GreedyPolicy(pf).decide
     perception = Perception.load(args.model) if args.model else default_perception(task)
     t0 = time.perf_counter()
-    check = door_gate if task == Task.DOOR_TRAVERSAL else gate
-    result, table = check(perception, int(args.ticks), int(args.seed), policy)
+    if task == Task.DOOR_TRAVERSAL:
+        result, table = door_gate(perception, int(args.ticks), int(args.seed), policy)
+    else:
+        result, table = gate(perception, int(args.ticks), int(args.seed), policy, scans_map)
     if rooms:
         # The table as a policy file, driven by the code that drives a learnt one.
         projected = PolicyFile.of_table(
@@ -228,6 +239,7 @@ def check_handler(args: argparse.Namespace) -> int:
                 f"{v['longest_run']:6d} ticks, {v['collisions']} collisions"
             )
         return 0
+    print(f"  projected from the follower's scans in {result['scans_map']}")
     runs = [("projected", result["maps"])]
     if policy is not None:
         runs.append(("policy", result["policy"]["maps"]))

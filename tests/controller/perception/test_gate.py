@@ -10,8 +10,11 @@ from controller.cli.main import main
 from controller.names import Task
 from controller.perception.check import (
     door_steering_deg_s,
+    gate,
     gather_door_scans,
+    gather_scans,
     nearest_action,
+    project,
     run_door,
 )
 from controller.perception.model import default_perception
@@ -125,4 +128,29 @@ def test_check_drives_refuse_the_door_task_and_an_unknown_room(
     assert main(door) == 2
     assert "wall following" in capsys.readouterr().err
     assert main(["perception", "check", "--drives", "1", "--rooms", "nowhere"]) == 2
+    assert "nowhere" in capsys.readouterr().err
+
+
+def test_wall_check_projects_the_follower_from_the_scans_of_a_given_map(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # A model fitted in another world is projected from that world's scans: the table is
+    # the one the follower's own scans in that map give, not training's.
+    perception = default_perception()
+    result, table = gate(perception, 600, 0, scans_map="room")
+    expected, purity, used = project(perception, *gather_scans("room", 10_000, 0))
+    assert result["scans_map"] == "room"
+    assert np.array_equal(table, expected) and result["purity"] == purity
+    training, _ = gate(perception, 600, 0)
+    assert training["scans_map"] == "training" and training["states_used"] != used
+    assert main(["perception", "check", "--ticks", "600", "--map", "room"]) == 0
+    assert "the follower's scans in room" in capsys.readouterr().out
+
+
+def test_check_refuses_a_scans_map_for_the_door_and_an_unknown_one(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["perception", "check", "--task", "door-traversal", "--map", "room"]) == 2
+    assert "--map is for wall following" in capsys.readouterr().err
+    assert main(["perception", "check", "--map", "nowhere"]) == 2
     assert "nowhere" in capsys.readouterr().err
