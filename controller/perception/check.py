@@ -362,6 +362,7 @@ def _gate_header(perception: Perception, purity: float, used: int) -> dict[str, 
         "purity": purity,
         "perception_hash": perception.content_hash,
         "layers": perception.layers,
+        "nearest_of": perception.nearest_of,
     }
 
 
@@ -452,12 +453,14 @@ def fit_command(args: argparse.Namespace) -> int:
         groups=SONAR_GROUPS[args.groups],
         n_states=args.state_grid[0] * args.state_grid[1],
         l2_shape=args.state_grid,
+        nearest=int(args.nearest_of),
     )
     model.save(Path(args.out))
     out = {
         "out": str(args.out),
         "perception_hash": model.content_hash,
         "layers": model.layers,
+        "nearest_of": model.nearest_of,
         "scans": len(scans),
         "map": map_name,
         "wall_s": time.perf_counter() - t0,

@@ -6,7 +6,11 @@ each passes on its winning unit's weights (a quantised, denoised copy of the gro
 or, as an option, the unit's two grid coordinates. Layer 2 is a map of 220 units (the
 paper's; another grid is an option) over the layer-1 outputs; its winner is the state. Ranges are
 clipped to [0.15, 3.0] m and scaled as ``0.15 / range`` so that the near readings, which
-decide a move, get the resolution.
+decide a move, get the resolution. As an option (``nearest_of``), each sonar's input is first
+the nearest reading of the sonars centred on it (itself and its neighbours on the ring): a
+wall struck beyond the specular limit sends no echo to one transducer while its neighbour
+still sees it, and without that the lost echo reads as open floor and moves the scan to
+another state from one tick to the next.
 
 A one-layer variant (a 220-unit map straight over the scaled ranges) exists to be
 measured against: ``nomad-learn perception check --model FILE`` reports how well a
@@ -66,9 +70,24 @@ class PerceptionError(NomadLearnError):
     """A perception model that cannot be used."""
 
 
-def scale_ranges(sonar_m: npt.ArrayLike) -> FloatArray:
-    """``0.15 / clip(range, 0.15, 3.0)``: 1 when touching, 0.05 at 3 m and beyond."""
-    r = np.clip(np.asarray(sonar_m, dtype=np.float64), MIN_RANGE_M, MAX_RANGE_M)
+#: Widths of the ring window a sonar's input may be the nearest reading of (1: its own).
+NEAREST_OF = (1, 3, 5)
+
+
+def nearest_of(sonar_m: npt.ArrayLike, width: int) -> FloatArray:
+    """Each reading replaced by the nearest of the ``width`` sonars centred on it around
+    the ring (rows of 16; ``width`` 1 returns the readings as they are)."""
+    r = np.asarray(sonar_m, dtype=np.float64)
+    out = r
+    for k in range(1, width // 2 + 1):
+        out = np.minimum(out, np.minimum(np.roll(r, k, axis=-1), np.roll(r, -k, axis=-1)))
+    return out
+
+
+def scale_ranges(sonar_m: npt.ArrayLike, width: int = 1) -> FloatArray:
+    """``0.15 / clip(range, 0.15, 3.0)``: 1 when touching, 0.05 at 3 m and beyond; with
+    ``width`` > 1, of the nearest reading of each sonar's window (:func:`nearest_of`)."""
+    r = np.clip(nearest_of(sonar_m, width), MIN_RANGE_M, MAX_RANGE_M)
     return MIN_RANGE_M / r
 
 
@@ -219,6 +238,11 @@ class Perception:
         else:
             self._sonars = _indices(params.get("sonars"), "sonars")
             dim = len(self._sonars)
+        width = params.get("nearest_of", 1)
+        if width not in NEAREST_OF or isinstance(width, bool):
+            raise PerceptionError(f"'nearest_of' must be one of {NEAREST_OF}, got {width!r}")
+        #: The ring window each sonar's input is the nearest reading of (1: its own).
+        self.nearest_of: int = int(width)
         self._w2 = _dec(params.get("states"), "states")
         if self._w2.shape[1] != dim:
             raise PerceptionError(f"'states': width {self._w2.shape[1]}, expected {dim}")
@@ -296,7 +320,7 @@ class Perception:
 
     def features(self, sonar_m: npt.ArrayLike) -> FloatArray:
         """The last layer's input for a batch ``(n, 16)`` of scans."""
-        scaled = scale_ranges(np.atleast_2d(sonar_m))
+        scaled = scale_ranges(np.atleast_2d(sonar_m), self.nearest_of)
         if self.layers == 1:
             return scaled[:, list(self._sonars)]
         return np.concatenate([g.outputs(scaled) for g in self._l1], axis=1)
@@ -314,6 +338,8 @@ class Perception:
         if table is None and self.layers == 2:
             return int(self.states(np.asarray(sonar_m).reshape(1, -1))[0])
         r = np.asarray(sonar_m, dtype=np.float64).reshape(-1)
+        if self.nearest_of > 1:
+            r = nearest_of(r, self.nearest_of)
         scaled = MIN_RANGE_M / np.minimum(np.maximum(r, MIN_RANGE_M), MAX_RANGE_M)
         index = 0
         for sonars, w, w_sq, stride in groups:
@@ -361,6 +387,7 @@ def fit_perception(
     groups: tuple[tuple[int, ...], ...] = SONAR_GROUPS["front-right"],
     epochs: int = 30,
     l1_output: str = "codebook",
+    nearest: int = 1,
 ) -> Perception:
     """Fit a perception model on scans ``(n, 16)`` in metres.
 
@@ -376,10 +403,16 @@ def fit_perception(
         epochs: batch SOM epochs per map.
         l1_output: what layer 1 passes on: ``"codebook"`` (the winning unit's weights,
             a quantised, denoised scan) or ``"grid"`` (its two grid coordinates).
+        nearest: each sonar's input is the nearest reading of this many sonars centred
+            on it (:data:`NEAREST_OF`; 1, its own reading, leaves it out of the file, so
+            that a model fitted without it keeps its content hash).
     """
     if l2_shape[0] * l2_shape[1] != n_states:
         raise PerceptionError(f"state grid {l2_shape} does not hold {n_states} states")
-    scaled = scale_ranges(scans)
+    if nearest not in NEAREST_OF:
+        raise PerceptionError(f"nearest: expected one of {NEAREST_OF}, got {nearest!r}")
+    scaled = scale_ranges(scans, nearest)
+    window: dict[str, Any] = {} if nearest == 1 else {"nearest_of": nearest}
     if layers == 1:
         sonars = tuple(dict.fromkeys(i for g in groups for i in g))
         w2 = fit_som(scaled[:, list(sonars)], *l2_shape, rng, epochs=epochs)
@@ -391,6 +424,7 @@ def fit_perception(
                 "min_m": MIN_RANGE_M,
                 "max_m": MAX_RANGE_M,
             }
+            | window
         )
     maps: list[dict[str, Any]] = []
     outs = []
@@ -418,6 +452,7 @@ def fit_perception(
             "min_m": MIN_RANGE_M,
             "max_m": MAX_RANGE_M,
         }
+        | window
     )
 
 

@@ -13,7 +13,7 @@ from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
 from controller.perception.check import FollowerPolicy, door_gate, fit_command, gate
-from controller.perception.model import SONAR_GROUPS, Perception, default_perception
+from controller.perception.model import NEAREST_OF, SONAR_GROUPS, Perception, default_perception
 from controller.policy.file import PolicyFile, load_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.evaluation import BAR_CLEAN, BAR_MINUTES, room_drives
@@ -150,6 +150,16 @@ def register(subparsers: Any) -> None:
         metavar="RxC",
         help="the state map's grid: R x C states (default 20x11, the paper's 220)",
     )
+    fit.add_argument(
+        "--nearest-of",
+        type=int,
+        choices=NEAREST_OF,
+        default=1,
+        metavar="N",
+        help="each sonar's input is the nearest reading of the N sonars centred on it "
+        "(1: its own, the paper's; 3: with its two neighbours, so that an echo a steep wall "
+        "reflects away is filled by a neighbour's)",
+    )
     fit.add_argument("--json", action="store_true", help="print one JSON object")
     fit.set_defaults(func=fit_handler)
 
@@ -226,7 +236,9 @@ def check_handler(args: argparse.Namespace) -> int:
         print(json.dumps(result))
         return 0
     print(
-        f"perception {result['perception_hash']} ({result['layers']} layer(s)): "
+        f"perception {result['perception_hash']} ({result['layers']} layer(s)"
+        + (f", nearest of {result['nearest_of']}" if result["nearest_of"] > 1 else "")
+        + "): "
         f"{result['n_states']} states, {result['states_used']} used, "
         f"action purity {100 * result['purity']:.1f} %"
     )

@@ -1,15 +1,22 @@
 """The perception model: deterministic fit, stable hash, strict loading."""
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
+from controller.cli.main import main
 from controller.perception.model import (
+    NEAREST_OF,
     Perception,
     PerceptionError,
     default_perception,
     fit_perception,
+    nearest_of,
     scale_ranges,
 )
 
@@ -17,6 +24,44 @@ from controller.perception.model import (
 def test_scaling_gives_near_readings_the_resolution() -> None:
     s = scale_ranges([0.1, 0.15, 0.3, 1.0, 3.0, 6.0])
     assert s.tolist() == pytest.approx([1.0, 1.0, 0.5, 0.15, 0.05, 0.05])
+
+
+@given(
+    arrays(np.float64, 16, elements=st.floats(0.15, 6.48)),
+    st.sampled_from(NEAREST_OF),
+)
+def test_each_sonar_reads_the_nearest_echo_of_its_window_around_the_ring(
+    ranges: np.ndarray, width: int
+) -> None:
+    out = nearest_of(ranges, width)
+    half = width // 2
+    for i in range(16):
+        window = [ranges[(i + k) % 16] for k in range(-half, half + 1)]
+        assert out[i] == min(window)
+    assert np.array_equal(nearest_of(ranges[None, :], width)[0], out)
+
+
+def test_a_model_over_the_nearest_echoes_reads_them_on_both_paths() -> None:
+    rng = np.random.default_rng(0)
+    scans = rng.uniform(0.2, 4.0, size=(600, 16))
+    scans[rng.random(scans.shape) < 0.2] = 6.48  # echoes lost
+    plain = fit_perception(scans, np.random.default_rng(1), epochs=4)
+    assert "nearest_of" not in plain.params and plain.nearest_of == 1
+    near = fit_perception(scans, np.random.default_rng(1), epochs=4, nearest=3)
+    assert near.params["nearest_of"] == 3 and near.content_hash != plain.content_hash
+    # The same maps read the raw scans as a model without the option reads their
+    # nearest echoes: the batch path and the per-tick path alike.
+    same_maps = Perception.from_params({k: v for k, v in near.params.items() if k != "nearest_of"})
+    expected = same_maps.states(nearest_of(scans, 3))
+    assert np.array_equal(near.states(scans), expected)
+    assert [near.state(s) for s in scans[:200]] == expected[:200].tolist()
+    back = Perception.from_bytes(near.to_bytes())
+    assert back.nearest_of == 3 and back.content_hash == near.content_hash
+    for bad in (2, "3", True, 7):
+        with pytest.raises(PerceptionError, match="nearest_of"):
+            Perception.from_params(near.params | {"nearest_of": bad})
+    with pytest.raises(PerceptionError, match="nearest"):
+        fit_perception(scans, np.random.default_rng(1), epochs=1, nearest=4)
 
 
 def test_same_seed_same_model_and_round_trip(tmp_path: Path, small_perception: Perception) -> None:
@@ -48,8 +93,6 @@ def test_shipped_model_loads() -> None:
 
 
 def test_fit_command_writes_the_model_it_is_asked_for(tmp_path: Path) -> None:
-    from controller.cli.main import main
-
     def fit(out: Path) -> Perception:
         argv = ["perception", "fit", "--out", str(out), "--ticks", "1500", "--seed", "3"]
         assert main([*argv, "--l1-units", "5", "--disturb", "0.1"]) == 0
@@ -68,11 +111,10 @@ def test_fit_command_writes_the_model_it_is_asked_for(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    "bad", [["--disturb", "1.5"], ["--l1-units", "1"], ["--state-grid", "220"]]
+    "bad",
+    [["--disturb", "1.5"], ["--l1-units", "1"], ["--state-grid", "220"], ["--nearest-of", "2"]],
 )
 def test_fit_command_refuses_bad_options(tmp_path: Path, bad: list[str]) -> None:
-    from controller.cli.main import main
-
     with pytest.raises(SystemExit) as exc:
         main(["perception", "fit", "--out", str(tmp_path / "m.msgpack"), *bad])
     assert exc.value.code == 2
@@ -81,9 +123,6 @@ def test_fit_command_refuses_bad_options(tmp_path: Path, bad: list[str]) -> None
 def test_fit_command_gathers_its_scans_in_the_map_it_is_given(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import json
-
-    from controller.cli.main import main
 
     def fit(*extra: str) -> dict[str, object]:
         out = tmp_path / f"m{len(list(tmp_path.iterdir()))}.msgpack"
@@ -108,9 +147,20 @@ def test_fit_command_gathers_its_scans_in_the_map_it_is_given(
 def test_fit_command_refuses_a_map_it_cannot_use(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
 ) -> None:
-    from controller.cli.main import main
-
     out = tmp_path / "m.msgpack"
     assert main(["perception", "fit", "--out", str(out), "--ticks", "1500", *extra]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_the_gate_names_a_model_over_the_nearest_echoes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    near = tmp_path / "near.msgpack"
+    argv = ["perception", "fit", "--out", str(near), "--ticks", "1500", "--l1-units", "4"]
+    assert main([*argv, "--nearest-of", "3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["nearest_of"] == 3
+    assert main(["perception", "check", "--model", str(near), "--ticks", "300", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["nearest_of"] == 3
+    assert main(["perception", "check", "--model", str(near), "--ticks", "300"]) == 0
+    assert "(2 layer(s), nearest of 3)" in capsys.readouterr().out
