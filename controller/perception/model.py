@@ -62,6 +62,10 @@ TASK_MODELS: dict[str, str] = {
 }
 
 
+#: What a model file may hold, at the top and in each layer-1 group.
+_MODEL_KEYS = frozenset({"layers", "groups", "sonars", "states", "min_m", "max_m", "nearest_of"})
+_GROUP_KEYS = frozenset({"sonars", "weights", "rows", "cols", "gain", "output"})
+
 #: Rows of the winner table computed at once when a model is loaded.
 _TABLE_BLOCK = 16384
 
@@ -204,6 +208,11 @@ class Perception:
 
     def __init__(self, params: dict[str, Any]) -> None:
         self._params = params
+        # A key this version does not read may change what the states mean (as
+        # ``nearest_of`` does): refuse the model rather than number its states otherwise.
+        unknown = sorted(str(k) for k in params if k not in _MODEL_KEYS)
+        if unknown:
+            raise PerceptionError(f"unknown model keys {unknown} (a newer model format?)")
         layers = params.get("layers")
         if layers not in (1, 2):
             raise PerceptionError(f"'layers' must be 1 or 2, got {layers!r}")
@@ -216,6 +225,9 @@ class Perception:
             for i, g in enumerate(groups):
                 if not isinstance(g, dict):
                     raise PerceptionError(f"groups[{i}]: expected a map")
+                extra = sorted(str(k) for k in g if k not in _GROUP_KEYS)
+                if extra:
+                    raise PerceptionError(f"groups[{i}]: unknown keys {extra}")
                 sonars = _indices(g.get("sonars"), f"groups[{i}].sonars")
                 w = _dec(g.get("weights"), f"groups[{i}].weights")
                 rows, cols, gain = g.get("rows"), g.get("cols"), g.get("gain")

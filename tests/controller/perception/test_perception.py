@@ -60,6 +60,12 @@ def test_a_model_over_the_nearest_echoes_reads_them_on_both_paths() -> None:
     for bad in (2, "3", True, 7):
         with pytest.raises(PerceptionError, match="nearest_of"):
             Perception.from_params(near.params | {"nearest_of": bad})
+    # A key this version does not know could change what the states mean: refused.
+    with pytest.raises(PerceptionError, match="unknown model keys"):
+        Perception.from_params(plain.params | {"nearest_of_v2": 3})
+    group = plain.params["groups"][0] | {"dilate": 1}
+    with pytest.raises(PerceptionError, match="unknown keys"):
+        Perception.from_params(plain.params | {"groups": [group, plain.params["groups"][1]]})
     with pytest.raises(PerceptionError, match="nearest"):
         fit_perception(scans, np.random.default_rng(1), epochs=1, nearest=4)
 
