@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from controller.cli import arguments
 from controller.cli.arguments import check_output_dir, check_output_file, check_plot_file
-from controller.cli.bench_runs import RunSpec, map_digest
+from controller.cli.bench_runs import RunSpec, code_digest, map_digest
 from controller.cli.learner_flags import (
     actions_from_flags,
     add_learner_flags,
@@ -130,6 +130,7 @@ class BenchInputs:
         actions: the turn rates ``--actions`` asks (None: the default).
         rooms: the ``--test-maps`` rooms, as given.
         room_digests: their contents' digests.
+        room_maps: those rooms as read.
     """
 
     methods: list[str]
@@ -140,6 +141,7 @@ class BenchInputs:
     actions: tuple[float, ...] | None
     rooms: list[str]
     room_digests: tuple[str, ...]
+    room_maps: tuple[MapSpec, ...]
 
 
 def bench_inputs(args: argparse.Namespace) -> BenchInputs:
@@ -171,7 +173,7 @@ def bench_inputs(args: argparse.Namespace) -> BenchInputs:
     actions = actions_from_flags(args)
     rooms = [r.strip() for r in (args.test_maps or "").split(",") if r.strip()]
     # Each read now: a bad name or file stops the bench before any run.
-    room_digests = tuple(map_digest(load_map(room)) for room in rooms)
+    room_maps = tuple(load_map(room) for room in rooms)
     return BenchInputs(
         methods=methods,
         seeds=list(range(args.first_seed, args.first_seed + args.seeds)),
@@ -180,7 +182,8 @@ def bench_inputs(args: argparse.Namespace) -> BenchInputs:
         settings=learner_settings_from_flags(args, actions),
         actions=actions,
         rooms=rooms,
-        room_digests=room_digests,
+        room_digests=tuple(map_digest(room) for room in room_maps),
+        room_maps=room_maps,
     )
 
 
@@ -200,14 +203,16 @@ def bench_specs(
             max_minutes=float(args.max_minutes),
             redrives=int(args.redrives),
             settings=settings,
-            map_name=args.map,
-            perception_path=args.perception,
+            train_map=inputs.train_map,
+            perception_params=inputs.perception.params,
             map_digest=digest,
             perception_hash=inputs.perception.content_hash,
             rooms=tuple(inputs.rooms),
             room_digests=inputs.room_digests,
+            room_maps=inputs.room_maps,
             cell=cell,
             wall_search=not args.no_search,
+            code=code_digest(),
         )
         for m in inputs.methods
         for s in inputs.seeds

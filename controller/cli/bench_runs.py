@@ -16,7 +16,7 @@ import functools
 import hashlib
 import json
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ from controller.runtime.guard import GuardSettings
 from controller.runtime.training import run_learning
 from controller.runtime.wall_search import WallSearchSettings
 from controller.tasks import default_map, default_test_map
+from drivers.errors import NomadLearnError
 from sim.maps import MapSpec, load_map
 
 #: Bumped when a stored run's record changes shape or meaning (2: the drives carry the
@@ -68,16 +69,22 @@ class RunSpec:
         max_minutes: robot-time cap.
         redrives: re-drives of a converged policy (0: none).
         settings: the learner settings (the cap is set from ``max_minutes``).
-        map_name: training map, built-in name or file (None: the task's).
-        perception_path: perception model file (None: the shipped one).
+        train_map: the training map as the bench read it (None: the task's).
+        perception_params: the perception model's parameters (None: the shipped one).
         map_digest: sha256 of the training map's content.
         perception_hash: the perception model's content hash.
-        rooms: more maps each converged policy is driven in (``--test-maps``).
+        rooms: the names of more maps each converged policy is driven in
+            (``--test-maps``), as the record's ``rooms`` keys them.
         room_digests: sha256 of each room's content.
+        room_maps: those rooms as the bench read them.
+        code: :func:`code_digest` of the bench that made the spec ("": not checked).
         cell: the settings of a sweep's cell this run belongs to, as the grid named them
             (empty outside a sweep).
         wall_search: the converged policy's drives run the lost-wall search
             (:mod:`controller.runtime.wall_search`), as ``evaluate`` and ``run`` do.
+
+    The maps and the model travel in the spec, as content: a worker on another machine
+    reads no file of the bench's, and runs what the fingerprint names.
     """
 
     task: str
@@ -86,14 +93,16 @@ class RunSpec:
     max_minutes: float
     redrives: int
     settings: LearnerSettings
-    map_name: str | None
-    perception_path: str | None
+    train_map: MapSpec | None = field(compare=False)
+    perception_params: dict[str, Any] | None = field(compare=False)
     map_digest: str
     perception_hash: str
     rooms: tuple[str, ...] = ()
     room_digests: tuple[str, ...] = ()
+    room_maps: tuple[MapSpec, ...] = field(default=(), compare=False)
     cell: tuple[tuple[str, Any], ...] = ()
     wall_search: bool = True
+    code: str = ""
 
     @property
     def fingerprint(self) -> str:
@@ -148,24 +157,48 @@ def map_digest(spec: MapSpec) -> str:
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
 
-@functools.cache
-def _perception(path: str) -> Perception:
-    return Perception.load(path)
+class WorkerCodeError(NomadLearnError):
+    """A worker whose nomad-learn code is not the code of the bench that sent the run."""
+
+
+#: Models rebuilt from specs, by content hash: a worker builds each once.
+_PERCEPTIONS: dict[str, Perception] = {}
+
+
+def _perception(spec: RunSpec) -> Perception | None:
+    if spec.perception_params is None:
+        return None
+    model = _PERCEPTIONS.get(spec.perception_hash)
+    if model is None:
+        model = _PERCEPTIONS[spec.perception_hash] = Perception.from_params(spec.perception_params)
+    return model
 
 
 def run_one(spec: RunSpec) -> dict[str, Any]:
-    """Learn, score the converged policy and re-drive it: the run's record."""
+    """Learn, score the converged policy and re-drive it: the run's record.
+
+    Raises:
+        WorkerCodeError: this process runs other code than the bench that made ``spec``
+            (a machine of a Ray cluster with another version installed): its figures
+            would not be the run the fingerprint names.
+    """
+    if spec.code and spec.code != code_digest():
+        raise WorkerCodeError(
+            f"this worker's nomad-learn code ({code_digest()[:12]}) is not the bench's "
+            f"({spec.code[:12]}): install the same version on every machine"
+        )
     # The drives' bumper and back-off notices are a robot's news; across hundreds of
     # bench drives they would bury the progress lines (the figures count them all).
     logging.getLogger("controller.runtime").setLevel(logging.ERROR)
 
-    perception = _perception(spec.perception_path) if spec.perception_path else None
+    perception = _perception(spec)
     settings = spec.settings
+    train_map = spec.train_map or load_map(default_map(spec.task))
     res = run_learning(
         spec.task,
         spec.method,
         spec.seed,
-        map_name=spec.map_name,
+        map_name=train_map,
         max_minutes=spec.max_minutes,
         keep_policy=True,
         perception=perception,
@@ -191,8 +224,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
                 )
             )
 
-        for room in spec.rooms:
-            room_map = load_map(room)
+        for room, room_map in zip(spec.rooms, spec.room_maps, strict=True):
             out["rooms"][room] = {
                 "alone": drive(room_map, None),
                 "guarded": drive(room_map, GuardSettings()),
@@ -205,7 +237,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         if spec.redrives > 0 and res.window_start is not None:
             rd = redrive_policy(
                 pf,
-                load_map(spec.map_name or default_map(spec.task)),
+                train_map,
                 res.window_start,
                 windows=spec.redrives,
                 ticks=LearnerSettings().cycle.converge_ticks,

@@ -20,10 +20,18 @@ import controller
 import drivers
 import sim
 from controller.cli.bench_progress import BenchProgress
-from controller.cli.bench_runs import RunSpec, code_digest, failed_record, map_digest
+from controller.cli.bench_runs import (
+    RunSpec,
+    WorkerCodeError,
+    code_digest,
+    failed_record,
+    map_digest,
+    run_one,
+)
 from controller.cli.main import main
 from controller.cli.settings_grid import GridError, grid_cells, parse_grid
 from controller.learning.api import LearnerSettings, SettingsError, default_settings
+from controller.perception.model import default_perception
 from sim.maps import load_map
 
 # Runs of about a second: seed 2 converges in 16 robot-minutes, seed 3 reaches the cap.
@@ -100,8 +108,8 @@ def _spec(**change: object) -> RunSpec:
         max_minutes=30.0,
         redrives=1,
         settings=default_settings("wall-following"),
-        map_name=None,
-        perception_path=None,
+        train_map=None,
+        perception_params=None,
         map_digest=map_digest(load_map("training")),
         perception_hash="d09cc3f88e3ba626",
     )
@@ -114,7 +122,8 @@ def test_a_runs_fingerprint_is_every_input_it_depends_on(tmp_path: Path) -> None
     # A map file of the built-in map's content, under another name: the same run.
     copy = tmp_path / "mine.json"
     copy.write_text(json.dumps(dict(load_map("training").to_dict(), name="mine")))
-    assert _spec(map_name=str(copy), map_digest=map_digest(load_map(str(copy)))).fingerprint == same
+    mine = load_map(str(copy))
+    assert _spec(train_map=mine, map_digest=map_digest(mine)).fingerprint == same
     # The cell's names are labels, not inputs.
     assert _spec(cell=(("k_back", "10"),)).fingerprint == same
     settings = default_settings("wall-following")
@@ -136,6 +145,38 @@ def test_a_runs_fingerprint_is_every_input_it_depends_on(tmp_path: Path) -> None
     ]
     prints = {s.fingerprint for s in others}
     assert len(prints) == len(others) and same not in prints
+
+
+def test_a_run_carries_its_maps_and_model_and_reads_no_file_of_the_bench(
+    tmp_path: Path,
+) -> None:
+    # As on another machine of a Ray cluster: the files the bench read are gone, and the
+    # run learns, and drives its room, from what the spec carries.
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps(dict(load_map("room").to_dict(), name="mine")))
+    mine = load_map(str(path))
+    path.unlink()
+    model = default_perception()
+    spec = _spec(
+        seed=2,
+        redrives=0,
+        train_map=mine,
+        perception_params=model.params,
+        perception_hash=model.content_hash,
+        map_digest=map_digest(mine),
+        rooms=("mine",),
+        room_digests=(map_digest(mine),),
+        room_maps=(mine,),
+        code=code_digest(),
+    )
+    record = run_one(spec)
+    assert record["converged"] and record["rooms"]["mine"]["alone"]["map"] == "mine"
+    assert record["rooms"]["mine"]["guarded"]["ticks"] == 2000
+
+
+def test_a_worker_running_other_code_refuses_the_run() -> None:
+    with pytest.raises(WorkerCodeError, match="install the same version on every machine"):
+        run_one(_spec(code="0" * 32))
 
 
 def test_a_runs_fingerprint_counts_the_code(
