@@ -193,7 +193,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
 
     perception = _perception(spec)
     settings = spec.settings
-    train_map = spec.train_map or load_map(default_map(spec.task))
+    train_map = spec.train_map if spec.train_map is not None else load_map(default_map(spec.task))
     res = run_learning(
         spec.task,
         spec.method,
