@@ -55,6 +55,7 @@ RUN_FIELDS = (
     "gene_masks",
     "candidate_genes",
     "kept_genes",
+    "repins",
 )
 
 

@@ -97,10 +97,12 @@ def _gene_stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Genes a generation could mutate, before and after the steady vector (RL+GA)."""
     masks = sum(r.get("gene_masks", 0) for r in runs)
     if not masks:
-        return {"genes_offered_mean": None, "genes_kept_mean": None}
+        return {"genes_offered_mean": None, "genes_kept_mean": None, "repins_mean": None}
     return {
         "genes_offered_mean": sum(r["candidate_genes"] for r in runs) / masks,
         "genes_kept_mean": sum(r["kept_genes"] for r in runs) / masks,
+        # Runs stored before pins were counted hold none.
+        "repins_mean": sum(r.get("repins", 0) for r in runs) / len(runs),
     }
 
 
@@ -205,6 +207,17 @@ def markdown(result: dict[str, Any]) -> str:
             "",
             "Genes a generation's chromosomes could mutate, kept by the steady vector of "
             f"those offered (mean per generation): {'; '.join(genes)}.",
+        ]
+    repins = [
+        f"{name} {st['repins_mean']:.1f}"
+        for name, st in result["methods"].items()
+        if st.get("repins_mean") is not None
+    ]
+    if repins:
+        lines += [
+            "",
+            "States a solution gave another action than the solution that pinned them "
+            f"before (mean per run): {'; '.join(repins)}.",
         ]
     if result.get("rooms"):
         lines += [

@@ -138,9 +138,12 @@ class LearnerBase:
         self.converged_from: Pose | None = None
         # What a run reports of the RL+GA cycle (a method without one leaves them at 0):
         # local problems met and solved, and the genes generations could mutate, offered
-        # and kept by the steady vector, summed over generations.
+        # and kept by the steady vector, summed over generations; and how often a solution
+        # gave a state another action than the solution that pinned it before (a later fix
+        # undoing an earlier one where one state stands for both places).
         self.local_problems = 0
         self.solved_problems = 0
+        self.repins = 0
         self.gene_masks = 0
         self.candidate_genes = 0
         self.kept_genes = 0

@@ -70,6 +70,9 @@ class RLGALearner(LearnerBase):
             self.pinned = np.asarray(resume.learner_state["pinned"], dtype=np.int64)
         else:
             self.pinned = np.full(self.n_states, -1, dtype=np.int64)
+        #: The action each state's latest pin gave it, kept when a new problem frees the
+        #: pin (-1: never pinned): what ``repins`` compares a new solution with.
+        self.last_pin = self.pinned.copy()
         self.window_start_s = self.robot_time_s
         self.focus = np.zeros(self.n_states, dtype=bool)
         self.mutable = np.zeros(self.n_states, dtype=bool)
@@ -354,7 +357,9 @@ class RLGALearner(LearnerBase):
         # initial value in [-1, 0), above the value of any real policy under these
         # reinforcements, so argmax Q would leave a solution as soon as it is found.
         for s, a in zip(states, actions, strict=True):
-            self.pinned[s] = a
+            if self.last_pin[s] >= 0 and self.last_pin[s] != a:
+                self.repins += 1
+            self.pinned[s] = self.last_pin[s] = a
 
     def checkpoint(self) -> PolicyFile:
         """A snapshot of what has been learnt (no I/O)."""
@@ -394,6 +399,8 @@ class RLGALearner(LearnerBase):
             "problem_generations": self.problem_generations,
             "local_problems": self.local_problems,
             "solved_problems": self.solved_problems,
+            "last_pin": ints_out(self.last_pin),
+            "repins": self.repins,
             "gene_masks": self.gene_masks,
             "candidate_genes": self.candidate_genes,
             "kept_genes": self.kept_genes,
@@ -436,6 +443,12 @@ class RLGALearner(LearnerBase):
         self.problem_generations = r.integer("problem_generations")
         self.local_problems = r.integer("local_problems")
         self.solved_problems = r.integer("solved_problems")
+        # A run state written before pins were counted: what is pinned now is all it knows.
+        if "last_pin" in r.raw:
+            self.last_pin = r.int_array("last_pin", -1, n_act, n)
+            self.repins = r.integer("repins")
+        else:
+            self.last_pin, self.repins = self.pinned.copy(), 0
         self.gene_masks = r.integer("gene_masks")
         self.candidate_genes = r.integer("candidate_genes")
         self.kept_genes = r.integer("kept_genes")

@@ -89,6 +89,8 @@ class RunResult:
     gene_masks: int = 0
     candidate_genes: int = 0
     kept_genes: int = 0
+    #: RL+GA: times a solution gave a state another action than its previous pin.
+    repins: int = 0
     failures: list[tuple[float, int]] = field(default_factory=list)
     policy_file: PolicyFile | None = None
     window_start: tuple[float, float, float] | None = None
@@ -369,6 +371,7 @@ def run_learning(
         gene_masks=learner.gene_masks,
         candidate_genes=learner.candidate_genes,
         kept_genes=learner.kept_genes,
+        repins=learner.repins,
         failures=[(f.robot_time_s, f.run_ticks) for f in learner.failures if f.greedy],
         policy_file=learner.checkpoint() if keep_policy else None,
         window_start=_pose_tuple(learner.converged_from) if learner.converged else None,

@@ -121,7 +121,10 @@ def test_bench_learning_writes_its_outputs_in_folders_it_makes(tmp_path: Path) -
     argv += ["--max-minutes", TICK_MIN, "--redrives", "0"]
     argv += ["--json", str(out / "r.json"), "--markdown", str(out / "r.md")]
     assert main([*argv, "--plot", str(out / "curves.png")]) == 0
-    assert json.loads((out / "r.json").read_text())["seeds"] == 1
+    result = json.loads((out / "r.json").read_text())
+    assert result["seeds"] == 1
+    # Each run says how often a solution changed an earlier solution's pin.
+    assert [type(r["repins"]) for r in result["runs"]["rlga"]] == [int]
     assert (out / "curves.png").stat().st_size > 0 and (out / "r.md").exists()
 
 

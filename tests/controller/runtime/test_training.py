@@ -634,3 +634,41 @@ def test_all_genes_offer_every_unlearnt_state_and_the_steady_vector_keeps_the_vi
     local._new_generation_masks()
     assert np.flatnonzero(local.mutable).tolist() == [3, 4]
     assert (local.candidate_genes, local.kept_genes) == (3, 2)
+
+
+def test_a_solution_that_changes_an_earlier_pin_is_counted_and_the_count_resumes(
+    small_perception: Perception,
+) -> None:
+    from controller.learning.rlga import RLGALearner
+
+    spec = load_map("training")
+    learner = make_learner("wall-following", "rlga", 4, spec, perception=small_perception)
+    assert isinstance(learner, RLGALearner)
+    learner._imprint([1, 2, 3], [0, 0, 0])
+    assert learner.repins == 0
+    # A new problem frees state 2's pin; its solution gives 2 another action, keeps 3's
+    # and pins 4 for the first time: one pin changed.
+    learner.pinned[2] = -1
+    learner._imprint([2, 3, 4, 2], [1, 0, 5, 1])
+    assert learner.repins == 1
+    assert learner.last_pin[[1, 2, 3, 4]].tolist() == [0, 1, 0, 5]
+    # Freed again and given back its first action: a change again.
+    learner.pinned[2] = -1
+    learner._imprint([2], [0])
+    assert learner.repins == 2
+
+    state = learner.run_state()
+    again = make_learner("wall-following", "rlga", 4, spec, perception=small_perception)
+    assert isinstance(again, RLGALearner)
+    again.pinned = learner.pinned.copy()
+    again.restore_run_state(state)
+    assert again.repins == 2
+    assert np.array_equal(again.last_pin, learner.last_pin)
+    # A run state written before pins were counted: none counted, the pins as they are.
+    cycle = {k: v for k, v in state["rlga"].items() if k not in ("last_pin", "repins")}
+    before = make_learner("wall-following", "rlga", 4, spec, perception=small_perception)
+    assert isinstance(before, RLGALearner)
+    before.pinned = learner.pinned.copy()
+    before.restore_run_state({**state, "rlga": cycle})
+    assert before.repins == 0
+    assert np.array_equal(before.last_pin, learner.pinned)
