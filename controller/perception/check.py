@@ -371,14 +371,17 @@ def gate(
     ticks: int,
     seed: int,
     policy: Turn | None = None,
-    scans_map: str | MapSpec = "training",
+    scans_map: str | MapSpec | None = None,
 ) -> tuple[dict[str, Any], npt.NDArray[np.int64]]:
     """Wall following: purity and projected-table runs in ``training`` and ``test``
     (and, with ``policy``, its runs beside them); and the projected table itself.
 
     The follower's scans, whose labels make the projection, are gathered in
-    ``scans_map``: a model fitted in another world is projected from that world's scans.
+    ``scans_map`` (None: the task's training map): a model fitted in another world is
+    projected from that world's scans.
     """
+    if scans_map is None:
+        scans_map = default_map(Task.WALL_FOLLOWING)
     spec = scans_map if isinstance(scans_map, MapSpec) else load_map(scans_map)
     scans, labels = gather_scans(spec, max(ticks * 3, 10_000), seed)
     table, purity, used = project(perception, scans, labels)

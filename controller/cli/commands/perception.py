@@ -18,7 +18,7 @@ from controller.policy.file import PolicyFile, load_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.evaluation import BAR_CLEAN, BAR_MINUTES, room_drives
 from controller.runtime.wall_search import WallSearchSettings
-from controller.tasks import ACTIONS_DEG_S
+from controller.tasks import ACTIONS_DEG_S, default_map
 from sim.maps import MapError, MapSpec, load_map
 
 #: The rooms a wall follower's competence bar is judged in.
@@ -194,7 +194,7 @@ def check_handler(args: argparse.Namespace) -> int:
         return 2
     try:
         rooms = _rooms(args.rooms) if args.drives else []
-        scans_map = load_map(args.map or "training")
+        scans_map = load_map(args.map or default_map(Task.WALL_FOLLOWING))
     except MapError as exc:
         print(f"nomad-learn: {exc}", file=sys.stderr)
         return 2
