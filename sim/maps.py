@@ -74,6 +74,10 @@ _JOIN_M = 1e-6
 # Where walls meet or cross, counted pair by pair. A building has a few per wall; a file of
 # thousands of walls criss-crossing would make the obstacle check take minutes.
 MAX_MEETINGS = 50_000
+#: A contact is at a door's frame when the wall point the robot touches lies this near a
+#: post: the jamb's depth (0.1 m in ``door``) and half as much again, so that a jamb's far
+#: corner counts and the dividing wall a robot's width from the opening does not.
+FRAME_M = 0.15
 
 
 class MapError(NomadLearnError):
@@ -96,6 +100,12 @@ class Door:
     def width_m(self) -> float:
         """Distance between the posts."""
         return math.dist(self.a, self.b)
+
+    def frame_touched(self, walls: npt.NDArray[np.float64], x: float, y: float) -> bool:
+        """Whether a robot touching a wall with its centre at ``(x, y)`` touches the frame:
+        the wall point nearest its centre lies within :data:`FRAME_M` of a post."""
+        px, py = nearest_wall_point(walls, x, y)
+        return min(math.dist((px, py), self.a), math.dist((px, py), self.b)) <= FRAME_M
 
 
 @dataclass(frozen=True, eq=False, slots=True)
@@ -326,15 +336,29 @@ def _parse_world(data: dict[str, Any], source: str) -> MapSpec:
     return MapSpec(name=name, walls=all_walls, starts=tuple(starts), door=None, rooms=tuple(rooms))
 
 
-def nearest_wall(walls: npt.NDArray[np.float64], x: float, y: float) -> tuple[float, int]:
-    """Distance from a point to the nearest wall segment, and that wall's index."""
+def _wall_feet(
+    walls: npt.NDArray[np.float64], x: float, y: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """For every wall segment, the point of it nearest ``(x, y)`` and its distance."""
     ax, ay = walls[:, 0], walls[:, 1]
     ex, ey = walls[:, 2] - ax, walls[:, 3] - ay
-    px, py = x - ax, y - ay
-    s = np.clip((px * ex + py * ey) / (ex * ex + ey * ey), 0.0, 1.0)
-    d = np.hypot(px - s * ex, py - s * ey)
+    s = np.clip(((x - ax) * ex + (y - ay) * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+    fx, fy = ax + s * ex, ay + s * ey
+    return fx, fy, np.hypot(x - fx, y - fy)
+
+
+def nearest_wall(walls: npt.NDArray[np.float64], x: float, y: float) -> tuple[float, int]:
+    """Distance from a point to the nearest wall segment, and that wall's index."""
+    _, _, d = _wall_feet(walls, x, y)
     j = int(np.argmin(d))
     return float(d[j]), j
+
+
+def nearest_wall_point(walls: npt.NDArray[np.float64], x: float, y: float) -> tuple[float, float]:
+    """The point of the walls nearest ``(x, y)``."""
+    fx, fy, d = _wall_feet(walls, x, y)
+    j = int(np.argmin(d))
+    return float(fx[j]), float(fy[j])
 
 
 def _normalise_heading(h: float) -> float:

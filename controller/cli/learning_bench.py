@@ -40,6 +40,7 @@ PAPER = {
 
 def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
     """Clean ticks and collisions over the 10-minute drives of the converged policies."""
+    framed = bool(drives) and all("frame_contacts" in t for t in drives)
     return {
         f"{prefix}_fraction_ok_mean": statistics.mean(t["fraction_ok"] for t in drives)
         if drives
@@ -47,6 +48,14 @@ def _drive_stats(prefix: str, drives: list[dict[str, Any]]) -> dict[str, Any]:
         f"{prefix}_fraction_ok_min": min(t["fraction_ok"] for t in drives) if drives else None,
         f"{prefix}_collisions_total": sum(t["collisions"] for t in drives) if drives else None,
         f"{prefix}_runs_with_collision": sum(1 for t in drives if t["collisions"] > 0),
+        # A door's frame apart from the other walls (0 in maps without a door); unknown
+        # for drives stored before frame contacts were counted.
+        f"{prefix}_frame_contacts_total": sum(t["frame_contacts"] for t in drives)
+        if framed
+        else None,
+        f"{prefix}_runs_touching_frame": sum(1 for t in drives if t["frame_contacts"])
+        if framed
+        else None,
     }
 
 
@@ -145,8 +154,17 @@ def _cycle_notes(result: dict[str, Any]) -> str:
     return text
 
 
-def test_figures(st: dict[str, Any]) -> dict[str, str]:
-    """A row's test-map, guarded and re-drive figures as the tables print them."""
+def collisions_header(task: str) -> str:
+    """The tables' contacts column: for door traversal, the runs touching its frame too."""
+    if task == Task.DOOR_TRAVERSAL:
+        return "test collisions (runs with one; runs touching the door's frame)"
+    return "test collisions (runs with one)"
+
+
+def test_figures(st: dict[str, Any], task: str = Task.WALL_FOLLOWING) -> dict[str, str]:
+    """A row's test-map, guarded and re-drive figures as the tables print them (door
+    traversal's contacts with the runs touching the door's frame:
+    :meth:`sim.maps.Door.frame_touched`)."""
     fo = st["test_fraction_ok_mean"]
     fm = st["test_fraction_ok_min"]
     go = st.get("guarded_test_fraction_ok_mean")
@@ -155,7 +173,10 @@ def test_figures(st: dict[str, Any]) -> dict[str, str]:
     guarded = _count(st["guarded_test_collisions_total"], st["guarded_test_runs_with_collision"])
     return {
         "clean": f"{100 * fo:.1f} % / {100 * fm:.1f} %" if fo is not None else "-",
-        "collisions": _count(st["test_collisions_total"], st["test_runs_with_collision"]),
+        "collisions": _count(st["test_collisions_total"], st["test_runs_with_collision"])
+        if task != Task.DOOR_TRAVERSAL or st.get("test_runs_touching_frame") is None
+        else f"{st['test_collisions_total']} ({st['test_runs_with_collision']}; "
+        f"{st['test_runs_touching_frame']})",
         "backoffs": _count(st.get("test_backoffs_total"), st.get("test_runs_stuck"), "stuck"),
         "guard": f"{100 * go:.1f} % / {100 * gm:.1f} %, {guarded}"
         if go is not None and gm is not None
@@ -178,7 +199,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"{_rates(result.get('actions_deg_s'))} deg/s{_cycle_notes(result)}).",
         "",
         "| method | runs | converged | mean learning time | median | min | max "
-        "| test map: clean ticks (mean / min) | test collisions (runs with one) "
+        f"| test map: clean ticks (mean / min) | {collisions_header(task)} "
         "| test back-offs | with the guard: clean ticks (mean / min), collisions (runs) "
         "| re-drives passed (runs passing half) | paper |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -187,7 +208,7 @@ def markdown(result: dict[str, Any]) -> str:
     for name, st in result["methods"].items():
         p = paper.get(name)
         ptxt = f"{p[0]} runs, {fmt_minutes(p[1])}" if p else "-"
-        fig = test_figures(st)
+        fig = test_figures(st, task)
         lines.append(
             f"| {name} | {runs_text(st)} | {st['converged']}"
             f" | {fmt_minutes(st['mean_learning_time_s'])}"

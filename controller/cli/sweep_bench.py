@@ -18,6 +18,7 @@ from controller.cli.bench_runner import run_bench
 from controller.cli.bench_runs import RunSpec, run_row
 from controller.cli.learning_bench import (
     bench_header,
+    collisions_header,
     run_stats,
     runs_text,
     test_figures,
@@ -99,13 +100,13 @@ def sweep_markdown(result: dict[str, Any]) -> str:
         "| "
         + " | ".join(names)
         + " | method | runs | converged | mean learning time ± s.e. | median "
-        "| test map: clean ticks (mean / min) | test collisions (runs with one) "
+        f"| test map: clean ticks (mean / min) | {collisions_header(result['task'])} "
         "| with the guard: clean ticks (mean / min), collisions (runs) "
         "| re-drives passed (runs passing half) |",
         "|" + "---|" * (len(names) + 9),
     ]
     for row in result["cells"]:
-        fig = test_figures(row)
+        fig = test_figures(row, result["task"])
         cells = " | ".join(_setting_text(row["settings"][n]) for n in names)
         lines.append(
             f"| {cells} | {row['method']} | {runs_text(row)} | {row['converged']}"

@@ -153,6 +153,8 @@ class EvalResult:
         contact_states: for each contact, the policy's states in the ticks before it (up to
             :data:`APPROACH_TICKS`, oldest first): which of its table's states lead into
             walls (the policy file's ``learner_state`` says which were pinned or met).
+        frame_contacts: in a map with a door, the contacts at its frame
+            (:meth:`sim.maps.Door.frame_touched`); the rest are elsewhere (0 without a door).
         guarded: the collision guard checked every turn.
         guard_turns: ticks the guard replaced the policy's turn by the nearest clear one.
         guard_stops: ticks the guard stopped the robot and turned it in place.
@@ -173,6 +175,7 @@ class EvalResult:
     stuck_ticks: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
     contact_states: list[list[int]] = field(default_factory=list)
+    frame_contacts: int = 0
     guarded: bool = False
     guard_turns: int = 0
     guard_stops: int = 0
@@ -288,6 +291,12 @@ def evaluate_policy(
         stuck = n - 1 - stats.ticks
         score.count_lost(stuck)
     score.finish()
+    door = map_spec.door
+    at_frame = (
+        0
+        if door is None
+        else sum(door.frame_touched(map_spec.walls, x, y) for x, y in score.contacts)
+    )
     return EvalResult(
         map=map_spec.name,
         ticks=n,
@@ -302,6 +311,7 @@ def evaluate_policy(
         stuck_ticks=stuck,
         contacts=score.contacts,
         contact_states=approach.before,
+        frame_contacts=at_frame,
         guarded=step.guard is not None,
         guard_turns=stats.guard_turns,
         guard_stops=stats.guard_stops,

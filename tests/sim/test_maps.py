@@ -25,6 +25,7 @@ from sim.maps import (
     MapError,
     load_map,
     nearest_wall,
+    nearest_wall_point,
     obstacle_loops,
     parse_map,
 )
@@ -51,6 +52,33 @@ def test_door_map_has_a_door_and_others_do_not() -> None:
     door = load_map("door").door
     assert door is not None and door.width_m > 2 * ROBOT_RADIUS_M
     assert load_map("training").door is None
+
+
+def test_the_nearest_wall_point_lies_on_the_nearest_wall() -> None:
+    walls = load_map("door").walls
+    for x, y in ((1.0, 1.0), (2.7, 3.3), (5.9, 6.5), (3.0, 3.55)):
+        px, py = nearest_wall_point(walls, x, y)
+        assert math.dist((x, y), (px, py)) == pytest.approx(nearest_wall(walls, x, y)[0])
+    assert nearest_wall_point(walls, 1.0, 3.3) == pytest.approx((1.0, 3.5))
+
+
+@pytest.mark.parametrize(
+    ("centre", "at_frame"),
+    [
+        ((2.72, 3.36), True),  # against the west post's corner, before crossing
+        ((2.49, 3.83), True),  # past the door, against the west jamb's far corner
+        ((3.24, 3.42), True),  # against the east post's end
+        ((2.22, 3.28), False),  # the dividing wall a third of a metre from the opening
+        ((5.78, 4.10), False),  # the east wall, beyond the door
+        ((0.23, 1.50), False),  # the west wall, before it
+    ],
+)
+def test_a_contact_is_at_the_frame_only_near_a_post(
+    centre: tuple[float, float], at_frame: bool
+) -> None:
+    spec = load_map("door")
+    assert spec.door is not None
+    assert spec.door.frame_touched(spec.walls, *centre) is at_frame
 
 
 def _wall_groups(walls: Any) -> int:

@@ -110,8 +110,9 @@ def handler(args: argparse.Namespace) -> int:
     else:
         print(
             f"{spec.name}: {res.ticks} ticks, {100 * res.fraction_ok:.1f} % clean, "
-            f"{res.failures} failures, {res.collisions} collisions, "
-            f"longest run {res.longest_run}, longest negative stretch {res.longest_negative}"
+            f"{res.failures} failures, {res.collisions} collisions"
+            + (f" ({res.frame_contacts} at the door's frame)" if spec.door is not None else "")
+            + f", longest run {res.longest_run}, longest negative stretch {res.longest_negative}"
             + (
                 f"; the guard bent {res.guard_turns} turns and turned in place on "
                 f"{res.guard_stops} ticks"

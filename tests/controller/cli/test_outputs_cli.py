@@ -7,6 +7,8 @@ from pathlib import Path
 import matplotlib
 import pytest
 
+from controller.cli.learning_bench import collisions_header, run_stats
+from controller.cli.learning_bench import test_figures as table_figures
 from controller.cli.main import main
 from controller.policy.file import CHECKPOINT, POLICY, load_policy
 from sim.plot import PLOT_FORMATS
@@ -126,6 +128,31 @@ def test_bench_learning_writes_its_outputs_in_folders_it_makes(tmp_path: Path) -
     # Each run says how often a solution changed an earlier solution's pin.
     assert [type(r["repins"]) for r in result["runs"]["rlga"]] == [int]
     assert (out / "curves.png").stat().st_size > 0 and (out / "r.md").exists()
+
+
+def test_door_tables_count_the_runs_touching_the_frame() -> None:
+    drive = {"fraction_ok": 0.9, "collisions": 3, "frame_contacts": 2}
+    runs = [
+        {
+            "converged": True,
+            "learning_time_s": 60.0,
+            "wall_s": 1.0,
+            "generations": 1,
+            "test": dict(drive, collisions=c, frame_contacts=f),
+        }
+        for c, f in ((3, 2), (4, 0), (0, 0))
+    ]
+    st = run_stats(runs)
+    assert (st["test_runs_with_collision"], st["test_runs_touching_frame"]) == (2, 1)
+    assert table_figures(st, "door-traversal")["collisions"] == "7 (2; 1)"
+    assert table_figures(st, "wall-following")["collisions"] == "7 (2)"
+    assert "frame" in collisions_header("door-traversal")
+    # Drives stored before frame contacts were counted say nothing of the frame.
+    for r in runs:
+        del r["test"]["frame_contacts"]
+    old = run_stats(runs)
+    assert old["test_runs_touching_frame"] is None
+    assert table_figures(old, "door-traversal")["collisions"] == "7 (2)"
 
 
 @pytest.fixture(scope="module")

@@ -136,6 +136,26 @@ def test_evaluate_backs_a_held_robot_off_as_the_loop_does(
     assert backed.backoffs > 0 and backed.collisions > 1
 
 
+def test_evaluate_tells_a_door_frame_contact_from_the_other_walls(
+    small_perception: Perception,
+) -> None:
+    learner = make_learner(
+        "door-traversal", "rlga", 0, load_map("door"), perception=small_perception
+    )
+    pf = learner.checkpoint()
+    pf.greedy = np.full_like(pf.greedy, len(pf.actions_deg_s) // 2)  # straight on
+    # Straight at the west post's end, then (placed at the next start after the failures)
+    # straight at the dividing wall 1.3 m from it, and along it.
+    spec = dataclasses.replace(load_map("door"), starts=((2.55, 2.5, 90.0), (1.2, 2.5, 90.0)))
+    assert spec.door is not None
+    ev = evaluate_policy(pf, spec, minutes=1.0, seed=0)
+    near_post = [
+        min(math.dist(c, spec.door.a), math.dist(c, spec.door.b)) < 0.3 for c in ev.contacts
+    ]
+    assert near_post[0] and not all(near_post)
+    assert ev.frame_contacts == sum(near_post)
+
+
 def _wall_distance(spec: MapSpec, x: float, y: float) -> float:
     best = math.inf
     for x1, y1, x2, y2 in spec.walls:
