@@ -75,8 +75,8 @@ _JOIN_M = 1e-6
 # thousands of walls criss-crossing would make the obstacle check take minutes.
 MAX_MEETINGS = 50_000
 #: A contact is at a door's frame when the wall point the robot touches lies this near a
-#: post: the jamb's depth (0.1 m in ``door``) and half as much again, so that a jamb's far
-#: corner counts and the dividing wall a robot's width from the opening does not.
+#: post: the jamb's depth (0.1 m in ``door``) and half as much again, so that the jamb's far
+#: corner counts and the dividing wall's face beyond the jamb does not.
 FRAME_M = 0.15
 
 
