@@ -78,14 +78,22 @@ class PerceptionError(NomadLearnError):
 NEAREST_OF = (1, 3, 5)
 
 
+@functools.cache
+def _ring_windows(width: int) -> npt.NDArray[np.intp]:
+    """``(width, 16)``: row ``j`` holds, for every sonar, the ring index ``j - width // 2``
+    places from it, so one gather and one minimum give every window (the per-tick call
+    pays for one array, not for a roll per neighbour)."""
+    offsets = np.arange(width) - width // 2
+    return (np.arange(16)[None, :] + offsets[:, None]) % 16
+
+
 def nearest_of(sonar_m: npt.ArrayLike, width: int) -> FloatArray:
     """Each reading replaced by the nearest of the ``width`` sonars centred on it around
     the ring (rows of 16; ``width`` 1 returns the readings as they are)."""
     r = np.asarray(sonar_m, dtype=np.float64)
-    out = r
-    for k in range(1, width // 2 + 1):
-        out = np.minimum(out, np.minimum(np.roll(r, k, axis=-1), np.roll(r, -k, axis=-1)))
-    return out
+    if width == 1:
+        return r
+    return r[..., _ring_windows(width)].min(axis=-2)
 
 
 def scale_ranges(sonar_m: npt.ArrayLike, width: int = 1) -> FloatArray:
