@@ -110,8 +110,10 @@ def _gene_stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "genes_offered_mean": sum(r["candidate_genes"] for r in runs) / masks,
         "genes_kept_mean": sum(r["kept_genes"] for r in runs) / masks,
-        # Runs stored before pins were counted hold none.
-        "repins_mean": sum(r.get("repins", 0) for r in runs) / len(runs),
+        # Unknown, not 0, if a run stored before pins were counted is among them.
+        "repins_mean": sum(r["repins"] for r in runs) / len(runs)
+        if all("repins" in r for r in runs)
+        else None,
     }
 
 
