@@ -38,6 +38,8 @@ class SimDriver(Driver):
         noise: False gives noise-free sonar readings.
         record: keep every command in :attr:`commands` (``run --record``, tests); off,
             a long run keeps nothing per tick.
+        bumper_margin_m: the twin's bumpers close this much before the body touches
+            (:class:`sim.twin.Twin`; 0: at the touch).
     """
 
     capabilities = Capabilities(place=True, ground_truth=True)
@@ -51,10 +53,11 @@ class SimDriver(Driver):
         rng: np.random.Generator | None = None,
         noise: bool = True,
         record: bool = False,
+        bumper_margin_m: float = 0.0,
     ) -> None:
         self.map_spec = map_spec if isinstance(map_spec, MapSpec) else load_map(map_spec)
         self.rng = rng if rng is not None else np.random.default_rng(seed)
-        self.twin = Twin(self.map_spec, self.rng, noise=noise)
+        self.twin = Twin(self.map_spec, self.rng, noise=noise, bumper_margin_m=bumper_margin_m)
         self.record = record
         #: Every command received when recording (turn deg/s, None = stop).
         self.commands: list[float | None] = []

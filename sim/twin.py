@@ -60,6 +60,8 @@ SUBSTEPS = 3  # the fewest that keep impacts under 1 cm deep (see the module doc
 # A bumper switch closes when the body is this close to a wall: the solver leaves the
 # disk resting within a millimetre or so of the surface it presses against.
 BUMPER_TOLERANCE_M = 0.003
+# The largest margin a twin's bumpers may be given (a margin is a learning aid, not a body).
+MAX_BUMPER_MARGIN_M = 0.2
 # The right-hand sector in which the true right-wall distance is measured: the span of
 # the cones of the sonars that the right-wall estimate of controller.tasks reads (10 to 14).
 RIGHT_SECTOR_HALF_DEG = 2 * SONAR_SPACING_DEG + SONAR_CONE_DEG / 2
@@ -88,6 +90,10 @@ class Twin:
             the bookkeeping of ``Space.step`` (deferred adds and removals, post-step
             callbacks) that this world never uses; it is two thirds of the physics cost.
             The results are identical (tested); False uses the public API only.
+        bumper_margin_m: the bumper switches close this much before the body touches a
+            wall (0: at the touch, as the robot's do). A twin that learns with a margin
+            teaches a policy to keep that clearance (``CycleSettings.contact_margin_m``);
+            the body itself is unchanged.
     """
 
     def __init__(
@@ -98,8 +104,16 @@ class Twin:
         noise: bool = True,
         substeps: int = SUBSTEPS,
         fast_path: bool = True,
+        bumper_margin_m: float = 0.0,
     ) -> None:
+        if not (math.isfinite(bumper_margin_m) and 0.0 <= bumper_margin_m <= MAX_BUMPER_MARGIN_M):
+            raise ValueError(
+                f"bumper margin: 0 to {MAX_BUMPER_MARGIN_M} m, got {bumper_margin_m!r}"
+            )
         self.map_spec = map_spec
+        self.bumper_margin_m = bumper_margin_m
+        # Where a bumper switch closes: the body's edge, the solver's resting gap, the margin.
+        self._bumper_reach_m = ROBOT_RADIUS_M + BUMPER_TOLERANCE_M + bumper_margin_m
         self.rng = rng if rng is not None else np.random.default_rng()
         self.noise = noise
         self.substeps = substeps
@@ -310,7 +324,7 @@ class Twin:
                 SENSE_CONSTANTS,
                 self._normal[row],
                 self._uniform[row],
-                ROBOT_RADIUS_M + BUMPER_TOLERANCE_M,
+                self._bumper_reach_m,
                 self._ranges,
                 self._sonar,
                 self._bumpers,
@@ -437,7 +451,7 @@ class Twin:
         s = np.clip((px * ex + py * ey) / (ex * ex + ey * ey), 0.0, 1.0)
         qx = s * ex - px  # from the centre to the nearest point of each wall
         qy = s * ey - py
-        near = qx * qx + qy * qy < (ROBOT_RADIUS_M + BUMPER_TOLERANCE_M) ** 2
+        near = qx * qx + qy * qy < self._bumper_reach_m**2
         out = np.zeros(N_BUMPERS, dtype=bool)
         if near.any():
             rel = np.degrees(np.arctan2(qy[near], qx[near]) - self._h)

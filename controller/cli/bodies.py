@@ -11,8 +11,11 @@ from drivers.nomad200.serial import Nomad200Driver
 from sim.maps import load_map
 
 
-def make_driver(config: Config) -> Driver:
+def make_driver(config: Config, *, bumper_margin_m: float = 0.0) -> Driver:
     """Build the driver the config names (not yet connected).
+
+    ``bumper_margin_m`` is for a twin that learns (``CycleSettings.contact_margin_m``): its
+    bumpers close that far before the body touches. A robot's bumpers are its own.
 
     Raises:
         ConfigError: a setting the body needs is missing or cannot be honoured.
@@ -20,7 +23,12 @@ def make_driver(config: Config) -> Driver:
     kind = config.driver.kind
     if kind == "sim":
         # The twin ``evaluate --seed`` drives: the same start and sonar noise.
-        driver = twin_for_drive(load_map(config.sim.map), config.sim.seed, noise=config.sim.noise)
+        driver = twin_for_drive(
+            load_map(config.sim.map),
+            config.sim.seed,
+            noise=config.sim.noise,
+            bumper_margin_m=bumper_margin_m,
+        )
         if not config.sim.place:
             # A twin that cannot be teleported stands in for a real robot: the learner's
             # relocations are driven back by odometry, as on a Nomad 200.

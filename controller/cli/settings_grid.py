@@ -18,7 +18,13 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-from controller.learning.api import LearnerSettings, SettingsError, check_actions, check_progress
+from controller.learning.api import (
+    LearnerSettings,
+    SettingsError,
+    check_actions,
+    check_contact_margin,
+    check_progress,
+)
 
 #: Set by a flag of its own, which a grid must not contradict.
 NOT_IN_A_GRID = {"cycle.max_robot_s": "--max-minutes"}
@@ -107,6 +113,8 @@ def _check(path: str, value: Any, what: str) -> Any:
         return check_actions(value, what)
     if path == "cycle.progress_m":
         return check_progress(value, what)
+    if path == "cycle.contact_margin_m":
+        return check_contact_margin(value, what)
     if path == "cycle.perception_noise" and value < 0.0:
         raise GridError(f"{what}: a noise fraction of 0 or more, got {value}")
     return value

@@ -23,6 +23,7 @@ from controller.policy.file import PolicyFile
 from controller.tasks import ACTIONS_DEG_S, TaskSettings
 from drivers.base import MAX_TURN_DEG_S, Observation, Pose
 from drivers.errors import NomadLearnError
+from sim.twin import MAX_BUMPER_MARGIN_M
 
 
 class SettingsError(NomadLearnError):
@@ -48,6 +49,16 @@ def check_actions(rates: object, what: str = "turn rates") -> tuple[float, ...]:
     if any(b <= a for a, b in itertools.pairwise(out)):
         raise ActionsError(f"{what}: must be strictly increasing")
     return out
+
+
+def check_contact_margin(value: object, what: str = "contact_margin_m") -> float:
+    """A learning twin's bumper margin: metres from 0 to the twin's largest
+    (:data:`sim.twin.MAX_BUMPER_MARGIN_M`). Raises :class:`SettingsError` naming ``what``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SettingsError(f"{what}: expected a distance in metres, got {value!r}")
+    if not (math.isfinite(value) and 0.0 <= value <= MAX_BUMPER_MARGIN_M):
+        raise SettingsError(f"{what}: 0 to {MAX_BUMPER_MARGIN_M} m, got {value!r}")
+    return float(value)
 
 
 def check_progress(value: object, what: str = "progress_m") -> float | None:
@@ -201,6 +212,13 @@ class CycleSettings:
             steady vector keeps and not learnt (ours). False: every state the steady
             vector keeps and not learnt, the paper's chromosome read literally, where the
             steady vector is what keeps the search small.
+        contact_margin_m: learning on the twin, its bumpers close this far before the
+            body touches a wall, so that a near miss is a contact: a failure for the
+            learner, and for the convergence window. The policies learnt keep that
+            clearance; their drives are scored with the body's own bumpers. 0.04 m for
+            door traversal (:func:`default_settings`), 0 for wall following (both
+            measured: docs/experiments/competence.md#door-traversal). A robot's bumpers
+            are the robot's: learning on one, the margin is not applied (ours).
     """
 
     converge_ticks: int = 2000
@@ -221,6 +239,7 @@ class CycleSettings:
     local_genes: bool = True
     window_corners_deg: float = 0.0
     perception_noise: float = 0.0
+    contact_margin_m: float = 0.0
 
 
 @dataclass(frozen=True)

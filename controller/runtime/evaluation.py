@@ -203,15 +203,25 @@ class _ContactStates:
             self.recent.append(int(record.state))
 
 
-def twin_for_drive(map_spec: MapSpec, seed: int, *, noise: bool = True) -> SimDriver:
+def twin_for_drive(
+    map_spec: MapSpec, seed: int, *, noise: bool = True, bumper_margin_m: float = 0.0
+) -> SimDriver:
     """The twin a policy is driven in with ``--seed``: ``evaluate`` and ``run`` alike.
 
     The start is the map's start ``seed % len(starts)``; the sonar noise has a stream
     of its own, apart from the learning runs' (:func:`twin_noise` of ``10_000 + seed``).
+    ``bumper_margin_m`` is for ``run --learn`` alone: a drive that scores a policy feels
+    the body's own contacts.
     """
     x, y, h = map_spec.starts[seed % len(map_spec.starts)]
     rng = twin_noise(10_000 + seed)
-    return SimDriver(map_spec, start=Pose.from_deg(x, y, h), rng=rng, noise=noise)
+    return SimDriver(
+        map_spec,
+        start=Pose.from_deg(x, y, h),
+        rng=rng,
+        noise=noise,
+        bumper_margin_m=bumper_margin_m,
+    )
 
 
 def evaluate_policy(

@@ -310,7 +310,7 @@ def run_learning(
     )
     learner = make_learner(task, method, seed, spec, base, perception=perception, resume=resume)
     assert isinstance(learner, LearnerBase)
-    drv = SimDriver(spec, rng=twin_noise(seed))
+    drv = SimDriver(spec, rng=twin_noise(seed), bumper_margin_m=base.cycle.contact_margin_m)
     run = _Run(learner, drv, TickStep(can_place=drv.capabilities.place))
     out = Path(out_dir) if out_dir is not None else None
     if resume is not None:

@@ -115,6 +115,29 @@ def test_side_contact_closes_the_right_bumper() -> None:
     assert list(np.flatnonzero(t.bumpers())) == [15]
 
 
+def test_a_bumper_margin_closes_the_switch_before_the_touch() -> None:
+    # 3 cm of clearance: a contact for a twin learning with a 4 cm margin, not for the body.
+    spec = room([-5, -1.0, 5, -1.0])
+    pose = (0.0, -1.0 + ROBOT_RADIUS_M + 0.03, 0.0)
+    plain = twin(spec, *pose)
+    assert not plain.bumped
+    margin = Twin(spec, np.random.default_rng(0), noise=False, bumper_margin_m=0.04)
+    margin.place(pose[0], pose[1], pose[2])
+    assert margin.bumped and list(np.flatnonzero(margin.bumpers())) == [15]
+    np.testing.assert_array_equal(margin.bumpers(), margin.contacts_reference())
+    # The body is unchanged: driven on along the wall, it goes where the plain twin goes.
+    for _ in range(10):
+        plain.step(0.0)
+        margin.step(0.0)
+    assert margin.pose == plain.pose and plain.pose[0] > 0.4
+
+
+@pytest.mark.parametrize("bad", [-0.01, math.nan, math.inf, 0.25])
+def test_a_bumper_margin_out_of_range_is_refused(bad: float) -> None:
+    with pytest.raises(ValueError, match="bumper margin"):
+        Twin(room(), bumper_margin_m=bad)
+
+
 def _deepest_penetration(substeps: int, ticks: int) -> tuple[float, int]:
     # A 1.2 m box: the robot keeps hitting its walls while turning at the limit.
     # The box is the whole map: inside a room, a closed box is an obstacle, no place to start.

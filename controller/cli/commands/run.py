@@ -32,7 +32,13 @@ from controller.cli.observe_flags import add_observe_flags, check_observe_args, 
 from controller.fleet.deployment import DeploymentManager, PolicyShape, load_deployed_version
 from controller.fleet.mqtt_link import MqttSettings, RobotLink
 from controller.fleet.signing import load_trusted_keys
-from controller.learning.api import check_actions, check_progress, default_settings
+from controller.learning.api import (
+    LearnerSettings,
+    check_actions,
+    check_contact_margin,
+    check_progress,
+    default_settings,
+)
 from controller.learning.methods import make_learner
 from controller.names import ONLINE_METHODS, TASKS, Task
 from controller.policy.file import CHECKPOINT, PolicyFile, load_policy, policy_to_bytes, save_policy
@@ -204,12 +210,22 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
     _install_signal_handlers(current, received)
 
     clock: Clock = FastClock() if args.fast else RealClock()
-    driver = make_driver(config)
+    learn_settings = (
+        learner_settings(config.learn.settings, str(config.learn.task)) if args.learn else None
+    )
+    margin = learn_settings.cycle.contact_margin_m if learn_settings is not None else 0.0
+    if margin and config.driver.kind != "sim":
+        log.info(
+            "contact_margin_m %.3f is the twin's: a robot learns with its own bumpers",
+            margin,
+            extra={"event": "contact_margin_not_applied", "margin_m": margin},
+        )
+    driver = make_driver(config, bumper_margin_m=margin)
     if args.record and isinstance(driver, SimDriver):
         driver.record = True
     sinks: list[Callable[[TickRecord], None]] = []
     hooks: list[Any] = []
-    brain, learner, checkpoints = _make_brain(config, args)
+    brain, learner, checkpoints = _make_brain(config, args, learn_settings)
     if checkpoints is not None:
         sinks.append(checkpoints)
     progress = ProgressLog(learner, every_ticks=2000 if args.fast else 100)
@@ -341,11 +357,15 @@ async def _main(config: Config, args: argparse.Namespace) -> dict[str, Any]:
     return summary
 
 
-def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any]:
-    """The policy or learner to run, and the learner's checkpoint writer."""
+def _make_brain(
+    config: Config, args: argparse.Namespace, settings: LearnerSettings | None
+) -> tuple[Any, Any, Any]:
+    """The policy or learner to run (a learner with ``settings``, from ``[learn.settings]``),
+    and the learner's checkpoint writer."""
 
     map_spec = _map_spec(config)
     if args.learn:
+        assert settings is not None
         task = str(config.learn.task)
         out = Path(config.learn.out)
         path = out / CHECKPOINT
@@ -363,7 +383,7 @@ def _make_brain(config: Config, args: argparse.Namespace) -> tuple[Any, Any, Any
             config.learn.method,
             seed,
             map_spec,
-            learner_settings(config.learn.settings, task),
+            settings,
             resume=resume,
         )
         writer = CheckpointWriter(
@@ -457,7 +477,9 @@ def _make_deployment(config: Config, brain: Any, learner: Any) -> Any:
     )
 
 
-def learner_settings(overrides: Mapping[str, Any], task: str = Task.WALL_FOLLOWING) -> Any:
+def learner_settings(
+    overrides: Mapping[str, Any], task: str = Task.WALL_FOLLOWING
+) -> LearnerSettings:
     """``[learn.settings]`` applied over the task's default settings, every key checked.
 
     Example: ``[learn.settings.cycle] max_robot_s = 3600.0``.
@@ -466,6 +488,7 @@ def learner_settings(overrides: Mapping[str, Any], task: str = Task.WALL_FOLLOWI
     settings = _override(default_settings(task), overrides, "[learn.settings]")
     check_actions(settings.actions_deg_s, "[learn.settings] actions_deg_s")
     check_progress(settings.cycle.progress_m, "[learn.settings.cycle] progress_m")
+    check_contact_margin(settings.cycle.contact_margin_m, "[learn.settings.cycle] contact_margin_m")
     return settings
 
 

@@ -76,6 +76,7 @@ def test_grid_values_take_their_settings_types() -> None:
         ("band_m=0.3", "2 numbers"),
         ("actions_deg_s=40/0", "strictly increasing"),
         ("progress_m=0", "above 0"),
+        ("contact_margin_m=0.5", "0 to 0.2 m"),
         ("max_robot_s=60", "--max-minutes"),
         ("k_back=5,5", "twice"),
         ("k_back=5,", "empty"),

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.learning.api import LearnerSettings, OnlineLearner, Relocate
+from controller.learning.api import LearnerSettings, OnlineLearner, Relocate, default_settings
 from controller.learning.base import LearnerBase
 from controller.learning.methods import make_learner
 from controller.perception.model import Perception
@@ -54,6 +54,20 @@ def test_same_seed_same_run(small_perception: Perception) -> None:
     a = run_learning("wall-following", "rlga", 4, perception=small_perception, max_minutes=4)
     b = run_learning("wall-following", "rlga", 4, perception=small_perception, max_minutes=4)
     assert (a.ticks, a.generations, a.failures) == (b.ticks, b.generations, b.failures)
+
+
+def test_a_contact_margin_makes_near_misses_failures_of_the_learning_twin(
+    small_perception: Perception,
+) -> None:
+    # A 0.15 m margin: hugging the wall at the band's lower edge (0.125 m of clearance)
+    # becomes a contact, so the same seed fails more often in the same robot time.
+    plain = run_learning("wall-following", "rlga", 4, perception=small_perception, max_minutes=4)
+    base = default_settings("wall-following")
+    wide = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, contact_margin_m=0.15))
+    near = run_learning(
+        "wall-following", "rlga", 4, perception=small_perception, max_minutes=4, settings=wide
+    )
+    assert len(near.failures) > len(plain.failures)
 
 
 def test_ttd_baseline_runs_trials(small_perception: Perception) -> None:
