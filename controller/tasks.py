@@ -22,6 +22,7 @@ import numpy.typing as npt
 
 from controller.names import TASKS, Task
 from drivers.base import SONAR_RING_RADIUS_M, Observation, Pose
+from drivers.errors import NomadLearnError
 
 #: The turn rates a learner chooses among (deg/s, positive counter-clockwise): nine,
 #: evenly spaced within the +-40 deg/s that keeps a 15.24 cm/s robot turning no tighter
@@ -43,7 +44,7 @@ assert tuple(range(16)[_RIGHT]) == RIGHT_SONARS
 DOOR_APPROACH_M = 0.6
 
 
-class TaskError(ValueError):
+class TaskError(NomadLearnError, ValueError):
     """An unknown task name or a task without what it needs (a door)."""
 
 

@@ -193,3 +193,23 @@ def test_learn_takes_the_cycle_from_the_config_and_refuses_a_bad_progress(
         config.write_text(f"[learn.settings.cycle]\nprogress_m = {bad}\n")
         assert main([*argv, "--fresh"]) == 2
         assert "[learn.settings.cycle] progress_m" in capsys.readouterr().err
+
+
+def test_learn_on_the_twin_takes_a_contact_margin_and_refuses_a_bad_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "robot.toml"
+    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
+    argv += ["--task", "door-traversal", "--ticks", "300", "--out", str(tmp_path / "out")]
+    # A map without a door: one line, no traceback.
+    config.write_text("[learn.settings.cycle]\ncontact_margin_m = 0.05\n")
+    assert main(argv) == 2
+    assert "door traversal needs the door's posts" in capsys.readouterr().err
+    door = '[sim]\nmap = "door"\n'
+    config.write_text(door + "[learn.settings.cycle]\ncontact_margin_m = 0.05\n")
+    assert main(argv) == 0
+    capsys.readouterr()
+    for bad in ("-0.01", "0.5"):
+        config.write_text(door + f"[learn.settings.cycle]\ncontact_margin_m = {bad}\n")
+        assert main([*argv, "--fresh"]) == 2
+        assert "[learn.settings.cycle] contact_margin_m" in capsys.readouterr().err
