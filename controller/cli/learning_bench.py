@@ -153,6 +153,12 @@ def _cycle_notes(result: dict[str, Any]) -> str:
             f"; a chromosome {result['progress_m']:g} m past its problem becomes the greedy"
             " policy there"
         )
+    margin = result.get("contact_margin_m")
+    if margin:
+        text += (
+            f"; the learning twin's bumpers close {100 * margin:g} cm before the body touches"
+            " (the test drives feel the body's)"
+        )
     return text
 
 
@@ -424,6 +430,7 @@ def learning_result(
         "extend_pins": settings.cycle.extend_pins,
         "adopt_at_progress": settings.cycle.adopt_at_progress,
         "progress_m": settings.cycle.progress_m,
+        "contact_margin_m": settings.cycle.contact_margin_m,
         "methods": {m: run_stats(rs) for m, rs in by_method.items()},
         "rooms": inputs.rooms,
     }

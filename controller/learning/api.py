@@ -274,14 +274,18 @@ class LearnerSettings:
 def default_settings(task: str) -> LearnerSettings:
     """A task's default settings: docs/method.md's, and for wall following extended pins
     (``CycleSettings.extend_pins``) and a solution adopted 0.5 m past its problem
-    (``adopt_at_progress``, ``progress_m``), which door traversal does not take (all
-    measured: docs/experiments/)."""
+    (``adopt_at_progress``, ``progress_m``), which door traversal does not take; for door
+    traversal a learning twin whose bumpers close 4 cm before the body touches
+    (``contact_margin_m``), which wall following does not take (all measured:
+    docs/experiments/)."""
     s = LearnerSettings()
     if task == "wall-following":
         cycle = dataclasses.replace(
             s.cycle, extend_pins=True, adopt_at_progress=True, progress_m=0.5
         )
         s = dataclasses.replace(s, cycle=cycle)
+    if task == "door-traversal":
+        s = dataclasses.replace(s, cycle=dataclasses.replace(s.cycle, contact_margin_m=0.04))
     return s
 
 
@@ -289,7 +293,8 @@ def paper_settings(task: str) -> LearnerSettings:
     """The paper's method read literally, wherever a setting of ours has a reading of the
     paper beside it: the greedy policy is argmax Q (no pinned solutions, so none extended),
     a local problem is solved only by a chromosome lasting ``max_fitness`` ticks, a
-    chromosome holds every state the steady vector keeps, and the window is one stretch.
+    chromosome holds every state the steady vector keeps, the window is one stretch, and a
+    contact is the body's own (``contact_margin_m`` 0, as in :class:`LearnerSettings`).
     Where the paper is silent the defaults stay (docs/method.md)."""
     del task  # the same reading for both tasks
     s = LearnerSettings()

@@ -9,7 +9,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.learning.api import LearnerSettings, OnlineLearner, Relocate, default_settings
+from controller.learning.api import (
+    LearnerSettings,
+    OnlineLearner,
+    Relocate,
+    default_settings,
+    paper_settings,
+)
 from controller.learning.base import LearnerBase
 from controller.learning.methods import make_learner
 from controller.perception.model import Perception
@@ -68,6 +74,23 @@ def test_a_contact_margin_makes_near_misses_failures_of_the_learning_twin(
         "wall-following", "rlga", 4, perception=small_perception, max_minutes=4, settings=wide
     )
     assert len(near.failures) > len(plain.failures)
+
+
+def test_door_traversal_learns_with_a_contact_margin_and_the_paper_reading_without(
+    tmp_path: Path,
+) -> None:
+    from controller.cli.main import main
+
+    assert default_settings("door-traversal").cycle.contact_margin_m == 0.04
+    assert default_settings("wall-following").cycle.contact_margin_m == 0.0
+    for task in ("wall-following", "door-traversal"):
+        assert paper_settings(task).cycle.contact_margin_m == 0.0
+    out, md = tmp_path / "bench.json", tmp_path / "bench.md"
+    bench = ["bench", "learning", "--task", "door-traversal", "--seeds", "1", "--methods", "rlga"]
+    bench += ["--max-minutes", "1", "--redrives", "0", "--json", str(out), "--markdown", str(md)]
+    assert main([*bench, "--quiet"]) == 0
+    assert json.loads(out.read_text())["contact_margin_m"] == 0.04
+    assert "bumpers close 4 cm before the body touches" in md.read_text()
 
 
 def test_ttd_baseline_runs_trials(small_perception: Perception) -> None:
