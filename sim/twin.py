@@ -78,6 +78,19 @@ _RIGHT_FAN = np.radians(-90.0 + np.linspace(-RIGHT_SECTOR_HALF_DEG, RIGHT_SECTOR
 Array = npt.NDArray[np.float64]
 
 
+def check_bumper_margin(margin_m: object) -> float:
+    """A bumper margin in metres, 0 to :data:`MAX_BUMPER_MARGIN_M`.
+
+    Raises:
+        ValueError: anything else.
+    """
+    if isinstance(margin_m, bool) or not isinstance(margin_m, (int, float)):
+        raise ValueError(f"bumper margin: expected a distance in metres, got {margin_m!r}")
+    if not (math.isfinite(margin_m) and 0.0 <= margin_m <= MAX_BUMPER_MARGIN_M):
+        raise ValueError(f"bumper margin: 0 to {MAX_BUMPER_MARGIN_M} m, got {margin_m!r}")
+    return float(margin_m)
+
+
 class Twin:
     """The simulated Nomad 200 in a map (synchronous).
 
@@ -106,14 +119,11 @@ class Twin:
         fast_path: bool = True,
         bumper_margin_m: float = 0.0,
     ) -> None:
-        if not (math.isfinite(bumper_margin_m) and 0.0 <= bumper_margin_m <= MAX_BUMPER_MARGIN_M):
-            raise ValueError(
-                f"bumper margin: 0 to {MAX_BUMPER_MARGIN_M} m, got {bumper_margin_m!r}"
-            )
         self.map_spec = map_spec
-        self.bumper_margin_m = bumper_margin_m
         # Where a bumper switch closes: the body's edge, the solver's resting gap, the margin.
-        self._bumper_reach_m = ROBOT_RADIUS_M + BUMPER_TOLERANCE_M + bumper_margin_m
+        self._bumper_reach_m = (
+            ROBOT_RADIUS_M + BUMPER_TOLERANCE_M + check_bumper_margin(bumper_margin_m)
+        )
         self.rng = rng if rng is not None else np.random.default_rng()
         self.noise = noise
         self.substeps = substeps

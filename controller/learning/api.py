@@ -23,7 +23,7 @@ from controller.policy.file import PolicyFile
 from controller.tasks import ACTIONS_DEG_S, TaskSettings
 from drivers.base import MAX_TURN_DEG_S, Observation, Pose
 from drivers.errors import NomadLearnError
-from sim.twin import MAX_BUMPER_MARGIN_M
+from sim.twin import check_bumper_margin
 
 
 class SettingsError(NomadLearnError):
@@ -52,13 +52,12 @@ def check_actions(rates: object, what: str = "turn rates") -> tuple[float, ...]:
 
 
 def check_contact_margin(value: object, what: str = "contact_margin_m") -> float:
-    """A learning twin's bumper margin: metres from 0 to the twin's largest
-    (:data:`sim.twin.MAX_BUMPER_MARGIN_M`). Raises :class:`SettingsError` naming ``what``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SettingsError(f"{what}: expected a distance in metres, got {value!r}")
-    if not (math.isfinite(value) and 0.0 <= value <= MAX_BUMPER_MARGIN_M):
-        raise SettingsError(f"{what}: 0 to {MAX_BUMPER_MARGIN_M} m, got {value!r}")
-    return float(value)
+    """A learning twin's bumper margin, as the twin takes it
+    (:func:`sim.twin.check_bumper_margin`). Raises :class:`SettingsError` naming ``what``."""
+    try:
+        return check_bumper_margin(value)
+    except ValueError as exc:
+        raise SettingsError(f"{what}: {str(exc).removeprefix('bumper margin: ')}") from None
 
 
 def check_progress(value: object, what: str = "progress_m") -> float | None:
@@ -217,8 +216,9 @@ class CycleSettings:
             learner, and for the convergence window. The policies learnt keep that
             clearance; their drives are scored with the body's own bumpers. 0.04 m for
             door traversal (:func:`default_settings`), 0 for wall following (both
-            measured: docs/experiments/competence.md#door-traversal). A robot's bumpers
-            are the robot's: learning on one, the margin is not applied (ours).
+            measured: docs/experiments/competence.md, "A learning twin whose bumpers close
+            early"). A robot's bumpers are the robot's: learning on one, the margin is not
+            applied (ours).
     """
 
     converge_ticks: int = 2000
@@ -322,7 +322,9 @@ def settings_from_dict(raw: object, where: str = "settings") -> LearnerSettings:
     Raises:
         SettingsError: an unknown name, or a value of the wrong kind.
     """
-    return _fields_from(LearnerSettings(), raw, where)
+    settings: LearnerSettings = _fields_from(LearnerSettings(), raw, where)
+    check_contact_margin(settings.cycle.contact_margin_m, f"{where}.cycle.contact_margin_m")
+    return settings
 
 
 def _fields_from(default: Any, raw: object, where: str) -> Any:

@@ -245,7 +245,8 @@ def test_an_interrupted_bench_runs_only_the_rest(
 ) -> None:
     runs = tmp_path / "runs"
     argv = ["bench", "learning", "--methods", "rlga", "--seeds", "5", "--first-seed", "0"]
-    argv += ["--max-minutes", "30", "--redrives", "1", "--workers", "1", "--out", str(runs)]
+    # Runs of a few seconds each: the interrupt lands while runs remain, on a busy machine too.
+    argv += ["--max-minutes", "150", "--redrives", "1", "--workers", "1", "--out", str(runs)]
     proc = subprocess.Popen(
         [sys.executable, "-m", "controller.cli.main", *argv],
         stdout=subprocess.DEVNULL,
