@@ -240,18 +240,24 @@ def test_a_sweep_writes_a_row_per_cell_and_shares_runs_with_bench_learning(
     assert len(list(runs.glob("*.json"))) == 4
 
 
+def _interruptible() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_an_interrupted_bench_runs_only_the_rest(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     runs = tmp_path / "runs"
     argv = ["bench", "learning", "--methods", "rlga", "--seeds", "5", "--first-seed", "0"]
-    # Runs of a few seconds each: the interrupt lands while runs remain, on a busy machine too.
-    argv += ["--max-minutes", "150", "--redrives", "1", "--workers", "1", "--out", str(runs)]
+    argv += ["--max-minutes", "30", "--redrives", "1", "--workers", "1", "--out", str(runs)]
     proc = subprocess.Popen(
         [sys.executable, "-m", "controller.cli.main", *argv],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        # A suite started in the background of a shell inherits SIGINT ignored, and Python
+        # then keeps it ignored: give the bench the default, as a terminal's Ctrl-C has it.
+        preexec_fn=_interruptible,
     )
     try:
         deadline = time.monotonic() + 120.0
