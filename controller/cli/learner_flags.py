@@ -12,6 +12,7 @@ from controller.learning.api import (
     LearnerSettings,
     SettingsError,
     check_actions,
+    check_contact_margin,
     check_progress,
     default_settings,
     paper_settings,
@@ -19,7 +20,7 @@ from controller.learning.api import (
 
 
 def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
-    """Add ``--extend-pins``, ``--adopt-at-progress``, ``--progress``,
+    """Add ``--extend-pins``, ``--adopt-at-progress``, ``--progress``, ``--contact-margin``,
     ``--window-segment`` and ``--actions`` to ``parser``.
 
     With ``resumable``, the help says what a resumed run keeps.
@@ -54,6 +55,15 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         metavar="M",
         help="RL+GA: metres past a local problem's failure point that solve it (default: "
         "0.5 for wall following, 2.0 for door traversal)",
+    )
+    parser.add_argument(
+        "--contact-margin",
+        type=float,
+        default=None,
+        metavar="M",
+        help="learning on the twin, its bumpers close M metres before the body touches, so "
+        "that a near miss is a contact (default: 0.04 for door traversal, 0 for wall "
+        "following; the drives that score a policy feel the body's own)",
     )
     parser.add_argument(
         "--window-segment",
@@ -134,6 +144,8 @@ def learner_settings_from_flags(
         cycle["adopt_at_progress"] = bool(args.adopt_at_progress)
     if args.progress is not None:
         cycle["progress_m"] = check_progress(args.progress, "--progress")
+    if args.contact_margin is not None:
+        cycle["contact_margin_m"] = check_contact_margin(args.contact_margin, "--contact-margin")
     if args.all_genes:
         cycle["local_genes"] = False
     if args.window_segment:

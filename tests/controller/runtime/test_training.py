@@ -91,6 +91,11 @@ def test_door_traversal_learns_with_a_contact_margin_and_the_paper_reading_witho
     assert main([*bench, "--quiet"]) == 0
     assert json.loads(out.read_text())["contact_margin_m"] == 0.04
     assert "bumpers close 4 cm before the body touches" in md.read_text()
+    # The body's own bumpers, side by side: --contact-margin 0.
+    assert main([*bench, "--contact-margin", "0", "--quiet"]) == 0
+    assert json.loads(out.read_text())["contact_margin_m"] == 0.0
+    assert "bumpers close" not in md.read_text()
+    assert main([*bench, "--contact-margin", "0.3", "--quiet"]) == 2
 
 
 def test_ttd_baseline_runs_trials(small_perception: Perception) -> None:
