@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -203,6 +204,23 @@ def reinforcement(
     raise TaskError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
 
 
+class EpisodeState(NamedTuple):
+    """What a :class:`TaskMonitor` holds of the episode so far.
+
+    Attributes:
+        streak: consecutive negative reinforcements.
+        crossed: door traversal: the door line has been crossed.
+        side: door traversal: the sign of :meth:`DoorGeometry.signed_distance` where the
+            episode began (0 before its first tick).
+        searching: wall following: still looking for the wall (``search_ticks``).
+    """
+
+    streak: int
+    crossed: bool
+    side: float
+    searching: bool
+
+
 @dataclass(frozen=True)
 class Outcome:
     """What one tick meant for the episode.
@@ -285,14 +303,13 @@ class TaskMonitor:
             reward=r, failed=failed, succeeded=succeeded and not failed, streak=self.streak
         )
 
-    def episode_state(self) -> tuple[int, bool, float, bool]:
-        """What the next :meth:`step` reads of the episode so far: the negative streak,
-        whether the door was crossed, which side of it the episode began on, and whether
-        the episode is still searching for its wall."""
-        return self.streak, self.crossed, self._side, self.searching
+    def episode_state(self) -> EpisodeState:
+        """What the next :meth:`step` reads of the episode so far."""
+        return EpisodeState(self.streak, self.crossed, self._side, self.searching)
 
     def restore_episode(self, streak: int, crossed: bool, side: float, searching: bool) -> None:
-        """Put back what :meth:`episode_state` gave (a resumed run's episode)."""
+        """Put back what :meth:`episode_state` gave: a resumed run's episode, or an
+        episode that goes on from a pose earlier in its own record."""
         self.streak, self.crossed, self._side = int(streak), bool(crossed), float(side)
         self.searching = bool(searching)
 

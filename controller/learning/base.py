@@ -39,7 +39,7 @@ from controller.learning.ttd import TTD
 from controller.names import Task
 from controller.perception.model import Perception, default_perception
 from controller.policy.file import PolicyFile, PolicyFileError, decode_array, encode_array
-from controller.tasks import DoorGeometry, Outcome, TaskMonitor
+from controller.tasks import DoorGeometry, EpisodeState, Outcome, TaskMonitor
 from drivers.base import TICK_S, Observation, Pose
 from sim.maps import MapSpec
 from sim.rng_state import rng_state_in, rng_state_out
@@ -63,6 +63,26 @@ class FailureRecord:
     robot_time_s: float
     run_ticks: int
     greedy: bool
+
+
+def _episode_out(e: EpisodeState | None) -> dict[str, Any] | None:
+    """An episode state as a run state holds it (None stays None)."""
+    if e is None:
+        return None
+    return {"streak": e.streak, "crossed": e.crossed, "side": e.side, "searching": e.searching}
+
+
+def _episodes_out(records: list[EpisodeState | None]) -> dict[str, Any] | None:
+    """An episode's per-observation monitor states (None: not all recorded)."""
+    known = [e for e in records if e is not None]
+    if len(known) < len(records):
+        return None
+    return {
+        "streak": ints_out([e.streak for e in known]),
+        "crossed": ints_out([int(e.crossed) for e in known]),
+        "side": floats_out([e.side for e in known]),
+        "searching": ints_out([int(e.searching) for e in known]),
+    }
 
 
 class LearnerBase:
@@ -130,8 +150,14 @@ class LearnerBase:
         self.ep_states: list[int] = []
         self.ep_rewards: list[float] = []
         self.ep_actions: list[int] = []
+        # The task monitor's episode state before each observation was scored (None:
+        # not recorded, in an episode resumed from a checkpoint that did not hold it).
+        self.ep_monitor: list[EpisodeState | None] = []
         self.prev: tuple[int, int] | None = None
         self.pending_pose: Pose | None = None
+        # The episode state the next episode starts in, when it starts at a pose of the
+        # episode just ended (None: a fresh episode).
+        self.pending_episode: EpisodeState | None = None
         #: Where the current greedy window began, and, once converged, where the
         #: convergence window began (so the policy can be driven from there again).
         self.window_pose: Pose | None = None
@@ -190,20 +216,29 @@ class LearnerBase:
         """End the episode here and ask for the robot at ``pose``.
 
         ``from_index`` is where ``pose`` lies in this episode's record, so a body that
-        cannot place can drive back along the recorded path.
+        cannot place can drive back along the recorded path; the next episode then goes
+        on from the task's episode state there (a local problem that starts past the door
+        line starts with the door crossed, as it was), not from a fresh one.
         """
         path: tuple[Pose, ...] = ()
+        self.pending_episode = None
         if from_index is not None:
             path = tuple(self.ep_poses[from_index:])
+            self.pending_episode = self.ep_monitor[from_index]
         self.pending_pose = pose
         self.prev = None
         self.ep_poses, self.ep_states, self.ep_rewards, self.ep_actions = [], [], [], []
+        self.ep_monitor = []
         return Relocate(pose=pose, path=path)
 
     def perceive(self, obs: Observation) -> tuple[int, Outcome]:
         """Score ``obs``, learn from the last move, and record it in the episode."""
         if not self.ep_poses:
             self.monitor.reset(self.pending_pose or obs.pose)
+            if self.pending_episode is not None:
+                self.monitor.restore_episode(*self.pending_episode)
+                self.pending_episode = None
+        self.ep_monitor.append(self.monitor.episode_state())
         s = self.perception.state(self._perceived(obs.sonar_m))
         out = self.monitor.step(obs)
         if self.prev is not None:
@@ -376,6 +411,32 @@ class LearnerBase:
             raise PolicyFileError(f"learner_state is incomplete or malformed ({exc})") from None
 
     # ----- run state: the episode in progress, for an exact resume ----------------------
+    def _restore_episode_records(
+        self, r: StateReader
+    ) -> tuple[EpisodeState | None, list[EpisodeState | None]]:
+        """The pending episode state and the episode's per-observation monitor states."""
+        n = len(self.ep_poses)
+        if r.raw.get("ep_monitor") is None:
+            # A checkpoint from before these records: an episode started at one of its
+            # poses begins fresh, as that run's would have.
+            return None, [None] * n
+        m = r.map("ep_monitor")
+        streak = m.ints("streak", 0, 1 << 31, n)
+        crossed = m.ints("crossed", 0, 2, n)
+        side = m.floats("side", n)
+        searching = m.ints("searching", 0, 2, n)
+        records: list[EpisodeState | None] = [
+            EpisodeState(k, bool(c), float(sd), bool(se))
+            for k, c, sd, se in zip(streak, crossed, side, searching, strict=True)
+        ]
+        pending = None
+        if r.raw.get("pending_episode") is not None:
+            p = r.map("pending_episode")
+            pending = EpisodeState(
+                p.integer("streak"), p.flag("crossed"), p.number("side"), p.flag("searching")
+            )
+        return pending, records
+
     def run_state(self) -> dict[str, Any]:
         """What the next tick reads that earlier ticks wrote, beyond :meth:`checkpoint`'s
         learnt state: the episode so far, the TTD buffer, the task monitor, the stage.
@@ -400,6 +461,8 @@ class LearnerBase:
             "prev_state": None if self.prev is None else self.prev[0],
             "prev_action": None if self.prev is None else self.prev[1],
             "pending_pose": pose_out(self.pending_pose),
+            "pending_episode": _episode_out(self.pending_episode),
+            "ep_monitor": _episodes_out(self.ep_monitor),
             "window_pose": pose_out(self.window_pose),
             "converged_from": pose_out(self.converged_from),
             "corners": self.corners.state(),
@@ -459,6 +522,7 @@ class LearnerBase:
         self.monitor.restore_episode(
             mon.integer("streak"), mon.flag("crossed"), mon.number("side"), mon.flag("searching")
         )
+        self.pending_episode, self.ep_monitor = self._restore_episode_records(r)
         t = r.map("ttd")
         m = self.settings.ttd.m
         self.ttd.restore_buffer(
