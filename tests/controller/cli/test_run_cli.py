@@ -158,14 +158,18 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     assert guarded["bumper_stops"] < unguarded["bumper_stops"]
 
 
+def _learn_on_the_twin(config: Path, task: str, out: Path) -> list[str]:
+    """``run --learn`` on the twin for 300 fast ticks, configured by ``config``."""
+    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
+    return [*argv, "--task", task, "--ticks", "300", "--out", str(out)]
+
+
 def test_learn_takes_turn_rates_from_the_config_and_refuses_bad_ones(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     config = tmp_path / "robot.toml"
     out = tmp_path / "out"
-    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
-    argv += ["--task", "wall-following"]
-    argv += ["--ticks", "300", "--out", str(out)]
+    argv = _learn_on_the_twin(config, "wall-following", out)
     config.write_text("[learn.settings]\nactions_deg_s = [-40.0, -20.0, 0.0, 20.0, 40.0]\n")
     assert main(argv) == 0
     pf = load_policy(out / "checkpoint.msgpack")
@@ -184,8 +188,7 @@ def test_learn_takes_the_cycle_from_the_config_and_refuses_a_bad_progress(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     config = tmp_path / "robot.toml"
-    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
-    argv += ["--task", "wall-following", "--ticks", "300", "--out", str(tmp_path / "out")]
+    argv = _learn_on_the_twin(config, "wall-following", tmp_path / "out")
     config.write_text("[learn.settings.cycle]\nadopt_at_progress = false\nprogress_m = 1\n")
     assert main(argv) == 0
     capsys.readouterr()
@@ -199,8 +202,7 @@ def test_learn_on_the_twin_takes_a_contact_margin_and_refuses_a_bad_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     config = tmp_path / "robot.toml"
-    argv = ["run", "--config", str(config), "--driver", "sim", "--learn", "--fast"]
-    argv += ["--task", "door-traversal", "--ticks", "300", "--out", str(tmp_path / "out")]
+    argv = _learn_on_the_twin(config, "door-traversal", tmp_path / "out")
     # A map without a door: one line, no traceback.
     config.write_text("[learn.settings.cycle]\ncontact_margin_m = 0.05\n")
     assert main(argv) == 2
