@@ -8,6 +8,7 @@ import math
 from typing import Any
 
 from controller.learning.api import (
+    DOOR_CONTACT_MARGIN_M,
     ActionsError,
     LearnerSettings,
     SettingsError,
@@ -62,8 +63,9 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         default=None,
         metavar="M",
         help="learning on the twin, its bumpers close M metres before the body touches, so "
-        "that a near miss is a contact (default: 0.04 for door traversal, 0 for wall "
-        "following; the drives that score a policy feel the body's own)",
+        f"that a near miss is a contact (default: {DOOR_CONTACT_MARGIN_M:g} for door "
+        "traversal, 0 for wall following; the drives that score a policy feel the body's "
+        "own)",
     )
     parser.add_argument(
         "--window-segment",

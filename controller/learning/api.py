@@ -25,6 +25,10 @@ from drivers.base import MAX_TURN_DEG_S, Observation, Pose
 from drivers.errors import NomadLearnError
 from sim.twin import check_bumper_margin
 
+#: Door traversal's learning twin: its bumpers close this far before the body touches
+#: (``CycleSettings.contact_margin_m``; docs/experiments/competence.md).
+DOOR_CONTACT_MARGIN_M = 0.04
+
 
 class SettingsError(NomadLearnError):
     """A learner setting that cannot be used."""
@@ -285,7 +289,8 @@ def default_settings(task: str) -> LearnerSettings:
         )
         s = dataclasses.replace(s, cycle=cycle)
     if task == "door-traversal":
-        s = dataclasses.replace(s, cycle=dataclasses.replace(s.cycle, contact_margin_m=0.04))
+        cycle = dataclasses.replace(s.cycle, contact_margin_m=DOOR_CONTACT_MARGIN_M)
+        s = dataclasses.replace(s, cycle=cycle)
     return s
 
 
