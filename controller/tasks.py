@@ -60,7 +60,7 @@ class TaskSettings:
         door_facing_deg: "not facing": bearing to the door centre beyond this. 45 deg
             rather than the widest reading, 90 (the door no longer ahead at all): learning
             takes a quarter less robot time, with as many runs touching the frame
-            (docs/experiments/competence.md#door-traversal).
+            (docs/experiments/door-frame.md#first-settings).
         door_beyond_m: success: this far past the door line after crossing it.
         search_ticks: wall following: ticks an episode that starts outside the band has to
             reach it before negative ticks count towards a failure (0: none, the streak

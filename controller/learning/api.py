@@ -26,7 +26,7 @@ from drivers.errors import NomadLearnError
 from sim.twin import check_bumper_margin
 
 #: Door traversal's learning twin: its bumpers close this far before the body touches
-#: (``CycleSettings.contact_margin_m``; docs/experiments/competence.md).
+#: (``CycleSettings.contact_margin_m``; docs/experiments/door-frame.md).
 DOOR_CONTACT_MARGIN_M = 0.04
 
 
@@ -220,7 +220,7 @@ class CycleSettings:
             learner, and for the convergence window. The policies learnt keep that
             clearance; their drives are scored with the body's own bumpers. 0.04 m for
             door traversal (:func:`default_settings`), 0 for wall following (both
-            measured: docs/experiments/competence.md, "A learning twin whose bumpers close
+            measured: docs/experiments/door-frame.md, "A learning twin whose bumpers close
             early"). A robot's bumpers are the robot's: learning on one, the margin is not
             applied (ours).
     """
