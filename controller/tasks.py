@@ -30,6 +30,11 @@ from drivers.errors import NomadLearnError
 #: than a 22 cm radius.
 ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
 
+#: Door traversal's turn rates: left, straight and right. Crossing a door from a few metres
+#: in front of it asks for no fine steering, and a table with a third of the actions is
+#: searched faster (docs/experiments/turn-rates.md, "Door traversal: three rates").
+DOOR_ACTIONS_DEG_S: tuple[float, ...] = (-20.0, 0.0, 20.0)
+
 # Sonars 11, 12, 13 look at 247.5, 270 and 292.5 deg: their cones (25 deg each) cover the
 # right-hand normal while the robot is within about 35 deg of parallel to the wall, and
 # the nearest echo in a cone that holds the normal is the perpendicular distance.
@@ -312,6 +317,11 @@ class TaskMonitor:
         episode that goes on from a pose earlier in its own record."""
         self.streak, self.crossed, self._side = int(streak), bool(crossed), float(side)
         self.searching = bool(searching)
+
+
+def task_actions(task: str) -> tuple[float, ...]:
+    """The turn rates a task's learner chooses among by default."""
+    return DOOR_ACTIONS_DEG_S if task == Task.DOOR_TRAVERSAL else ACTIONS_DEG_S
 
 
 def default_map(task: str) -> str:

@@ -18,6 +18,7 @@ from controller.learning.api import (
     default_settings,
     paper_settings,
 )
+from controller.tasks import DOOR_ACTIONS_DEG_S
 
 
 def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
@@ -107,7 +108,8 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         default=None,
         metavar="LIST",
         help="turn rates, a comma list of deg/s within +-60 such as --actions=-40,0,40 "
-        f"(default: nine from -40 to 40{kept})",
+        f"(default: nine from -40 to 40; door traversal three, "
+        f"{', '.join(f'{a:g}' for a in DOOR_ACTIONS_DEG_S)}{kept})",
     )
 
 

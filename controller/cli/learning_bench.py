@@ -28,7 +28,6 @@ from controller.cli.bench_flags import BenchInputs, bench_inputs, bench_specs
 from controller.cli.bench_progress import fmt_minutes
 from controller.cli.bench_runner import BenchRuns, run_bench
 from controller.cli.bench_runs import RunSpec, run_row
-from controller.learning.api import LearnerSettings
 from controller.names import Method, Task
 from controller.runtime.evaluation import BAR_CLEAN, room_stats
 
@@ -425,7 +424,7 @@ def learning_result(
     failed = sum(r.get("failed", False) for rs in by_method.values() for r in rs)
     result: dict[str, Any] = {
         **bench_header(args, inputs, runs, failed),
-        "actions_deg_s": list(inputs.actions or LearnerSettings().actions_deg_s),
+        "actions_deg_s": list(settings.actions_deg_s),
         "window_segment_ticks": int(args.window_segment or 0),
         "extend_pins": settings.cycle.extend_pins,
         "adopt_at_progress": settings.cycle.adopt_at_progress,

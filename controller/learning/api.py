@@ -20,7 +20,7 @@ from controller.learning.ga import GASettings
 from controller.learning.markov import MarkovSettings
 from controller.learning.ttd import TTDSettings
 from controller.policy.file import PolicyFile
-from controller.tasks import ACTIONS_DEG_S, TaskSettings
+from controller.tasks import ACTIONS_DEG_S, TaskSettings, task_actions
 from drivers.base import MAX_TURN_DEG_S, Observation, Pose
 from drivers.errors import NomadLearnError
 from sim.twin import check_bumper_margin
@@ -261,7 +261,7 @@ class LearnerSettings:
         fill_unmet: a policy file gives states never met the action of the nearest
             met state instead of the argmax of their initial random Q-values.
         actions_deg_s: the turn rates the learner chooses from (docs/method.md: nine, -40 to
-            +40 deg/s).
+            +40 deg/s; door traversal's default, :func:`default_settings`, three).
     """
 
     ttd: TTDSettings = field(default_factory=TTDSettings)
@@ -280,9 +280,9 @@ def default_settings(task: str) -> LearnerSettings:
     (``CycleSettings.extend_pins``) and a solution adopted 0.5 m past its problem
     (``adopt_at_progress``, ``progress_m``), which door traversal does not take; for door
     traversal a learning twin whose bumpers close 4 cm before the body touches
-    (``contact_margin_m``), which wall following does not take (all measured:
-    docs/experiments/)."""
-    s = LearnerSettings()
+    (``contact_margin_m``), which wall following does not take, and the task's own turn
+    rates (:func:`controller.tasks.task_actions`; all measured: docs/experiments/)."""
+    s = dataclasses.replace(LearnerSettings(), actions_deg_s=task_actions(task))
     if task == "wall-following":
         cycle = dataclasses.replace(
             s.cycle, extend_pins=True, adopt_at_progress=True, progress_m=0.5
@@ -300,9 +300,8 @@ def paper_settings(task: str) -> LearnerSettings:
     a local problem is solved only by a chromosome lasting ``max_fitness`` ticks, a
     chromosome holds every state the steady vector keeps, the window is one stretch, and a
     contact is the body's own (``contact_margin_m`` 0, as in :class:`LearnerSettings`).
-    Where the paper is silent the defaults stay (docs/method.md)."""
-    del task  # the same reading for both tasks
-    s = LearnerSettings()
+    Where the paper is silent the defaults stay (docs/method.md): the task's turn rates."""
+    s = dataclasses.replace(LearnerSettings(), actions_deg_s=task_actions(task))
     cycle = dataclasses.replace(
         s.cycle,
         imprint=False,

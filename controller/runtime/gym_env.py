@@ -8,7 +8,8 @@ robot-minutes, the paper's convergence window):
 - ``nomad-learn/DoorTraversal-v0``: cross the door of map ``door`` from the starts in
   front of it, between its posts.
 
-Actions are ``Discrete(9)``: the learner's turn rates, -40 to +40 deg/s. The
+Actions are the task's turn rates (:func:`~controller.tasks.task_actions`): ``Discrete(9)``,
+-40 to +40 deg/s, for wall following and ``Discrete(3)`` for door traversal. The
 observation is a float32 vector of 17: ``0.15 / range`` for each of the 16 sonars (near
 readings get the resolution, 1.0 at the blanking distance) and 1.0 if a bumper is closed.
 
@@ -38,7 +39,7 @@ from controller.learning.ttd import TTDSettings
 from controller.names import TASKS, Task
 from controller.runtime.evaluation import door_of
 from controller.runtime.step import Command, Move, Place, TickStep
-from controller.tasks import ACTIONS_DEG_S, TaskMonitor, TaskSettings, default_map
+from controller.tasks import TaskMonitor, TaskSettings, default_map, task_actions
 from drivers.base import N_SONARS, SONAR_MIN_M, Observation, Pose
 from sim.driver import SimDriver
 from sim.maps import MapSpec, load_map
@@ -104,7 +105,8 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
         self.noise = noise
         self.rules = rules or TaskSettings()
         self.failure_reward = TTDSettings(gamma=gamma).terminal_failure_value
-        self.action_space = spaces.Discrete(len(ACTIONS_DEG_S))
+        self.actions = task_actions(task)
+        self.action_space = spaces.Discrete(len(self.actions))
         self.observation_space = spaces.Box(0.0, 1.0, shape=(N_SONARS + 1,), dtype=np.float32)
         self.driver: SimDriver | None = None
         self._action = _Action()
@@ -147,7 +149,7 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         assert self._obs is not None
-        self._action.turn_deg_s = ACTIONS_DEG_S[int(action)]
+        self._action.turn_deg_s = self.actions[int(action)]
         result = self._step.tick(self._obs, self._action, self._ticks)
         if result.fault is not None:
             raise result.fault

@@ -22,6 +22,7 @@ from sim.maps import load_map
 from .stop_and_resume import stop_and_resume
 
 TASK = "door-traversal"
+STRAIGHT = default_settings(TASK).actions_deg_s.index(0.0)
 
 
 def _obs(x: float, y: float, heading: float) -> Observation:
@@ -46,7 +47,7 @@ def _through_the_door(learner: LearnerBase) -> int:
     for k in range(25):
         _, out = learner.perceive(_obs(3.0, 2.62 + 0.06 * k, north))
         assert out.reward == 0.0
-        learner.command(0, 4)
+        learner.command(0, STRAIGHT)
     past = next(i for i, p in enumerate(learner.ep_poses) if p.y > 3.6)
     assert learner.monitor.crossed
     return past
@@ -63,7 +64,7 @@ def test_a_start_past_the_door_line_keeps_the_door_crossed() -> None:
     assert learner.monitor.crossed and out.reward == 0.0
     # The side the episode began on is kept: 1 m past the line is still a success.
     for k in range(20):
-        learner.command(0, 4)
+        learner.command(0, STRAIGHT)
         _, out = learner.perceive(_obs(3.0, start.y + 0.06 * (k + 1), math.pi / 2))
         if out.succeeded:
             break

@@ -11,16 +11,20 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import controller.runtime.gym_env  # noqa: F401 - registers the environments
-from controller.runtime.gym_env import ACTIONS_DEG_S, NomadEnv
+from controller.runtime.gym_env import NomadEnv
+from controller.tasks import ACTIONS_DEG_S, DOOR_ACTIONS_DEG_S
 
 IDS = ["nomad-learn/WallFollowing-v0", "nomad-learn/DoorTraversal-v0"]
 
 
-@pytest.mark.parametrize("env_id", IDS)
-def test_check_env_passes(env_id: str) -> None:
+@pytest.mark.parametrize(
+    ("env_id", "rates"), [(IDS[0], ACTIONS_DEG_S), (IDS[1], DOOR_ACTIONS_DEG_S)]
+)
+def test_check_env_passes(env_id: str, rates: tuple[float, ...]) -> None:
     env = gymnasium.make(env_id)
     check_env(env.unwrapped, skip_render_check=True)
-    assert env.action_space == gymnasium.spaces.Discrete(9)
+    assert env.action_space == gymnasium.spaces.Discrete(len(rates))
+    assert env.unwrapped.actions == rates  # the task's learner's own rates
     assert env.observation_space.shape == (17,)
 
 
@@ -75,8 +79,9 @@ def test_wall_following_drifting_away_fails_after_five_negatives() -> None:
 def test_door_traversal_straight_through_the_door_succeeds() -> None:
     env = NomadEnv(task="door-traversal", noise=False)
     env.reset(seed=0, options={"start": (3.0, 2.0, 90.0)})
+    straight = env.actions.index(0.0)
     for _ in range(60):
-        _, r, term, _trunc, info = env.step(4)
+        _, r, term, _trunc, info = env.step(straight)
         assert r == 0.0
         if term:
             break
@@ -87,7 +92,7 @@ def test_door_traversal_straight_through_the_door_succeeds() -> None:
 def test_door_traversal_turning_away_is_negative() -> None:
     env = NomadEnv(task="door-traversal", noise=False)
     env.reset(seed=0, options={"start": (3.0, 2.0, 200.0)})  # door 110 deg to the right
-    _, r, _, _, _ = env.step(4)
+    _, r, _, _, _ = env.step(env.actions.index(0.0))
     assert r == -1.0
 
 
@@ -110,10 +115,10 @@ def test_a_crossing_beside_the_posts_is_no_success(tmp_path: Path) -> None:
     }
     path = tmp_path / "open-door.json"
     path.write_text(json.dumps(room))
-    straight = int(np.flatnonzero(np.asarray(ACTIONS_DEG_S) == 0.0)[0])
     outcomes = []
     for start in room["starts"]:
         env = NomadEnv(task="door-traversal", map_name=str(path), noise=False)
+        straight = env.actions.index(0.0)
         env.reset(seed=0, options={"start": start})
         for _ in range(60):
             _, _, term, _, info = env.step(straight)

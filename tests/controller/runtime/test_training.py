@@ -22,7 +22,7 @@ from controller.perception.model import Perception
 from controller.policy.file import CHECKPOINT, PolicyFile, load_policy, policy_to_bytes
 from controller.runtime.evaluation import evaluate_policy, redrive_policy
 from controller.runtime.training import run_learning
-from controller.tasks import ACTIONS_DEG_S
+from controller.tasks import ACTIONS_DEG_S, DOOR_ACTIONS_DEG_S
 from drivers.base import ROBOT_RADIUS_M, Pose
 from sim.driver import SimDriver
 from sim.maps import MapSpec, load_map
@@ -91,6 +91,12 @@ def test_door_traversal_learns_with_a_contact_margin_and_the_paper_reading_witho
     assert main([*bench, "--quiet"]) == 0
     assert json.loads(out.read_text())["contact_margin_m"] == 0.04
     assert "bumpers close 4 cm before the body touches" in md.read_text()
+    # Door traversal's own turn rates, in the settings, the paper's reading and the record.
+    for settings in (default_settings, paper_settings):
+        assert settings("door-traversal").actions_deg_s == DOOR_ACTIONS_DEG_S
+        assert settings("wall-following").actions_deg_s == ACTIONS_DEG_S
+    assert json.loads(out.read_text())["actions_deg_s"] == list(DOOR_ACTIONS_DEG_S)
+    assert "turn rates -20, 0, 20 deg/s" in md.read_text()
     # The body's own bumpers, side by side: --contact-margin 0.
     assert main([*bench, "--contact-margin", "0", "--quiet"]) == 0
     assert json.loads(out.read_text())["contact_margin_m"] == 0.0
