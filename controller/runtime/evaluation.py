@@ -81,11 +81,19 @@ def next_start(map_spec: MapSpec) -> Callable[[TaskScore], Pose]:
     return restart
 
 
-def policy_guard(pf: PolicyFile, settings: GuardSettings | None) -> CollisionGuard | None:
-    """The collision guard for ``pf``: its own turn rates, its task's wall side."""
+def policy_guard(
+    pf: PolicyFile, settings: GuardSettings | None, door: DoorGeometry | None = None
+) -> CollisionGuard | None:
+    """The collision guard for ``pf``: its own turn rates, its task's wall side, and for a
+    door policy, turns in place towards the ``door``'s centre."""
     if settings is None:
         return None
-    return CollisionGuard(pf.actions_deg_s, settings, wall_side=followed_wall_side(pf.task))
+    return CollisionGuard(
+        pf.actions_deg_s,
+        settings,
+        wall_side=followed_wall_side(pf.task),
+        face=door.centre if door is not None else None,
+    )
 
 
 def policy_search(pf: PolicyFile, settings: WallSearchSettings | None) -> WallSearch | None:
@@ -120,7 +128,7 @@ def policy_step(
     score.reset(start)
     return TickStep(
         can_place=can_place,
-        guard=policy_guard(pf, guard),
+        guard=policy_guard(pf, guard, score.monitor.door),
         search=policy_search(pf, search),
         backoff=BackOffSettings() if backoff else None,
         stuck_after_ticks=None,

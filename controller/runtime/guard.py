@@ -164,6 +164,11 @@ class CollisionGuard:
         wall_side: the side the policy keeps its wall on (``"right"`` or ``"left"``,
             :func:`controller.tasks.followed_wall_side`): a turn in place goes the
             other way. None: away from the nearer echoes.
+        face: a point in the odometry frame a turn in place turns towards, the shorter
+            way, instead of the rule of ``wall_side``: for door traversal, the door's
+            centre (:func:`controller.runtime.evaluation.policy_guard`). A door policy does
+            not see the door: turned away from it, it drives the room and does not come
+            back (docs/experiments/turn-rates.md).
     """
 
     def __init__(
@@ -173,11 +178,13 @@ class CollisionGuard:
         *,
         speed_m_s: float = LINEAR_SPEED_M_S,
         wall_side: str | None = None,
+        face: tuple[float, float] | None = None,
     ) -> None:
         if wall_side not in (None, "right", "left"):
             raise ValueError(f"guard wall side {wall_side!r}: expected 'right', 'left' or None")
         self.settings = settings or GuardSettings()
         self.wall_side = wall_side
+        self.face = face
         self.turns = np.ascontiguousarray(turns_deg_s, dtype=np.float64)
         self.speed_m_s = speed_m_s
         self._arcs = arc_positions(self.turns, self.settings.horizon_ticks, speed_m_s)
@@ -280,7 +287,13 @@ class CollisionGuard:
             # sides. A wall follower turns away from its wall's side (left, for a wall
             # on the right): turned the other way, the wall would end up on the side
             # its states do not look at, and the policy, facing open floor, loses it.
+            # A door policy turns towards its door, which its states do not see either.
             # Else away from the nearest echo: left, for one on the right or on the axis.
-            left = self.wall_side == "right" if self.wall_side is not None else nearest_right
+            if self.face is not None:
+                pose = obs.pose
+                bearing = math.atan2(self.face[1] - pose.y, self.face[0] - pose.x)
+                left = math.sin(bearing - pose.heading) >= 0.0
+            else:
+                left = self.wall_side == "right" if self.wall_side is not None else nearest_right
             self._spin = self.settings.turn_deg_s if left else -self.settings.turn_deg_s
         return self._spin, 0.0

@@ -44,7 +44,7 @@ from controller.names import ONLINE_METHODS, TASKS, Task
 from controller.policy.file import CHECKPOINT, PolicyFile, load_policy, policy_to_bytes, save_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.clock import Clock, FastClock, RealClock
-from controller.runtime.evaluation import policy_guard, policy_step
+from controller.runtime.evaluation import door_of, policy_guard, policy_step
 from controller.runtime.guard import CollisionGuard, GuardSettings
 from controller.runtime.loop import (
     CheckpointWriter,
@@ -424,8 +424,10 @@ def _make_step(config: Config, driver: Driver, brain: Any) -> TickStep:
 
 
 def run_guard(config: Config, pf: PolicyFile) -> CollisionGuard | None:
-    """The collision guard ``run`` gives the policy ``pf`` (None with ``[robot] guard = false``)."""
-    return policy_guard(pf, GuardSettings() if config.robot.guard else None)
+    """The collision guard ``run`` gives the policy ``pf`` (None with ``[robot] guard = false``),
+    as :func:`_make_step` does: for a door policy, turning in place towards the map's door."""
+    door = door_of(pf.task, _map_spec(config))
+    return policy_guard(pf, GuardSettings() if config.robot.guard else None, door)
 
 
 def _task_of(config: Config, brain: Any) -> str:

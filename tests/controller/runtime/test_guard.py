@@ -16,6 +16,7 @@ from controller.learning.api import ACTIONS_DEG_S
 from controller.policy.file import policy_from_bytes
 from controller.runtime.brain import LearnerBrain
 from controller.runtime.clock import FastClock
+from controller.runtime.evaluation import policy_step
 from controller.runtime.guard import (
     _CONE_OFFSETS,
     _FLOOR_M,
@@ -27,9 +28,10 @@ from controller.runtime.guard import (
     echo_points,
 )
 from controller.runtime.loop import ControlLoop, TickRecord
-from controller.tasks import followed_wall_side
+from controller.tasks import DoorGeometry, followed_wall_side
 from drivers.base import LINEAR_SPEED_M_S, TICK_S, Observation, Pose
 from sim.driver import SimDriver
+from sim.maps import load_map
 
 from ..fakes import ConstantPolicy, perception_model, turning_policy
 
@@ -126,13 +128,48 @@ def test_a_wall_follower_turns_in_place_away_from_its_wall_side() -> None:
 
 def test_the_run_command_guards_a_policy_by_its_own_task_and_turn_rates() -> None:
     actions = (-40.0, 0.0, 40.0)
-    for task, side in (("wall-following", "right"), ("door-traversal", None)):
+    door = load_map("door").door
+    assert door is not None
+    for task, side, face, map_name in (
+        ("wall-following", "right", None, "training"),
+        (
+            "door-traversal",
+            None,
+            ((door.a[0] + door.b[0]) / 2, (door.a[1] + door.b[1]) / 2),
+            "door",
+        ),
+    ):
         pf = policy_from_bytes(turning_policy(perception_model(), 0.0, actions, task))
-        guard = run_guard(parse_config("", source="x"), pf)
+        guard = run_guard(parse_config(f'[sim]\nmap = "{map_name}"\n', source="x"), pf)
         assert guard is not None and guard.wall_side == side
         assert list(guard.turns) == list(actions)
-    off = parse_config("[robot]\nguard = false\n", source="x")
+        assert guard.face == face  # a door policy's guard turns in place towards its door
+    off = parse_config('[robot]\nguard = false\n[sim]\nmap = "door"\n', source="x")
     assert run_guard(off, pf) is None
+
+
+def test_a_guard_given_a_point_turns_in_place_towards_it() -> None:
+    # The wall across the front of the side rules' tests, nearer on the left: those rules
+    # turn right (no side) or left (a wall on the right). A point to face decides instead, the
+    # shorter way round, whichever side is nearer and whatever the wall side.
+    blocked = _obs({15: 0.25, 0: 0.22, 1: 0.18, 2: 0.18})
+    for side in (None, "right"):
+        for point, sign in (((0.0, 2.0), 1.0), ((0.0, -2.0), -1.0), ((-2.0, 0.1), 1.0)):
+            guard = CollisionGuard(ACTIONS_DEG_S, WIDE, wall_side=side, face=point)
+            turn, speed = guard.check(blocked, 0.0)
+            assert speed == 0.0 and turn * sign > 0.0, (side, point)
+    # The turn holds while no arc clears, as for the side rules.
+    guard = CollisionGuard(ACTIONS_DEG_S, WIDE, face=(0.0, -2.0))
+    first = guard.check(blocked, 0.0)
+    assert guard.check(_obs({15: 0.18, 14: 0.18, 0: 0.22, 1: 0.25}), 0.0) == first
+    # The drives that score a door policy (evaluate, the benches, run) face its door.
+    door_map = load_map("door")
+    pf = policy_from_bytes(
+        turning_policy(perception_model(), 0.0, (-20.0, 0.0, 20.0), "door-traversal")
+    )
+    step = policy_step(pf, door_map, start=ORIGIN, can_place=True, guard=GuardSettings())
+    assert step.guard is not None and door_map.door is not None
+    assert step.guard.face == DoorGeometry(door_map.door.a, door_map.door.b).centre
 
 
 def test_an_edge_lost_inside_the_blanking_distance_is_remembered() -> None:
