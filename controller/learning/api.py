@@ -29,6 +29,13 @@ from sim.twin import check_bumper_margin
 #: (``CycleSettings.contact_margin_m``; docs/experiments/door-frame.md).
 DOOR_CONTACT_MARGIN_M = 0.04
 
+#: Door traversal: a window that begins within the first 20 robot-minutes of a run must hold
+#: twice as long (``CycleSettings.early_until_ticks``, ``early_converge_ticks``): a policy
+#: that passes 2,000 ticks that early has often been lucky
+#: (docs/experiments/door-frame.md, "A longer window for an early one").
+DOOR_EARLY_UNTIL_TICKS = 4000
+DOOR_EARLY_CONVERGE_TICKS = 4000
+
 
 class SettingsError(NomadLearnError):
     """A learner setting that cannot be used."""
@@ -223,6 +230,15 @@ class CycleSettings:
             measured: docs/experiments/door-frame.md, "A learning twin whose bumpers close
             early"). A robot's bumpers are the robot's: learning on one, the margin is not
             applied (ours).
+        early_until_ticks: a greedy window that begins before this many ticks of the run
+            have passed must hold ``early_converge_ticks`` clean ticks, not
+            ``converge_ticks``, to converge (0: every window is ``converge_ticks``, the
+            paper's). A run's first windows come from a policy that has met few failures,
+            and a policy that fails one door episode in thirty still passes 2,000 ticks a
+            third of the time. 4,000 ticks for windows begun in the first 20 robot-minutes
+            for door traversal (:func:`default_settings`; ours, measured:
+            docs/experiments/door-frame.md).
+        early_converge_ticks: the clean ticks an early window must hold.
     """
 
     converge_ticks: int = 2000
@@ -244,6 +260,14 @@ class CycleSettings:
     window_corners_deg: float = 0.0
     perception_noise: float = 0.0
     contact_margin_m: float = 0.0
+    early_until_ticks: int = 0
+    early_converge_ticks: int = 4000
+
+    def window_ticks(self, window_start_tick: int) -> int:
+        """The clean ticks a greedy window begun at ``window_start_tick`` must hold."""
+        if window_start_tick < self.early_until_ticks:
+            return max(self.converge_ticks, self.early_converge_ticks)
+        return self.converge_ticks
 
 
 @dataclass(frozen=True)
@@ -280,7 +304,8 @@ def default_settings(task: str) -> LearnerSettings:
     (``CycleSettings.extend_pins``) and a solution adopted 0.5 m past its problem
     (``adopt_at_progress``, ``progress_m``), which door traversal does not take; for door
     traversal a learning twin whose bumpers close 4 cm before the body touches
-    (``contact_margin_m``), which wall following does not take, and the task's own turn
+    (``contact_margin_m``) and a window begun in a run's first 20 minutes twice as long
+    (``early_until_ticks``), which wall following does not take, and the task's own turn
     rates (:func:`controller.tasks.task_actions`; all measured: docs/experiments/)."""
     s = dataclasses.replace(LearnerSettings(), actions_deg_s=task_actions(task))
     if task == "wall-following":
@@ -289,7 +314,12 @@ def default_settings(task: str) -> LearnerSettings:
         )
         s = dataclasses.replace(s, cycle=cycle)
     if task == "door-traversal":
-        cycle = dataclasses.replace(s.cycle, contact_margin_m=DOOR_CONTACT_MARGIN_M)
+        cycle = dataclasses.replace(
+            s.cycle,
+            contact_margin_m=DOOR_CONTACT_MARGIN_M,
+            early_until_ticks=DOOR_EARLY_UNTIL_TICKS,
+            early_converge_ticks=DOOR_EARLY_CONVERGE_TICKS,
+        )
         s = dataclasses.replace(s, cycle=cycle)
     return s
 

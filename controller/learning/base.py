@@ -182,6 +182,11 @@ class LearnerBase:
         """Robot time so far: control ticks and retrace ticks at 300 ms."""
         return (self.ticks + self.retrace_ticks) * TICK_S
 
+    def window_ticks(self, window_start_s: float) -> int:
+        """The clean ticks a greedy window begun at robot time ``window_start_s`` must
+        hold to converge (:meth:`CycleSettings.window_ticks`)."""
+        return self.settings.cycle.window_ticks(round(window_start_s / TICK_S))
+
     @property
     def capped(self) -> bool:
         """The run has used its robot-time budget without converging."""

@@ -1,7 +1,8 @@
 """The RL + GA + dynamic states learner: the paper's three-stage cycle.
 
 a) **Looking for a new starting position** (``greedy``): the greedy policy of Q drives
-   while TTD keeps learning. ``converge_ticks`` ticks without a failure is convergence.
+   while TTD keeps learning. ``converge_ticks`` ticks without a failure is convergence
+   (``early_converge_ticks`` for a window begun in the run's first ``early_until_ticks``).
    On a failure, the pose ``k_back`` ticks before the first negative reinforcement of
    the failure (moved back until the robot had ``clean_before_start`` clean ticks, so it
    still had the wall) becomes the starting position; if the greedy policy ran ``M``
@@ -478,7 +479,7 @@ class RLGALearner(LearnerBase):
             self.corners.step(self.window_start_s, obs.pose.heading)
             if (
                 not self.converged
-                and self.clean_run >= self.settings.cycle.converge_ticks
+                and self.clean_run >= self.window_ticks(self.window_start_s)
                 and self.corners.certified
             ):
                 self.mark_converged(self.window_start_s)

@@ -3,7 +3,8 @@
 The robot explores with actions drawn from ``exp(Q / T)``; every ``trial_every``
 learning ticks it runs a greedy trial (TTD keeps learning, its ticks are robot time)
 from a start pose of the map. A trial of ``converge_ticks`` ticks without a failure is
-convergence; ``learning_time_s`` is the robot time when that trial began. After a
+convergence (of ``early_converge_ticks`` for a trial begun in the run's first
+``early_until_ticks``); ``learning_time_s`` is the robot time when that trial began. After a
 failure the robot is put back at a start pose.
 """
 
@@ -42,7 +43,7 @@ class TTDLearner(LearnerBase):
             self.corners.step(self._trial_start_s, obs.pose.heading)
             if (
                 not self.converged
-                and self.clean_run >= self.settings.cycle.converge_ticks
+                and self.clean_run >= self.window_ticks(self._trial_start_s)
                 and self.corners.certified
             ):
                 self.mark_converged(self._trial_start_s)

@@ -360,7 +360,7 @@ def run_learning(
         seed=seed,
         converged=learner.converged,
         learning_time_s=lt,
-        detected_time_s=None if lt is None else lt + base.cycle.converge_ticks * TICK_S,
+        detected_time_s=None if lt is None else lt + learner.window_ticks(lt) * TICK_S,
         ticks=learner.ticks,
         robot_time_s=learner.robot_time_s,
         generations=learner.generation,

@@ -323,6 +323,42 @@ def test_convergence_records_where_its_window_began(small_perception: Perception
         assert len(learner.ep_poses) == 41
 
 
+def test_a_window_begun_early_must_hold_longer(small_perception: Perception) -> None:
+    spec = load_map("training")
+    cycle = LearnerSettings().cycle
+    assert cycle.window_ticks(0) == cycle.window_ticks(10**6) == cycle.converge_ticks
+    early = dataclasses.replace(cycle, early_until_ticks=100, early_converge_ticks=3000)
+    assert (early.window_ticks(99), early.window_ticks(100)) == (3000, cycle.converge_ticks)
+    # Every window of these runs begins early: each converges on a window twice as long.
+    settings = with_cycle(converge_ticks=40, early_until_ticks=10**6, early_converge_ticks=80)
+    for method in ("rlga", "ttd"):
+        learner = make_learner(
+            "wall-following", method, 2, spec, settings, perception=small_perception
+        )
+        assert isinstance(learner, LearnerBase)
+        drv = SimDriver(spec, seed=2)
+        drv.place_sync(learner.random_start())
+        for _ in range(40_000):
+            d = learner.act(drv.observe_sync())
+            if learner.converged:
+                break
+            if isinstance(d, Relocate):
+                drv.place_sync(d.pose)
+            else:
+                drv.command_sync(d)
+        assert learner.converged, method
+        assert len(learner.ep_poses) == 81
+
+
+def test_door_traversal_demands_more_of_an_early_window() -> None:
+    door, wall = default_settings("door-traversal").cycle, default_settings("wall-following").cycle
+    assert (door.early_until_ticks, door.early_converge_ticks) == (4000, 4000)
+    assert door.window_ticks(3999) == 4000 and door.window_ticks(4000) == 2000
+    assert wall.early_until_ticks == 0 and wall.window_ticks(0) == 2000
+    for task in ("wall-following", "door-traversal"):
+        assert paper_settings(task).cycle.window_ticks(0) == 2000
+
+
 def test_bench_learns_in_the_map_it_is_given(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
