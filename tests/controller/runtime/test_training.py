@@ -296,6 +296,21 @@ def test_redrive_counts_the_windows_a_policy_passes_again(
     assert again == into
 
 
+def drive_until_converged(learner: LearnerBase, spec: MapSpec, max_ticks: int) -> None:
+    """Feed ``learner`` the twin (seed 2) from a random start until it converges, or for
+    ``max_ticks``."""
+    drv = SimDriver(spec, seed=2)
+    drv.place_sync(learner.random_start())
+    for _ in range(max_ticks):
+        d = learner.act(drv.observe_sync())
+        if learner.converged:
+            return
+        if isinstance(d, Relocate):
+            drv.place_sync(d.pose)
+        else:
+            drv.command_sync(d)
+
+
 def test_convergence_records_where_its_window_began(small_perception: Perception) -> None:
     spec = load_map("training")
     settings = with_cycle(converge_ticks=40)
@@ -304,16 +319,7 @@ def test_convergence_records_where_its_window_began(small_perception: Perception
             "wall-following", method, 2, spec, settings, perception=small_perception
         )
         assert isinstance(learner, LearnerBase)
-        drv = SimDriver(spec, seed=2)
-        drv.place_sync(learner.random_start())
-        for _ in range(20_000):
-            d = learner.act(drv.observe_sync())
-            if learner.converged:
-                break
-            if isinstance(d, Relocate):
-                drv.place_sync(d.pose)
-            else:
-                drv.command_sync(d)
+        drive_until_converged(learner, spec, 20_000)
         assert learner.converged, method
         start = learner.converged_from
         assert start is not None
@@ -336,16 +342,7 @@ def test_a_window_begun_early_must_hold_longer(small_perception: Perception) -> 
             "wall-following", method, 2, spec, settings, perception=small_perception
         )
         assert isinstance(learner, LearnerBase)
-        drv = SimDriver(spec, seed=2)
-        drv.place_sync(learner.random_start())
-        for _ in range(40_000):
-            d = learner.act(drv.observe_sync())
-            if learner.converged:
-                break
-            if isinstance(d, Relocate):
-                drv.place_sync(d.pose)
-            else:
-                drv.command_sync(d)
+        drive_until_converged(learner, spec, 40_000)
         assert learner.converged, method
         assert len(learner.ep_poses) == 81
 
