@@ -296,31 +296,31 @@ def test_redrive_counts_the_windows_a_policy_passes_again(
     assert again == into
 
 
-def drive_until_converged(learner: LearnerBase, spec: MapSpec, max_ticks: int) -> None:
-    """Feed ``learner`` the twin (seed 2) from a random start until it converges, or for
-    ``max_ticks``."""
+def converged_learner(
+    method: str, settings: LearnerSettings, perception: Perception, max_ticks: int
+) -> LearnerBase:
+    """A wall-following learner (seed 2) fed the twin from a random start of `training`
+    until it converges; fails if it has not within ``max_ticks``."""
+    spec = load_map("training")
+    learner = make_learner("wall-following", method, 2, spec, settings, perception=perception)
+    assert isinstance(learner, LearnerBase)
     drv = SimDriver(spec, seed=2)
     drv.place_sync(learner.random_start())
     for _ in range(max_ticks):
         d = learner.act(drv.observe_sync())
         if learner.converged:
-            return
+            return learner
         if isinstance(d, Relocate):
             drv.place_sync(d.pose)
         else:
             drv.command_sync(d)
+    raise AssertionError(f"{method} did not converge in {max_ticks} ticks")
 
 
 def test_convergence_records_where_its_window_began(small_perception: Perception) -> None:
-    spec = load_map("training")
     settings = with_cycle(converge_ticks=40)
     for method in ("rlga", "ttd"):
-        learner = make_learner(
-            "wall-following", method, 2, spec, settings, perception=small_perception
-        )
-        assert isinstance(learner, LearnerBase)
-        drive_until_converged(learner, spec, 20_000)
-        assert learner.converged, method
+        learner = converged_learner(method, settings, small_perception, 20_000)
         start = learner.converged_from
         assert start is not None
         # The window is the current greedy episode: it began where the robot was put.
@@ -330,7 +330,6 @@ def test_convergence_records_where_its_window_began(small_perception: Perception
 
 
 def test_a_window_begun_early_must_hold_longer(small_perception: Perception) -> None:
-    spec = load_map("training")
     cycle = LearnerSettings().cycle
     assert cycle.window_ticks(0) == cycle.window_ticks(10**6) == cycle.converge_ticks
     early = dataclasses.replace(cycle, early_until_ticks=100, early_converge_ticks=3000)
@@ -338,13 +337,8 @@ def test_a_window_begun_early_must_hold_longer(small_perception: Perception) -> 
     # Every window of these runs begins early: each converges on a window twice as long.
     settings = with_cycle(converge_ticks=40, early_until_ticks=10**6, early_converge_ticks=80)
     for method in ("rlga", "ttd"):
-        learner = make_learner(
-            "wall-following", method, 2, spec, settings, perception=small_perception
-        )
-        assert isinstance(learner, LearnerBase)
-        drive_until_converged(learner, spec, 40_000)
-        assert learner.converged, method
-        assert len(learner.ep_poses) == 81
+        learner = converged_learner(method, settings, small_perception, 40_000)
+        assert len(learner.ep_poses) == 81, method
 
 
 def test_door_traversal_demands_more_of_an_early_window() -> None:
