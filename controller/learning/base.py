@@ -284,15 +284,15 @@ class LearnerBase:
         """Flush TTD for an episode cut short (time limit, relocation) in state ``s``."""
         self.ttd.end_episode("cut", s)
 
-    def window_moves_now(self, s: int) -> Relocate | None:
-        """Put the greedy window at a random start, every ``window_segment_ticks`` clean
-        ticks, or every 500 once a window that must take both corners has its ticks
-        without them (see :class:`~controller.learning.api.CycleSettings`); None
-        otherwise."""
+    def window_moves_now(self, s: int, window_start_s: float) -> Relocate | None:
+        """Put the greedy window begun at ``window_start_s`` at a random start, every
+        ``window_segment_ticks`` clean ticks, or every 500 once a window that must take
+        both corners has its ticks (:meth:`window_ticks`) without them (see
+        :class:`~controller.learning.api.CycleSettings`); None otherwise."""
         if self.converged or self.clean_run == 0:
             return None
         n = self.settings.cycle.window_segment_ticks
-        beyond = self.clean_run - self.settings.cycle.converge_ticks
+        beyond = self.clean_run - self.window_ticks(window_start_s)
         segment = n > 0 and self.clean_run % n == 0
         corners = not self.corners.certified and beyond >= 0 and beyond % MOVE_EVERY_TICKS == 0
         if not (segment or corners):

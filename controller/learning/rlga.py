@@ -483,7 +483,7 @@ class RLGALearner(LearnerBase):
                 and self.corners.certified
             ):
                 self.mark_converged(self.window_start_s)
-            moved = self.window_moves_now(s)
+            moved = self.window_moves_now(s, self.window_start_s)
             if moved is not None:
                 return moved
             self.clean_run += 1

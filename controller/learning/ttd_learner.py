@@ -47,7 +47,7 @@ class TTDLearner(LearnerBase):
                 and self.corners.certified
             ):
                 self.mark_converged(self._trial_start_s)
-            moved = self.window_moves_now(s)
+            moved = self.window_moves_now(s, self._trial_start_s)
             if moved is not None:
                 return moved
             self.clean_run += 1

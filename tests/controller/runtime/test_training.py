@@ -475,11 +475,11 @@ def test_every_window_moves_at_its_segment_ends(small_perception: Perception) ->
     assert isinstance(learner, LearnerBase)
     for _window in range(3):  # a failure, then a new window that gets as far again
         learner.clean_run, learner.ep_actions = 25, [0]
-        assert isinstance(learner.window_moves_now(0), Relocate)
+        assert isinstance(learner.window_moves_now(0, 0.0), Relocate)
         # The first tick after the move has driven nothing yet: no second move.
-        assert learner.ep_actions == [] and learner.window_moves_now(0) is None
+        assert learner.ep_actions == [] and learner.window_moves_now(0, 0.0) is None
     learner.clean_run, learner.ep_actions = 26, [0]
-    assert learner.window_moves_now(0) is None
+    assert learner.window_moves_now(0, 0.0) is None
 
 
 def test_redrive_moves_the_robot_as_a_segmented_window_does(
