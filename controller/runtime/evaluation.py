@@ -19,6 +19,8 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.names import Task
+from controller.perception.check import FollowerPolicy
+from controller.perception.model import default_perception
 from controller.policy.file import PolicyFile, PolicyFileError
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.backoff import BackOffSettings
@@ -29,7 +31,7 @@ from controller.runtime.score import TaskScore
 from controller.runtime.step import RobotStuckError, TickStep
 from controller.runtime.training import drive, twin_noise
 from controller.runtime.wall_search import WallSearch, WallSearchSettings
-from controller.tasks import DoorGeometry, TaskMonitor, followed_wall_side
+from controller.tasks import ACTIONS_DEG_S, DoorGeometry, TaskMonitor, followed_wall_side
 from drivers.base import TICK_S, Pose
 from sim.driver import SimDriver
 from sim.maps import MapSpec, load_map
@@ -374,6 +376,22 @@ def room_drives(
         ]
         out[spec.name] = room_stats(runs)
     return out
+
+
+def follower_drives(room: MapSpec, drives: int) -> dict[str, Any]:
+    """The hand-written wall follower driven ``drives`` times in ``room`` as
+    :func:`room_drives` drives a policy (alone, with the lost-wall search): how well a
+    controller that follows walls by hand does there, the measure of whether the room is
+    one the task's rules let a robot follow."""
+    model = default_perception(Task.WALL_FOLLOWING)
+    # The follower decides every turn; the table only gives the drive a task and rates.
+    carrier = PolicyFile.of_table(
+        model, Task.WALL_FOLLOWING, ACTIONS_DEG_S, np.zeros(model.n_states, dtype=np.int64)
+    )
+    drives_by_room = room_drives(
+        carrier, [room], drives, search=WallSearchSettings(), controller=FollowerPolicy()
+    )
+    return drives_by_room[room.name]
 
 
 @dataclass

@@ -1,8 +1,13 @@
-"""``nomad-learn sim serve-serial``: a virtual Nomad 200 on a pseudo-terminal.
+"""``nomad-learn sim``: the twin as a device, and rooms for it.
 
-The virtual robot answers the Nomad 200 serial protocol from the twin, so that
-``nomad-learn run --driver nomad200 --port <path>`` exercises the whole serial path,
-byte for byte as on the robot. The pty's path (or ``--link``) is the only line on stdout.
+``sim serve-serial``: a virtual Nomad 200 on a pseudo-terminal. The virtual robot answers
+the Nomad 200 serial protocol from the twin, so that ``nomad-learn run --driver nomad200
+--port <path>`` exercises the whole serial path, byte for byte as on the robot. The pty's
+path (or ``--link``) is the only line on stdout.
+
+``sim rooms``: a world file of rooms drawn at random (:mod:`sim.random_rooms`), each kept
+only where the hand-written wall follower meets the competence bar in it: rooms to learn
+in, or to test a policy in, that no one chose.
 """
 
 from __future__ import annotations
@@ -18,10 +23,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from controller.atomic_file import save_bytes_atomic
 from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
+from controller.runtime.evaluation import follower_drives
 from drivers.errors import NomadLearnError
-from sim.maps import load_map
+from sim.maps import MAX_ROOMS, MapError, load_map, parse_map
+from sim.random_rooms import random_room, random_world
 from sim.twin import Twin
 from sim.virtual_nomad200 import VirtualNomad200, open_pty
 
@@ -76,12 +86,54 @@ def register(subparsers: Any) -> None:
         "--no-noise", action="store_true", help="noise-free sonars (deterministic replies)"
     )
     serve.set_defaults(func=handler)
+    rooms = sim_sub.add_parser(
+        "rooms",
+        help="write a world of random rooms the hand-written follower can follow",
+        description=(
+            "Draw rooms at random (a rectangle with recesses, bumps, fins, cut corners and "
+            "boxes), drive the hand-written wall follower in each, and write a world file of "
+            "those where it meets the competence bar (no contact, 95 %% clean ticks in 10 "
+            "minutes) in enough drives. Use it as --map to learn in, or its rooms as "
+            "--test-maps."
+        ),
+    )
+    rooms.add_argument("--out", required=True, metavar="FILE", help="world file to write")
+    rooms.add_argument(
+        "--seed", type=arguments.seed, default=0, metavar="N", help="seed of the draw"
+    )
+    rooms.add_argument(
+        "--rooms",
+        type=int,
+        default=12,
+        metavar="N",
+        help=f"rooms to keep, 1 to {MAX_ROOMS} (default: 12)",
+    )
+    rooms.add_argument(
+        "--drives",
+        type=int,
+        default=5,
+        metavar="D",
+        help="follower drives per room (0: keep every room drawn) (default: 5)",
+    )
+    rooms.add_argument(
+        "--meet",
+        type=int,
+        default=4,
+        metavar="K",
+        help="keep a room where the follower meets the bar in K of its D drives (default: 4)",
+    )
+    rooms.add_argument(
+        "--draws",
+        type=int,
+        default=200,
+        metavar="M",
+        help="give up after drawing this many rooms (default: 200)",
+    )
+    rooms.set_defaults(func=rooms_handler)
 
 
 def handler(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; returns the exit code."""
-    import numpy as np
-
     map_spec = load_map(args.map)
     if not 0 <= args.start < len(map_spec.starts):
         raise SimCommandError(
@@ -139,4 +191,58 @@ def handler(args: argparse.Namespace) -> int:
     print(summary, file=sys.stderr)
     if args.record:
         Path(args.record).write_text(json.dumps(robot.commands))
+    return 0
+
+
+def rooms_handler(args: argparse.Namespace) -> int:
+    """Draw, check and write the rooms; 2 when the draws run out first."""
+    if not 1 <= args.rooms <= MAX_ROOMS:
+        raise SimCommandError(f"--rooms {args.rooms}: a world holds 1 to {MAX_ROOMS} rooms")
+    if args.drives < 0 or not 0 <= args.meet <= args.drives:
+        raise SimCommandError(f"--meet {args.meet}: must lie within 0..--drives ({args.drives})")
+    if args.draws < args.rooms:
+        raise SimCommandError(f"--draws {args.draws}: fewer than the {args.rooms} rooms wanted")
+    name = f"random-rooms-{args.seed}"
+    rng = np.random.default_rng(args.seed)
+    kept: list[dict[str, Any]] = []
+    # Each contact of a drive is the loop's warning; here only the counts are wanted.
+    runtime_log = logging.getLogger("controller.runtime")
+    level = runtime_log.level
+    runtime_log.setLevel(logging.ERROR)
+    try:
+        for i in range(args.draws):
+            if len(kept) == args.rooms:
+                break
+            room = random_room(rng, f"{name}-{i}")
+            try:
+                spec = parse_map(room, room["name"])
+            except MapError as exc:
+                # Not expected of the drawing rules; a room that breaks them is not kept.
+                log.warning("%s: left out: %s", room["name"], exc)
+                continue
+            met = follower_drives(spec, args.drives)["meeting_bar"] if args.drives else 0
+            keep = met >= args.meet
+            print(
+                f"{room['name']}: {len(room['walls'])} walls, {len(room['starts'])} starts; "
+                f"the follower meets the bar in {met} of {args.drives} drives"
+                + (": kept" if keep else ""),
+                flush=True,
+            )
+            if keep:
+                kept.append(room)
+    finally:
+        runtime_log.setLevel(level)
+    if len(kept) < args.rooms:
+        print(
+            f"nomad-learn: {len(kept)} of {args.rooms} rooms kept in {args.draws} draws; "
+            "nothing written (give more --draws, or a lower --meet)",
+            file=sys.stderr,
+        )
+        return 2
+    data, world = random_world(name, kept)
+    save_bytes_atomic(args.out, (json.dumps(data) + "\n").encode())
+    print(
+        f"wrote {args.out}: world {world.name!r}, {len(kept)} rooms, {len(world.walls)} walls, "
+        f"{len(world.starts)} starts"
+    )
     return 0
