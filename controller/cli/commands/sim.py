@@ -103,28 +103,28 @@ def register(subparsers: Any) -> None:
     )
     rooms.add_argument(
         "--rooms",
-        type=int,
+        type=arguments.positive_int,
         default=12,
         metavar="N",
         help=f"rooms to keep, 1 to {MAX_ROOMS} (default: 12)",
     )
     rooms.add_argument(
         "--drives",
-        type=int,
+        type=arguments.non_negative_int,
         default=5,
         metavar="D",
         help="follower drives per room (0: keep every room drawn) (default: 5)",
     )
     rooms.add_argument(
         "--meet",
-        type=int,
+        type=arguments.non_negative_int,
         default=4,
         metavar="K",
         help="keep a room where the follower meets the bar in K of its D drives (default: 4)",
     )
     rooms.add_argument(
         "--draws",
-        type=int,
+        type=arguments.positive_int,
         default=200,
         metavar="M",
         help="give up after drawing this many rooms (default: 200)",
@@ -196,9 +196,10 @@ def handler(args: argparse.Namespace) -> int:
 
 def rooms_handler(args: argparse.Namespace) -> int:
     """Draw, check and write the rooms; 2 when the draws run out first."""
-    if not 1 <= args.rooms <= MAX_ROOMS:
+    out = arguments.check_output_file(args.out, "--out")
+    if args.rooms > MAX_ROOMS:
         raise SimCommandError(f"--rooms {args.rooms}: a world holds 1 to {MAX_ROOMS} rooms")
-    if args.drives < 0 or not 0 <= args.meet <= args.drives:
+    if args.meet > args.drives:
         raise SimCommandError(f"--meet {args.meet}: must lie within 0..--drives ({args.drives})")
     if args.draws < args.rooms:
         raise SimCommandError(f"--draws {args.draws}: fewer than the {args.rooms} rooms wanted")
@@ -240,9 +241,9 @@ def rooms_handler(args: argparse.Namespace) -> int:
         )
         return 2
     data, world = random_world(name, kept)
-    save_bytes_atomic(args.out, (json.dumps(data) + "\n").encode())
+    save_bytes_atomic(out, (json.dumps(data) + "\n").encode())
     print(
-        f"wrote {args.out}: world {world.name!r}, {len(kept)} rooms, {len(world.walls)} walls, "
+        f"wrote {out}: world {world.name!r}, {len(kept)} rooms, {len(world.walls)} walls, "
         f"{len(world.starts)} starts"
     )
     return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -100,6 +101,18 @@ def _running_run(root: int, skip: set[int], proc: subprocess.Popen[str]) -> int:
                 return pid
         time.sleep(0.01)
     raise AssertionError("no Ray worker ran a run")
+
+
+@pytest.fixture(autouse=True)
+def ray_token(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A token the head and the benches that join it share, as a cluster's machines do under
+    Ray's token authentication: written before the head starts (a head that makes its own
+    in ~/.ray may not have written it when a bench joins), and the test's own, not the
+    user's ~/.ray."""
+    token = tmp_path / "ray-auth-token"
+    token.write_text(secrets.token_hex(32))
+    monkeypatch.setenv("RAY_AUTH_MODE", "token")
+    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", str(token))
 
 
 @pytest.fixture

@@ -63,7 +63,6 @@ def test_rooms_the_follower_cannot_follow_are_left_out(
 @pytest.mark.parametrize(
     ("flags", "says"),
     [
-        (["--rooms", "0"], "a world holds 1 to"),
         (["--rooms", "40"], "a world holds 1 to"),
         (["--drives", "2", "--meet", "3"], "--meet 3"),
         (["--rooms", "5", "--draws", "4"], "--draws 4"),
@@ -76,3 +75,18 @@ def test_rooms_refuses_flags_it_cannot_meet(
     assert main(["sim", "rooms", "--out", str(out), *flags]) == 2
     assert says in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_rooms_wants_a_room_or_more(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(["sim", "rooms", "--out", str(tmp_path / "r.json"), "--rooms", "0"])
+    assert exit_.value.code == 2
+    assert "--rooms: expected a whole number of at least 1" in capsys.readouterr().err
+
+
+def test_rooms_refuses_a_folder_for_its_file_before_drawing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["sim", "rooms", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr()
+    assert "is a folder" in err.err and "meets the bar" not in err.out
