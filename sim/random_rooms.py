@@ -146,6 +146,18 @@ def _segment_gap(a: Point, b: Point, c: Point, d: Point) -> float:
     )
 
 
+def _crosses_itself(poly: Polygon) -> bool:
+    """Whether two walls of the outline that do not share an end meet."""
+    edges = _edges(poly)
+    n = len(edges)
+    return any(
+        _segment_gap(*edges[i], *edges[j]) < 1e-9
+        for i in range(n)
+        for j in range(i + 2, n)
+        if not (i == 0 and j == n - 1)
+    )
+
+
 def _boxes(rng: np.random.Generator, outline: Polygon, shape: RoomShape) -> list[Polygon]:
     """Free-standing boxes, counter-clockwise, each ``box_clearance_m`` from every other wall
     (a box that finds no such place in 50 draws is left out)."""
@@ -211,6 +223,10 @@ def random_room(
 ) -> dict[str, Any]:
     """One room as a map object (``{"name", "walls", "starts"}``), drawn from ``rng``."""
     outline = _outline(rng, shape)
+    # Features stand back from the corners, but two fins deeper than that gap at one corner
+    # could meet: such an outline (none in thousands of draws) is drawn again.
+    while _crosses_itself(outline):
+        outline = _outline(rng, shape)
     boxes = _boxes(rng, outline, shape)
     segments = _edges(outline) + [e for box in boxes for e in _edges(box)]
     walls = np.array([[*a, *b] for a, b in segments], dtype=np.float64)

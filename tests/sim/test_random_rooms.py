@@ -16,6 +16,21 @@ from sim.maps import MAX_ROOMS, MapError, load_map, nearest_wall, obstacle_loops
 from sim.random_rooms import START_OFFSET_M, RoomShape, random_room, random_world
 
 
+def _segments_meet(
+    a: tuple[float, float], b: tuple[float, float], c: tuple[float, float], d: tuple[float, float]
+) -> bool:
+    def side(p: tuple[float, float], q: tuple[float, float], r: tuple[float, float]) -> float:
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    def on(p: tuple[float, float], q: tuple[float, float], r: tuple[float, float]) -> bool:
+        walls = np.array([[*q, *r]])
+        return nearest_wall(walls, p[0], p[1])[0] < 1e-9
+
+    if side(a, b, c) * side(a, b, d) < 0 and side(c, d, a) * side(c, d, b) < 0:
+        return True
+    return on(a, c, d) or on(b, c, d) or on(c, a, b) or on(d, a, b)
+
+
 def _rooms(seed: int, n: int) -> list[dict[str, object]]:
     rng = np.random.default_rng(seed)
     return [random_room(rng, f"r{i}") for i in range(n)]
@@ -72,6 +87,14 @@ def test_any_seed_draws_a_room_the_map_checks_accept(seed: int) -> None:
     assert xmax - xmin <= shape.width_m[1] + out
     assert ymax - ymin <= shape.depth_m[1] + out
     assert spec.starts
+    # No two walls meet but at a shared end (a box stands clear of the outline).
+    walls = spec.walls
+    for i, (ax, ay, bx, by) in enumerate(walls):
+        for j in range(i + 1, len(walls)):
+            cx, cy, dx, dy = walls[j]
+            shared = {(ax, ay), (bx, by)} & {(cx, cy), (dx, dy)}
+            if not shared:
+                assert not _segments_meet((ax, ay), (bx, by), (cx, cy), (dx, dy))
 
 
 def test_a_world_of_rooms_loads_as_a_map_file(tmp_path: Path) -> None:
