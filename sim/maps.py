@@ -376,7 +376,7 @@ class _Loop:
 
     def encloses(self, x: float, y: float) -> bool:
         """Whether the point is inside the walk (non-zero winding number)."""
-        return _winding(self.xy, x, y) != 0
+        return winding_number(self.xy, x, y) != 0
 
     def describe(self) -> str:
         """The group's walls for a message: ``walls[4], walls[5], ...`` (six at most)."""
@@ -384,7 +384,9 @@ class _Loop:
         return shown + (f" and {len(self.walls) - 6} more" if len(self.walls) > 6 else "")
 
 
-def _winding(xy: npt.NDArray[np.float64], x: float, y: float) -> int:
+def winding_number(xy: npt.NDArray[np.float64], x: float, y: float) -> int:
+    """How many times the closed walk through the points ``xy`` (K, 2) winds round ``(x,
+    y)``: 0 outside it."""
     ax, ay = xy[:, 0], xy[:, 1]
     bx, by = np.roll(ax, -1), np.roll(ay, -1)
     side = (bx - ax) * (y - ay) - (x - ax) * (by - ay)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from sim.maps import MapSpec, nearest_wall, parse_map
+from sim.maps import MapSpec, nearest_wall, parse_map, winding_number
 
 Point = tuple[float, float]
 Polygon = list[Point]
@@ -124,12 +124,6 @@ def _edges(poly: Polygon) -> list[tuple[Point, Point]]:
     return [(poly[i], poly[(i + 1) % len(poly)]) for i in range(len(poly))]
 
 
-def _point_segment(p: Point, a: Point, b: Point) -> float:
-    ex, ey = b[0] - a[0], b[1] - a[1]
-    t = max(0.0, min(1.0, ((p[0] - a[0]) * ex + (p[1] - a[1]) * ey) / (ex * ex + ey * ey)))
-    return math.hypot(p[0] - a[0] - t * ex, p[1] - a[1] - t * ey)
-
-
 def _segment_gap(a: Point, b: Point, c: Point, d: Point) -> float:
     """The distance between segments ab and cd (0 where they cross)."""
 
@@ -138,11 +132,12 @@ def _segment_gap(a: Point, b: Point, c: Point, d: Point) -> float:
 
     if side(a, b, c) * side(a, b, d) < 0 and side(c, d, a) * side(c, d, b) < 0:
         return 0.0
+    ab, cd = np.array([[*a, *b]]), np.array([[*c, *d]])
     return min(
-        _point_segment(a, c, d),
-        _point_segment(b, c, d),
-        _point_segment(c, a, b),
-        _point_segment(d, a, b),
+        nearest_wall(cd, *a)[0],
+        nearest_wall(cd, *b)[0],
+        nearest_wall(ab, *c)[0],
+        nearest_wall(ab, *d)[0],
     )
 
 
@@ -172,7 +167,7 @@ def _boxes(rng: np.random.Generator, outline: Polygon, shape: RoomShape) -> list
             c, s = math.cos(turn), math.sin(turn)
             half = ((-w / 2, -h / 2), (w / 2, -h / 2), (w / 2, h / 2), (-w / 2, h / 2))
             box = [(cx + c * x - s * y, cy + s * x + c * y) for x, y in half]
-            if not _inside(outline, (cx, cy)):
+            if winding_number(np.asarray(outline), cx, cy) == 0:
                 continue
             others = _edges(outline) + [e for b in placed for e in _edges(b)]
             gap = min(_segment_gap(*e, *o) for e in _edges(box) for o in others)
@@ -180,16 +175,6 @@ def _boxes(rng: np.random.Generator, outline: Polygon, shape: RoomShape) -> list
                 placed.append(box)
                 break
     return placed
-
-
-def _inside(poly: Polygon, p: Point) -> bool:
-    """Even-odd rule."""
-    x, y = p
-    inside = False
-    for (x1, y1), (x2, y2) in _edges(poly):
-        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
-            inside = not inside
-    return inside
 
 
 def _starts(
