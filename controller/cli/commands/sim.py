@@ -92,7 +92,7 @@ def register(subparsers: Any) -> None:
         description=(
             "Draw rooms at random (a rectangle with recesses, bumps, fins, cut corners and "
             "boxes), drive the hand-written wall follower in each, and write a world file of "
-            "those where it meets the competence bar (no contact, 95 %% clean ticks in 10 "
+            "those where it meets the competence bar (no contact, 95 % clean ticks in 10 "
             "minutes) in enough drives. Use it as --map to learn in, or its rooms as "
             "--test-maps."
         ),
