@@ -11,7 +11,9 @@ from controller.cli.bench_runs import RunSpec, code_digest, map_digest
 from controller.cli.learner_flags import (
     actions_from_flags,
     add_learner_flags,
+    add_perception_flags,
     learner_settings_from_flags,
+    perception_from_flags,
 )
 from controller.learning.api import LearnerSettings
 from controller.names import METHODS, TASKS, Task
@@ -75,12 +77,7 @@ def add_bench_flags(parser: argparse.ArgumentParser, *, default_methods: str) ->
         metavar="M",
         help="robot-time cap per run",
     )
-    parser.add_argument(
-        "--perception",
-        default=None,
-        metavar="FILE",
-        help="perception model for every run (default: the shipped one)",
-    )
+    add_perception_flags(parser)
     parser.add_argument(
         "--map",
         default=None,
@@ -167,9 +164,7 @@ def bench_inputs(args: argparse.Namespace) -> BenchInputs:
             raise BenchError(f"unknown method {m!r}; expected some of {', '.join(METHODS)}")
     # Loaded here first so that a bad file stops the bench before any worker starts.
     train_map = load_map(args.map or default_map(args.task))
-    perception = (
-        Perception.load(args.perception) if args.perception else default_perception(args.task)
-    )
+    perception = perception_from_flags(args) or default_perception(args.task)
     actions = actions_from_flags(args)
     rooms = [r.strip() for r in (args.test_maps or "").split(",") if r.strip()]
     # Each read now: a bad name or file stops the bench before any run.

@@ -18,6 +18,7 @@ from controller.learning.api import (
     default_settings,
     paper_settings,
 )
+from controller.perception.model import Perception, default_perception
 from controller.tasks import DOOR_ACTIONS_DEG_S
 
 
@@ -129,6 +130,31 @@ def actions_from_flags(args: argparse.Namespace) -> tuple[float, ...] | None:
             "--actions=-40,0,40, or leave the flag out for the default nine"
         )
     return check_actions(args.actions.split(","), f"--actions={args.actions}")
+
+
+def add_perception_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
+    """Add ``--perception`` and ``--close-ahead`` to ``parser``."""
+    kept = "; a resumed run keeps its own" if resumable else ""
+    parser.add_argument(
+        "--perception",
+        default=None,
+        metavar="FILE",
+        help=f"perception model (default: the shipped one{kept})",
+    )
+    parser.add_argument(
+        "--close-ahead",
+        action="store_true",
+        help="split every state of the perception in two by the hand-written follower's "
+        "test for something close ahead (twice the states; docs/experiments/front-bit.md)",
+    )
+
+
+def perception_from_flags(args: argparse.Namespace) -> Perception | None:
+    """The model ``--perception`` and ``--close-ahead`` ask for (None: the shipped one)."""
+    model = Perception.load(args.perception) if args.perception else None
+    if args.close_ahead:
+        model = (model or default_perception(args.task)).with_close_ahead()
+    return model
 
 
 def learner_settings_from_flags(

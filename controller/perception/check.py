@@ -34,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.names import Task
+from controller.perception.close_ahead import close_ahead
 from controller.perception.model import (
     SONAR_GROUPS,
     Perception,
@@ -56,8 +57,6 @@ from sim.maps import MapError, MapSpec, load_map
 # `room` (docs/experiments/competence.md#what-stops-a-policy-in-test).
 FOLLOW_GAIN = 5.0  # rad/s per metre of distance error
 ALIGN_GAIN = 4.0  # rad/s per metre of back-right minus front-right range
-FRONT_TURN_M = 0.9  # turn left hard when something is this close in front
-FRONT_RIGHT_TURN_M = 0.55  # ... or this close on sonar 14: a corner closing on the front right
 GAP_FAR_SIDE_M = 1.1  # the wall left the band but sonar 13 or 14 sees one within this ...
 GAP_TURN_DEG_S = -10.0  # ... so turn right no faster than this: a recess, to cross
 TARGET_M = 0.55
@@ -72,8 +71,7 @@ def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
     recess, a door's jamb), it crosses rather than turning in as at a convex corner.
     """
     s = sonar_m
-    front = min(s[15], s[0], s[1]) + SONAR_RING_RADIUS_M
-    if front < FRONT_TURN_M or s[14] + SONAR_RING_RADIUS_M < FRONT_RIGHT_TURN_M:
+    if close_ahead(s):
         return max(ACTIONS_DEG_S)
     d = right_wall_distance_m(s)
     w = math.degrees(-FOLLOW_GAIN * (d - TARGET_M) + ALIGN_GAIN * (s[11] - s[13]))

@@ -12,6 +12,10 @@ wall struck beyond the specular limit sends no echo to one transducer while its 
 still sees it, and without that the lost echo reads as open floor and moves the scan to
 another state from one tick to the next.
 
+As another option (``close_ahead``), every state is split in two by the hand-written
+follower's test for something close ahead (``controller.perception.close_ahead``): 440
+states, the second half the first's units with a wall just ahead.
+
 A one-layer variant (a 220-unit map straight over the scaled ranges) exists to be
 measured against: ``nomad-learn perception check --model FILE`` reports how well a
 model's states hold a hand-written wall follower.
@@ -37,6 +41,7 @@ import numpy.typing as npt
 
 from controller.atomic_file import save_bytes_atomic
 from controller.names import Task
+from controller.perception.close_ahead import close_ahead, close_ahead_rows
 from drivers.errors import NomadLearnError
 
 FloatArray = npt.NDArray[np.float64]
@@ -63,7 +68,9 @@ TASK_MODELS: dict[str, str] = {
 
 
 #: What a model file may hold, at the top and in each layer-1 group.
-_MODEL_KEYS = frozenset({"layers", "groups", "sonars", "states", "min_m", "max_m", "nearest_of"})
+_MODEL_KEYS = frozenset(
+    {"layers", "groups", "sonars", "states", "min_m", "max_m", "nearest_of", "close_ahead"}
+)
 _GROUP_KEYS = frozenset({"sonars", "weights", "rows", "cols", "gain", "output"})
 
 #: Rows of the winner table computed at once when a model is loaded.
@@ -267,6 +274,12 @@ class Perception:
         if self._w2.shape[1] != dim:
             raise PerceptionError(f"'states': width {self._w2.shape[1]}, expected {dim}")
         self._w2_sq = (self._w2 * self._w2).sum(axis=1)
+        split = params.get("close_ahead", False)
+        if not isinstance(split, bool):
+            raise PerceptionError(f"'close_ahead' must be true or false, got {split!r}")
+        #: Every state split in two by :func:`close_ahead`: state ``s + units`` is unit
+        #: ``s`` with something close ahead.
+        self.close_ahead: bool = split
         self.content_hash: str = hashlib.sha256(
             msgpack.packb(params, use_bin_type=True)
         ).hexdigest()[:16]
@@ -314,8 +327,18 @@ class Perception:
 
     @property
     def n_states(self) -> int:
-        """Number of states (units of the last layer)."""
+        """Number of states (units of the last layer, twice as many with
+        :attr:`close_ahead`)."""
+        return self.units * (2 if self.close_ahead else 1)
+
+    @property
+    def units(self) -> int:
+        """Units of the last layer."""
         return int(self._w2.shape[0])
+
+    def with_close_ahead(self) -> Perception:
+        """This model with every state split by :func:`close_ahead`."""
+        return Perception.from_params(dict(self._params, close_ahead=True))
 
     @property
     def params(self) -> dict[str, Any]:
@@ -330,11 +353,16 @@ class Perception:
         return cls(params)
 
     def nearest_within(self, allowed: npt.NDArray[np.bool_]) -> npt.NDArray[np.int64]:
-        """For every state, the closest state (by unit weights) among ``allowed``."""
+        """For every state, the closest state (by unit weights) among ``allowed``; with
+        :attr:`close_ahead`, one on the same side of the test while there is one."""
         idx = np.flatnonzero(allowed)
         if idx.size == 0:
             return np.arange(self.n_states, dtype=np.int64)
         w = self._w2
+        if self.close_ahead:
+            # The two halves as one map, one more coordinate apart than any two units are.
+            far = np.full((self.units, 1), 1.0 + float(np.ptp(w, axis=0).sum()))
+            w = np.vstack([np.hstack([w, np.zeros_like(far)]), np.hstack([w, far])])
         d = ((w[:, None, :] - w[None, idx, :]) ** 2).sum(axis=2)
         return idx[np.argmin(d, axis=1)].astype(np.int64)
 
@@ -349,7 +377,10 @@ class Perception:
         """State of each scan in a batch ``(n, 16)``."""
         x = self.features(sonar_m)
         d = self._w2_sq[None, :] - 2.0 * x @ self._w2.T
-        return np.argmin(d, axis=1).astype(np.int64)
+        units = np.argmin(d, axis=1).astype(np.int64)
+        if self.close_ahead:
+            units += self.units * close_ahead_rows(sonar_m)
+        return units
 
     def state(self, sonar_m: npt.ArrayLike) -> int:
         """State of one scan of 16 ranges in metres (the per-tick call; same as
@@ -364,7 +395,10 @@ class Perception:
         index = 0
         for sonars, w, w_sq, stride in groups:
             index += stride * int(np.argmin(w_sq - 2.0 * (w @ scaled[sonars])))
-        return index if table is None else int(table[index])
+        unit = index if table is None else int(table[index])
+        if self.close_ahead and close_ahead(sonar_m):
+            return unit + self.units
+        return unit
 
     def to_bytes(self) -> bytes:
         """Serialise the model."""

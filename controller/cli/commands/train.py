@@ -16,7 +16,9 @@ from controller.cli.commands import SUMMARIES
 from controller.cli.learner_flags import (
     actions_from_flags,
     add_learner_flags,
+    add_perception_flags,
     learner_settings_from_flags,
+    perception_from_flags,
 )
 from controller.cli.observe_flags import add_observe_flags, check_observe_args, observe_session
 from controller.learning.api import LearnerSettings, settings_from_dict, settings_to_dict
@@ -94,12 +96,7 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="start a new run even if --out already holds one (its files are replaced)",
     )
-    parser.add_argument(
-        "--perception",
-        default=None,
-        metavar="FILE",
-        help="perception model (default: the shipped one; a resumed run keeps its own)",
-    )
+    add_perception_flags(parser, resumable=True)
     add_learner_flags(parser, resumable=True)
     add_observe_flags(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
@@ -261,15 +258,14 @@ def handler(args: argparse.Namespace) -> int:
     if resume is not None:
         # A checkpoint carries the model its state numbers belong to.
         perception = Perception.from_params(resume.perception)
-        if args.perception and Perception.load(args.perception).content_hash != (
-            perception.content_hash
-        ):
+        asked = perception_from_flags(args)
+        if asked is not None and asked.content_hash != perception.content_hash:
             raise PolicyFileError(
-                f"{args.perception} is not the perception model the checkpoint was learnt with "
-                f"({resume.perception_hash})"
+                f"{'--close-ahead' if args.close_ahead else args.perception} is not the "
+                f"perception the checkpoint was learnt with ({resume.perception_hash})"
             )
-    elif args.perception:
-        perception = Perception.load(args.perception)
+    else:
+        perception = perception_from_flags(args)
     actions = actions_from_flags(args)
     if resume is not None:
         # A checkpoint's action indices belong to its own turn rates.

@@ -1,0 +1,105 @@
+"""States split by the follower's test for something close ahead (``close_ahead``)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from controller.cli.main import main
+from controller.perception.check import hand_follower_deg_s
+from controller.perception.close_ahead import (
+    FRONT_RIGHT_TURN_M,
+    FRONT_TURN_M,
+    close_ahead,
+    close_ahead_rows,
+)
+from controller.perception.model import Perception, PerceptionError, default_perception
+from controller.policy.file import load_policy
+from controller.tasks import ACTIONS_DEG_S
+from drivers.base import SONAR_RING_RADIUS_M
+
+SCAN = arrays(np.float64, 16, elements=st.floats(0.15, 6.48))
+
+
+@given(SCAN)
+def test_the_test_is_the_followers_hard_left_turn(scan: np.ndarray) -> None:
+    near = close_ahead(scan)
+    assert near == bool(close_ahead_rows(scan[None, :])[0])
+    front = min(scan[15], scan[0], scan[1]) + SONAR_RING_RADIUS_M
+    assert near == (front < FRONT_TURN_M or scan[14] + SONAR_RING_RADIUS_M < FRONT_RIGHT_TURN_M)
+    if near:
+        assert hand_follower_deg_s(scan) == max(ACTIONS_DEG_S)
+
+
+def _scans(n: int) -> np.ndarray:
+    rng = np.random.default_rng(3)
+    scans = rng.uniform(0.3, 3.0, size=(n, 16))
+    scans[: n // 2, 0] = 0.4  # something close ahead in half of them
+    return scans
+
+
+def test_each_state_is_split_in_two_and_read_alike_on_both_paths() -> None:
+    plain = default_perception()
+    split = plain.with_close_ahead()
+    assert (plain.n_states, split.n_states, split.units) == (220, 440, 220)
+    assert split.close_ahead and not plain.close_ahead
+    assert split.content_hash != plain.content_hash
+    scans = _scans(400)
+    states = split.states(scans)
+    near = close_ahead_rows(scans)
+    assert near[:200].all()
+    assert np.array_equal(states, plain.states(scans) + 220 * near)
+    assert [split.state(s) for s in scans] == states.tolist()
+    back = Perception.from_bytes(split.to_bytes())
+    assert back.close_ahead and back.content_hash == split.content_hash
+    assert np.array_equal(back.states(scans), states)
+
+
+def test_an_unpinned_state_takes_a_state_on_its_own_side_while_there_is_one() -> None:
+    split = default_perception().with_close_ahead()
+    allowed = np.zeros(440, dtype=bool)
+    allowed[[5, 300]] = True
+    near = split.nearest_within(allowed)
+    assert set(near[:220].tolist()) == {5} and set(near[220:].tolist()) == {300}
+    allowed[300] = False
+    assert set(split.nearest_within(allowed).tolist()) == {5}
+    # Within a side it is the plain model's nearest unit.
+    allowed = np.zeros(440, dtype=bool)
+    allowed[[5, 17, 225, 237]] = True
+    plain_near = default_perception().nearest_within(allowed[:220])
+    got = split.nearest_within(allowed)
+    assert np.array_equal(got[:220], plain_near)
+    assert np.array_equal(got[220:], plain_near + 220)
+
+
+@pytest.mark.parametrize("bad", ["yes", 1, None])
+def test_a_malformed_option_is_refused(bad: object) -> None:
+    params = default_perception().params | {"close_ahead": bad}
+    with pytest.raises(PerceptionError, match="close_ahead"):
+        Perception.from_params(params)
+
+
+def test_train_learns_over_it_and_a_resumed_run_keeps_its_own(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    assert main(["train", "--out", str(run), "--quiet", "--max-minutes", "1", "--close-ahead"]) == 0
+    pf = load_policy(run / "checkpoint.msgpack")
+    assert pf.n_states == 440 and pf.perception["close_ahead"] is True
+    assert main(["train", "--resume", str(run), "--max-minutes", "2", "--quiet"]) == 0
+    plain = tmp_path / "plain"
+    assert main(["train", "--out", str(plain), "--quiet", "--max-minutes", "1"]) == 0
+    capsys.readouterr()
+    argv = ["train", "--resume", str(plain), "--max-minutes", "2", "--quiet", "--close-ahead"]
+    assert main(argv) == 2
+    assert "--close-ahead is not the perception" in capsys.readouterr().err
+    out = tmp_path / "bench.json"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
+    assert main([*bench, "--close-ahead", "--json", str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["perception_hash"] == (
+        default_perception().with_close_ahead().content_hash
+    )
