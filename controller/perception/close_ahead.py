@@ -22,7 +22,7 @@ _FRONT = (15, 0, 1)
 def close_ahead(sonar_m: npt.ArrayLike) -> bool:
     """True when something is close ahead of one scan of 16 ranges (metres)."""
     s = np.asarray(sonar_m, dtype=np.float64).reshape(-1)
-    front = min(float(s[15]), float(s[0]), float(s[1])) + SONAR_RING_RADIUS_M
+    front = min(float(s[i]) for i in _FRONT) + SONAR_RING_RADIUS_M
     return front < FRONT_TURN_M or float(s[14]) + SONAR_RING_RADIUS_M < FRONT_RIGHT_TURN_M
 
 
