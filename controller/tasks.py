@@ -6,7 +6,8 @@ band, or on bumper contact; else 0. Door traversal (paper: negative on collision
 the frame, too far from the door, or no longer facing it): the door's posts come from
 the map (twin) or the configuration (robot), in the odometry frame.
 
-Failure (ours): ``fail_streak`` consecutive negative reinforcements, or a bumper contact.
+Failure (ours): ``fail_streak`` consecutive negative reinforcements, or a bumper contact
+(with ``near_miss_m``, an echo that near counts as one).
 With ``search_ticks`` (ours, off by default), an episode of wall following that starts with
 no wall in the band (on open floor) has that many ticks to reach the band before the streak
 counts: the learner then meets what a robot that lost its wall must do, find one.
@@ -78,6 +79,11 @@ class TaskSettings:
             :data:`DOOR_APPROACH_M` of the door line while the robot's centre is more than
             this off the door's centre along the line, so that the robot is told to come
             through the middle before a post tells it (None: off).
+        near_miss_m: an echo nearer the robot's centre than this, on any sonar, counts as
+            a bumper contact: -1 and a failure (None: off, the paper's rule). A learner so
+            taught keeps that clearance from everything, on the twin and on a robot alike,
+            since it reads the sonars rather than the twin's geometry
+            (docs/experiments/near-miss.md; ours).
     """
 
     band_m: tuple[float, float] = (0.35, 0.75)
@@ -88,6 +94,16 @@ class TaskSettings:
     search_ticks: int = 0
     door_leave_deg: float | None = None
     door_offset_m: float | None = None
+    near_miss_m: float | None = None
+
+
+def near_miss(obs: Observation, settings: TaskSettings) -> bool:
+    """True when ``settings.near_miss_m`` is set and some sonar puts an echo nearer the
+    robot's centre than that."""
+    if settings.near_miss_m is None:
+        return False
+    nearest = SONAR_RING_RADIUS_M + float(min(np.asarray(obs.sonar_m).tolist()))
+    return nearest < settings.near_miss_m
 
 
 def followed_wall_side(task: str) -> str | None:
@@ -196,8 +212,9 @@ def reinforcement(
         settings: band and door constants.
         side: door traversal: the side of the door line the episode began on.
     """
+    bumped = obs.bumped or near_miss(obs, settings)
     if task == Task.WALL_FOLLOWING:
-        if obs.bumped:
+        if bumped:
             return -1.0
         d = right_wall_distance_m(obs.sonar_m)
         lo, hi = settings.band_m
@@ -205,7 +222,7 @@ def reinforcement(
     if task == Task.DOOR_TRAVERSAL:
         if door is None:
             raise TaskError("door traversal needs the door's posts (map 'door' or config)")
-        return door_reinforcement(obs.pose, obs.bumped, door, crossed, settings, side)
+        return door_reinforcement(obs.pose, bumped, door, crossed, settings, side)
     raise TaskError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
 
 
@@ -303,7 +320,7 @@ class TaskMonitor:
         if self.searching and r == 0:
             self.searching = False
         limit = self.settings.search_ticks if self.searching else self.settings.fail_streak
-        failed = obs.bumped or self.streak >= limit
+        failed = obs.bumped or near_miss(obs, self.settings) or self.streak >= limit
         return Outcome(
             reward=r, failed=failed, succeeded=succeeded and not failed, streak=self.streak
         )

@@ -14,6 +14,7 @@ from controller.learning.api import (
     SettingsError,
     check_actions,
     check_contact_margin,
+    check_near_miss,
     check_progress,
     default_settings,
     paper_settings,
@@ -24,7 +25,7 @@ from controller.tasks import DOOR_ACTIONS_DEG_S
 
 def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
     """Add ``--extend-pins``, ``--adopt-at-progress``, ``--progress``, ``--contact-margin``,
-    ``--window-segment`` and ``--actions`` to ``parser``.
+    ``--near-miss``, ``--window-segment`` and ``--actions`` to ``parser``.
 
     With ``resumable``, the help says what a resumed run keeps.
     """
@@ -68,6 +69,15 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         f"that a near miss is a contact (default: {DOOR_CONTACT_MARGIN_M:g} for door "
         "traversal, 0 for wall following; the drives that score a policy feel the body's "
         "own)",
+    )
+    parser.add_argument(
+        "--near-miss",
+        type=float,
+        default=None,
+        metavar="M",
+        help="an echo within M metres of the robot's centre, on any sonar, is a contact "
+        "while learning: a failure, on the twin and on a robot alike (default: off; "
+        "docs/experiments/near-miss.md)",
     )
     parser.add_argument(
         "--window-segment",
@@ -189,13 +199,16 @@ def learner_settings_from_flags(
         cycle["window_corners_deg"] = float(corners)
     if cycle:
         base = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, **cycle))
+    task: dict[str, Any] = {}
     search = args.search_ticks
     if search is not None:
         if search < 0:
             raise SettingsError("--search-ticks must be 0 (off) or a number of ticks")
-        base = dataclasses.replace(
-            base, task=dataclasses.replace(base.task, search_ticks=int(search))
-        )
+        task["search_ticks"] = int(search)
+    if args.near_miss is not None:
+        task["near_miss_m"] = check_near_miss(args.near_miss, "--near-miss")
+    if task:
+        base = dataclasses.replace(base, task=dataclasses.replace(base.task, **task))
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     return base

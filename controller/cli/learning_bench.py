@@ -158,6 +158,9 @@ def _cycle_notes(result: dict[str, Any]) -> str:
             f"; the learning twin's bumpers close {100 * margin:g} cm before the body touches"
             " (the test drives feel the body's)"
         )
+    near = result.get("near_miss_m")
+    if near:
+        text += f"; an echo within {near:g} m of the centre is a contact while learning"
     return text
 
 
@@ -430,6 +433,7 @@ def learning_result(
         "adopt_at_progress": settings.cycle.adopt_at_progress,
         "progress_m": settings.cycle.progress_m,
         "contact_margin_m": settings.cycle.contact_margin_m,
+        "near_miss_m": settings.task.near_miss_m,
         "methods": {m: run_stats(rs) for m, rs in by_method.items()},
         "rooms": inputs.rooms,
     }

@@ -23,6 +23,7 @@ from controller.learning.api import (
     SettingsError,
     check_actions,
     check_contact_margin,
+    check_near_miss,
     check_progress,
 )
 
@@ -115,6 +116,8 @@ def _check(path: str, value: Any, what: str) -> Any:
         return check_progress(value, what)
     if path == "cycle.contact_margin_m":
         return check_contact_margin(value, what)
+    if path == "task.near_miss_m":
+        return check_near_miss(value, what)
     if path == "cycle.perception_noise" and value < 0.0:
         raise GridError(f"{what}: a noise fraction of 0 or more, got {value}")
     return value

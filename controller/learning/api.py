@@ -21,7 +21,7 @@ from controller.learning.markov import MarkovSettings
 from controller.learning.ttd import TTDSettings
 from controller.policy.file import PolicyFile
 from controller.tasks import ACTIONS_DEG_S, TaskSettings, task_actions
-from drivers.base import MAX_TURN_DEG_S, Observation, Pose
+from drivers.base import MAX_TURN_DEG_S, SONAR_MIN_M, SONAR_RING_RADIUS_M, Observation, Pose
 from drivers.errors import NomadLearnError
 from sim.twin import check_bumper_margin
 
@@ -69,6 +69,26 @@ def check_contact_margin(value: object, what: str = "contact_margin_m") -> float
         return check_bumper_margin(value)
     except ValueError as exc:
         raise SettingsError(f"{what}: {str(exc).removeprefix('bumper margin: ')}") from None
+
+
+#: The nearest echo a sonar reports, from the robot's centre: a near-miss distance at or
+#: below it could never be met, and one past a metre would fail a robot beside any wall.
+NEAR_MISS_RANGE_M = (SONAR_RING_RADIUS_M + SONAR_MIN_M, 1.0)
+
+
+def check_near_miss(value: object, what: str = "near_miss_m") -> float | None:
+    """A near-miss distance (``TaskSettings.near_miss_m``): None (off) or metres from the
+    robot's centre within :data:`NEAR_MISS_RANGE_M`. Raises :class:`SettingsError` naming
+    ``what``."""
+    if value is None:
+        return None
+    lo, hi = NEAR_MISS_RANGE_M
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (lo < value <= hi):
+        raise SettingsError(
+            f"{what}: a distance from the robot's centre above {lo:g} m (the nearest echo a "
+            f"sonar reads) and at most {hi:g} m, got {value!r}"
+        )
+    return float(value)
 
 
 def check_progress(value: object, what: str = "progress_m") -> float | None:
@@ -358,6 +378,7 @@ def settings_from_dict(raw: object, where: str = "settings") -> LearnerSettings:
     """
     settings: LearnerSettings = _fields_from(LearnerSettings(), raw, where)
     check_contact_margin(settings.cycle.contact_margin_m, f"{where}.cycle.contact_margin_m")
+    check_near_miss(settings.task.near_miss_m, f"{where}.task.near_miss_m")
     return settings
 
 

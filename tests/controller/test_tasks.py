@@ -11,6 +11,7 @@ from controller.tasks import (
     TaskError,
     TaskMonitor,
     TaskSettings,
+    near_miss,
     reinforcement,
     right_wall_distance_m,
 )
@@ -56,6 +57,32 @@ def test_failure_after_five_negatives_or_a_bump() -> None:
     assert not mon.step(obs(right=1.5)).failed
     assert not mon.step(obs()).failed and mon.streak == 0
     assert mon.step(obs(bump=True)).failed
+
+
+def test_a_near_miss_is_a_contact_only_when_asked_for() -> None:
+    # Sonar 12 reads 0.17 m: 0.395 m from the centre, in the band (its lower edge 0.35).
+    close = obs(right=0.17)
+    assert reinforcement(Task.WALL_FOLLOWING, close) == 0.0
+    assert not TaskMonitor(Task.WALL_FOLLOWING).step(close).failed
+    rule = TaskSettings(near_miss_m=0.405)
+    assert near_miss(close, rule) and not near_miss(obs(right=0.3), rule)
+    assert reinforcement(Task.WALL_FOLLOWING, close, settings=rule) == -1.0
+    out = TaskMonitor(Task.WALL_FOLLOWING, settings=rule).step(close)
+    assert out.failed and out.reward == -1.0
+    # Any sonar: a wall just ahead of a robot that still has its wall in the band.
+    ahead = obs(right=0.3)
+    ahead.sonar_m[0] = 0.16
+    assert TaskMonitor(Task.WALL_FOLLOWING, settings=rule).step(ahead).failed
+    assert not TaskMonitor(Task.WALL_FOLLOWING).step(ahead).failed
+
+
+def test_a_near_miss_at_a_door_is_a_contact_too() -> None:
+    door = DoorGeometry((1.0, -0.4), (1.0, 0.4))
+    close = obs(sonar=0.2, right=3.0)  # facing the door; all but sonar 12 read 0.425 m
+    assert reinforcement(Task.DOOR_TRAVERSAL, close, door=door) == 0.0
+    rule = TaskSettings(near_miss_m=0.45)
+    assert reinforcement(Task.DOOR_TRAVERSAL, close, door=door, settings=rule) == -1.0
+    assert TaskMonitor(Task.DOOR_TRAVERSAL, door, rule).step(close).failed
 
 
 def test_an_episode_started_on_open_floor_searches_for_its_wall() -> None:

@@ -36,6 +36,7 @@ from controller.learning.api import (
     LearnerSettings,
     check_actions,
     check_contact_margin,
+    check_near_miss,
     check_progress,
     default_settings,
 )
@@ -491,6 +492,7 @@ def learner_settings(
     check_actions(settings.actions_deg_s, "[learn.settings] actions_deg_s")
     check_progress(settings.cycle.progress_m, "[learn.settings.cycle] progress_m")
     check_contact_margin(settings.cycle.contact_margin_m, "[learn.settings.cycle] contact_margin_m")
+    check_near_miss(settings.task.near_miss_m, "[learn.settings.task] near_miss_m")
     return settings
 
 
@@ -526,6 +528,12 @@ def _override(obj: Any, overrides: Mapping[str, Any], where: str) -> Any:
             if not isinstance(value, str):
                 raise ConfigError(f"{where} {key} must be a string, got {value!r}")
             changes[key] = value
+        elif current is None and "float" in str(known[key].type):
+            # A rule that is off by default (None) and on at a distance or an angle: a
+            # number turns it on. TOML has no null, so a config leaves it off by omission.
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{where} {key} must be a number, got {value!r}")
+            changes[key] = float(value)
         else:
             raise ConfigError(f"{where} {key} cannot be set from a config file")
     return dataclasses.replace(obj, **changes)

@@ -77,6 +77,8 @@ def test_grid_values_take_their_settings_types() -> None:
         ("actions_deg_s=40/0", "strictly increasing"),
         ("progress_m=0", "above 0"),
         ("contact_margin_m=0.5", "0 to 0.2 m"),
+        ("near_miss_m=0.3", "nearest echo a sonar reads"),
+        ("near_miss_m=1.5", "at most 1 m"),
         ("max_robot_s=60", "--max-minutes"),
         ("k_back=5,5", "twice"),
         ("k_back=5,", "empty"),

@@ -198,6 +198,20 @@ def test_learn_takes_the_cycle_from_the_config_and_refuses_a_bad_progress(
         assert "[learn.settings.cycle] progress_m" in capsys.readouterr().err
 
 
+def test_learn_on_the_twin_takes_a_near_miss_and_refuses_one_no_sonar_can_meet(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "robot.toml"
+    argv = _learn_on_the_twin(config, "wall-following", tmp_path / "out")
+    config.write_text("[learn.settings.task]\nnear_miss_m = 0.405\n")
+    assert main(argv) == 0
+    capsys.readouterr()
+    for bad in ("0.2", "2.0"):
+        config.write_text(f"[learn.settings.task]\nnear_miss_m = {bad}\n")
+        assert main([*argv, "--fresh"]) == 2
+        assert "[learn.settings.task] near_miss_m" in capsys.readouterr().err
+
+
 def test_learn_on_the_twin_takes_a_contact_margin_and_refuses_a_bad_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

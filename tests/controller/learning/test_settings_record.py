@@ -29,3 +29,13 @@ def test_a_record_with_a_margin_the_twin_cannot_take_is_refused(bad: float) -> N
     raw["cycle"]["contact_margin_m"] = bad
     with pytest.raises(SettingsError, match=r"ckpt.cycle.contact_margin_m: 0 to 0.2 m"):
         settings_from_dict(raw, "ckpt")
+
+
+def test_a_record_keeps_its_near_miss_and_refuses_one_no_sonar_can_meet() -> None:
+    raw = settings_to_dict(default_settings("wall-following"))
+    assert settings_from_dict(raw).task.near_miss_m is None
+    raw["task"]["near_miss_m"] = 0.405
+    assert settings_from_dict(raw).task.near_miss_m == 0.405
+    raw["task"]["near_miss_m"] = 0.2
+    with pytest.raises(SettingsError, match=r"ckpt.task.near_miss_m: .*nearest echo"):
+        settings_from_dict(raw, "ckpt")
