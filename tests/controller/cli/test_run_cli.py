@@ -184,32 +184,32 @@ def test_learn_takes_turn_rates_from_the_config_and_refuses_bad_ones(
     assert "[learn.settings] actions_deg_s" in capsys.readouterr().err
 
 
-def test_learn_takes_the_cycle_from_the_config_and_refuses_a_bad_progress(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize(
+    ("good", "section", "key", "bad_values"),
+    [
+        # The cycle's adoption distance, and a rule that is off by default (None), which a
+        # number turns on.
+        ("adopt_at_progress = false\nprogress_m = 1", "cycle", "progress_m", ("0", "-1.5")),
+        ("near_miss_m = 0.405", "task", "near_miss_m", ("0.2", "2.0")),
+    ],
+)
+def test_learn_takes_a_setting_from_the_config_and_refuses_a_bad_value(
+    good: str,
+    section: str,
+    key: str,
+    bad_values: tuple[str, ...],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     config = tmp_path / "robot.toml"
     argv = _learn_on_the_twin(config, "wall-following", tmp_path / "out")
-    config.write_text("[learn.settings.cycle]\nadopt_at_progress = false\nprogress_m = 1\n")
+    config.write_text(f"[learn.settings.{section}]\n{good}\n")
     assert main(argv) == 0
     capsys.readouterr()
-    for bad in ("0", "-1.5"):
-        config.write_text(f"[learn.settings.cycle]\nprogress_m = {bad}\n")
+    for bad in bad_values:
+        config.write_text(f"[learn.settings.{section}]\n{key} = {bad}\n")
         assert main([*argv, "--fresh"]) == 2
-        assert "[learn.settings.cycle] progress_m" in capsys.readouterr().err
-
-
-def test_learn_on_the_twin_takes_a_near_miss_and_refuses_one_no_sonar_can_meet(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    config = tmp_path / "robot.toml"
-    argv = _learn_on_the_twin(config, "wall-following", tmp_path / "out")
-    config.write_text("[learn.settings.task]\nnear_miss_m = 0.405\n")
-    assert main(argv) == 0
-    capsys.readouterr()
-    for bad in ("0.2", "2.0"):
-        config.write_text(f"[learn.settings.task]\nnear_miss_m = {bad}\n")
-        assert main([*argv, "--fresh"]) == 2
-        assert "[learn.settings.task] near_miss_m" in capsys.readouterr().err
+        assert f"[learn.settings.{section}] {key}" in capsys.readouterr().err
 
 
 def test_learn_on_the_twin_takes_a_contact_margin_and_refuses_a_bad_one(
