@@ -8,9 +8,12 @@ learning episode after a few negative ticks never lets the learner meet that pla
 
 So where a wall-following policy is driven (``evaluate``, ``run``, every bench drive), the
 tick watches the right-wall estimate the task's reinforcement uses. Once it has been past
-the band's far edge for ``lost_after_ticks`` in a row (longer than any convex corner takes:
-a corner costs a few negative ticks) with nothing close ahead, the robot is lost, and the
-search drives instead of the policy:
+the band's far edge for all but ``max_glimpses`` of the last ``lost_after_ticks`` (longer
+than any convex corner takes: a corner costs a few negative ticks) and is past it now, with
+nothing close ahead, the robot is lost, and the search drives instead of the policy. A
+share and not a run of ticks in a row: a robot circling between two walls brings its right
+side past one of them for a tick or two each turn, and a run of 40 is then never reached.
+The search:
 
 1. it turns in place to face the nearest echo, the nearest wall (a robot lost in the middle
    of a corridor would otherwise drive its length);
@@ -21,7 +24,7 @@ search drives instead of the policy:
    the estimate is within the far edge and nothing is within ``front_m`` ahead: the wall
    is then on the right, in the states the policy learnt in, and the policy drives again.
 
-The streak then starts again from zero, so a policy that loses the wall once more gets its
+The count then starts again from zero, so a policy that loses the wall once more gets its
 ``lost_after_ticks`` before the next search; a turn that finds no such heading in
 ``max_turn_ticks`` hands back all the same. A policy's choice, never a learner's: the
 learner meets the paper's failure rule. The collision guard checks the straight line like
@@ -33,6 +36,7 @@ without it. Written here: a few lines over the task's own estimate.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -58,11 +62,19 @@ class WallSearchSettings:
     """When a wall-following robot counts as lost, and when it has found a wall.
 
     Attributes:
-        lost_after_ticks: ticks in a row with the right-wall estimate past the band's far
-            edge before the search drives: 40 (12 s, 1.8 m of travel) is a full circle at
-            30 deg/s, so a robot that has turned round once without meeting its wall is
-            circling. A convex corner costs a few such ticks, a recess crossed some dozens;
-            20 cut the crossing of recesses short and sent guarded robots across rooms.
+        lost_after_ticks: the ticks looked back over, nearly all with the right-wall
+            estimate past the band's far edge, before the search drives: 40 (12 s, 1.8 m of
+            travel) is a full circle at 30 deg/s, so a robot that has turned round once
+            without meeting its wall is circling. A convex corner costs a few such ticks, a
+            recess crossed some dozens; 20 cut the crossing of recesses short and sent
+            guarded robots across rooms.
+        max_glimpses: ticks of those with the wall within reach that still leave the robot
+            lost: a robot circling between two walls (a 1.4 m passage) brings its right side
+            within reach for a tick or two a turn, and one wall-following round a corner
+            or across a recess for many more. 2, 4 and 8 drove the same policies alike
+            (seeds 0-39) but for the circling runs, which each of them finds; 8 let the
+            guard's first contacts through, and 2 is the nearest to the rule of 40 ticks
+            in a row (0).
         front_m: a wall ahead, from the robot's centre: the straight run ends nearer than
             this, and the turn ends with nothing this near ahead (0.6: about the band's
             middle, so that the wall ends up on the right inside the band).
@@ -72,6 +84,7 @@ class WallSearchSettings:
     """
 
     lost_after_ticks: int = 40
+    max_glimpses: int = 2
     front_m: float = 0.6
     turn_deg_s: float = 40.0
     max_turn_ticks: int = 60
@@ -79,6 +92,8 @@ class WallSearchSettings:
     def __post_init__(self) -> None:
         if self.lost_after_ticks < 1 or self.max_turn_ticks < 1:
             raise ValueError("wall search: lost_after_ticks and max_turn_ticks must be >= 1")
+        if not 0 <= self.max_glimpses < self.lost_after_ticks:
+            raise ValueError("wall search: max_glimpses must be in [0, lost_after_ticks)")
         if not self.front_m > 0.0 or not self.turn_deg_s > 0.0:
             raise ValueError("wall search: front_m and turn_deg_s must be positive")
 
@@ -105,7 +120,10 @@ class WallSearch:
     ) -> None:
         self.settings = settings or WallSearchSettings()
         self._far_edge_m = (task or TaskSettings()).band_m[1]
-        self._far_ticks = 0
+        # Whether the wall was within reach on each of the last lost_after_ticks ticks,
+        # and how many of them it was.
+        self._reach: deque[bool] = deque(maxlen=self.settings.lost_after_ticks)
+        self._glimpses = 0
         self._turn_ticks = 0
         self._target = 0.0
         self.phase = Phase.OFF
@@ -119,9 +137,26 @@ class WallSearch:
         return self.phase is not Phase.OFF
 
     def reset(self) -> None:
-        """Forget the streak (a new episode, a placed robot)."""
-        self._far_ticks = 0
+        """Forget the ticks looked back over (a new episode, a placed robot)."""
+        self._forget()
         self.phase = Phase.OFF
+
+    def _forget(self) -> None:
+        self._reach.clear()
+        self._glimpses = 0
+
+    def _lost(self, within_reach: bool) -> bool:
+        """Count this tick; the robot is lost (see the module's docstring)."""
+        reach = self._reach
+        if len(reach) == reach.maxlen and reach[0]:
+            self._glimpses -= 1
+        reach.append(within_reach)
+        self._glimpses += within_reach
+        return (
+            not within_reach
+            and len(reach) == reach.maxlen
+            and self._glimpses <= self.settings.max_glimpses
+        )
 
     def check(self, obs: Observation, turn_deg_s: float) -> tuple[float, float]:
         """The turn and speed to command this tick; ``turn_deg_s`` is the policy's."""
@@ -132,8 +167,7 @@ class WallSearch:
         ahead = float(min(sonar[right], sonar[front], sonar[left]))
         blocked = SONAR_RING_RADIUS_M + ahead < settings.front_m
         if self.phase is Phase.OFF:
-            self._far_ticks = 0 if within_reach else self._far_ticks + 1
-            if self._far_ticks < settings.lost_after_ticks or blocked:
+            if not self._lost(within_reach) or blocked:
                 return turn_deg_s, LINEAR_SPEED_M_S
             self.searches += 1
             self._turn_ticks = 0
@@ -177,5 +211,5 @@ class WallSearch:
 
     def _hand_back(self, turn_deg_s: float) -> tuple[float, float]:
         self.phase = Phase.OFF
-        self._far_ticks = 0
+        self._forget()
         return turn_deg_s, LINEAR_SPEED_M_S

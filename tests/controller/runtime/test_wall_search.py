@@ -43,7 +43,7 @@ WALL_ON_RIGHT = _obs({12: 0.3, 11: 0.32, 13: 0.32})
 
 
 def test_the_policy_drives_until_the_wall_has_been_out_of_reach_long_enough() -> None:
-    search = WallSearch(WallSearchSettings(lost_after_ticks=5))
+    search = WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=5))
     assert [search.check(OPEN, -30.0) for _ in range(4)] == [(-30.0, LINEAR_SPEED_M_S)] * 4
     assert not search.searching
     # The fifth tick out of reach: the robot is lost, and crosses the floor straight ahead.
@@ -51,8 +51,8 @@ def test_the_policy_drives_until_the_wall_has_been_out_of_reach_long_enough() ->
     assert search.phase is Phase.CROSS and search.searches == 1
 
 
-def test_a_wall_in_reach_resets_the_count() -> None:
-    search = WallSearch(WallSearchSettings(lost_after_ticks=5))
+def test_with_no_glimpse_allowed_a_wall_in_reach_starts_the_count_again() -> None:
+    search = WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=5))
     for _ in range(4):
         search.check(OPEN, -30.0)
     search.check(WALL_ON_RIGHT, 10.0)
@@ -62,7 +62,7 @@ def test_a_wall_in_reach_resets_the_count() -> None:
 
 
 def test_a_wall_ahead_is_turned_from_in_place_until_it_is_on_the_right() -> None:
-    search = WallSearch(WallSearchSettings(lost_after_ticks=1, turn_deg_s=40.0))
+    search = WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=1, turn_deg_s=40.0))
     assert search.check(OPEN, -30.0) == (0.0, LINEAR_SPEED_M_S)
     # The wall comes up ahead: turn left in place, away from the side the wall is kept on.
     assert search.check(WALL_AHEAD, -30.0) == (40.0, 0.0)
@@ -79,7 +79,7 @@ def test_a_wall_ahead_is_turned_from_in_place_until_it_is_on_the_right() -> None
 def test_a_lost_robot_first_faces_the_nearest_wall() -> None:
     # Lost in a corridor's middle: walls 1.2 m away on either side, the left one nearer.
     # Straight ahead would drive the corridor's length; the search turns to face the wall.
-    search = WallSearch(WallSearchSettings(lost_after_ticks=1, turn_deg_s=40.0))
+    search = WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=1, turn_deg_s=40.0))
     sides = {4: 1.0, 12: 1.1}
     assert search.check(_obs(sides), -30.0) == (40.0, 0.0)  # sonar 4: 90 deg to the left
     assert search.phase is Phase.AIM
@@ -88,12 +88,12 @@ def test_a_lost_robot_first_faces_the_nearest_wall() -> None:
     assert search.check(_obs({0: 1.0}, heading_deg=85.0), -30.0) == (0.0, LINEAR_SPEED_M_S)
     assert search.phase is Phase.CROSS
     # A nearest echo on the right is turned to clockwise, the shorter way.
-    right = WallSearch(WallSearchSettings(lost_after_ticks=1, turn_deg_s=40.0))
+    right = WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=1, turn_deg_s=40.0))
     assert right.check(_obs({13: 1.0}, heading_deg=170.0), 0.0) == (-40.0, 0.0)
 
 
 def test_a_turn_that_finds_no_wall_on_the_right_hands_back_after_its_limit() -> None:
-    search = WallSearch(WallSearchSettings(lost_after_ticks=1, max_turn_ticks=3))
+    search = WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=1, max_turn_ticks=3))
     search.check(OPEN, 0.0)
     assert [search.check(WALL_AHEAD, -30.0)[1] for _ in range(3)] == [0.0, 0.0, 0.0]
     assert search.check(WALL_AHEAD, -30.0) == (-30.0, LINEAR_SPEED_M_S)
@@ -103,13 +103,56 @@ def test_a_turn_that_finds_no_wall_on_the_right_hands_back_after_its_limit() -> 
 def test_nothing_near_ahead_is_required_to_start_a_search() -> None:
     # Out of reach of the right-hand wall but facing one: a concave corner's approach, the
     # policy's to take.
-    search = WallSearch(WallSearchSettings(lost_after_ticks=1))
+    search = WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=1))
     assert search.check(WALL_AHEAD, 20.0) == (20.0, LINEAR_SPEED_M_S)
     assert not search.searching
 
 
+def test_a_robot_that_glimpses_its_wall_once_a_turn_is_lost() -> None:
+    # Circling between two walls: the right side passes one of them for a tick each turn,
+    # so no run of ticks out of reach is ever as long as the window.
+    search = WallSearch(WallSearchSettings(lost_after_ticks=10, max_glimpses=2))
+    ticks = ([OPEN] * 4 + [WALL_ON_RIGHT]) * 2
+    assert [search.check(obs, -30.0) for obs in ticks] == [(-30.0, LINEAR_SPEED_M_S)] * 10
+    # Ten ticks looked back over, two of them with the wall in reach, and none now: lost.
+    assert search.check(OPEN, -30.0) == (0.0, LINEAR_SPEED_M_S)
+    assert search.phase is Phase.CROSS and search.searches == 1
+
+
+def test_a_robot_that_meets_its_wall_often_enough_is_not_lost() -> None:
+    search = WallSearch(WallSearchSettings(lost_after_ticks=10, max_glimpses=2))
+    # Three ticks in ten with the wall in reach, however they fall: the policy drives on.
+    for obs in ([OPEN] * 2 + [WALL_ON_RIGHT]) * 20:
+        assert search.check(obs, -30.0) == (-30.0, LINEAR_SPEED_M_S)
+    assert search.searches == 0
+
+
+def test_glimpses_leave_the_window_as_it_slides() -> None:
+    search = WallSearch(WallSearchSettings(lost_after_ticks=10, max_glimpses=2))
+    for obs in [WALL_ON_RIGHT] * 3 + [OPEN] * 7:
+        assert search.check(obs, -30.0) == (-30.0, LINEAR_SPEED_M_S)
+    # The window holds three glimpses and seven ticks out of reach: one tick more pushes
+    # the first glimpse out and leaves two.
+    assert search.check(OPEN, -30.0) == (0.0, LINEAR_SPEED_M_S)
+
+
+def test_a_search_never_starts_on_a_tick_the_wall_is_in_reach() -> None:
+    search = WallSearch(WallSearchSettings(lost_after_ticks=10, max_glimpses=2))
+    for obs in [OPEN] * 9 + [WALL_ON_RIGHT]:
+        assert search.check(obs, -30.0) == (-30.0, LINEAR_SPEED_M_S)
+    assert not search.searching
+
+
 @pytest.mark.parametrize(
-    "bad", [{"lost_after_ticks": 0}, {"max_turn_ticks": 0}, {"front_m": 0.0}, {"turn_deg_s": -5}]
+    "bad",
+    [
+        {"lost_after_ticks": 0},
+        {"max_turn_ticks": 0},
+        {"front_m": 0.0},
+        {"turn_deg_s": -5},
+        {"max_glimpses": -1},
+        {"lost_after_ticks": 5, "max_glimpses": 5},
+    ],
 )
 def test_settings_that_cannot_work_are_refused(bad: dict[str, float]) -> None:
     with pytest.raises(ValueError, match="wall search"):
@@ -118,7 +161,9 @@ def test_settings_that_cannot_work_are_refused(bad: dict[str, float]) -> None:
 
 def test_the_tick_searches_for_a_policy_only_never_for_a_learner() -> None:
     pf = policy_from_bytes(turning_policy(perception_model(), -30.0))
-    step = TickStep(can_place=True, search=WallSearch(WallSearchSettings(lost_after_ticks=1)))
+    step = TickStep(
+        can_place=True, search=WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=1))
+    )
     result = step.tick(OPEN, PolicyBrain(GreedyPolicy(pf)), 0)
     assert result.commands == (Move(0.0),) and Event.WALL_SEARCH in result.events
 
@@ -138,7 +183,7 @@ def test_the_tick_searches_for_a_policy_only_never_for_a_learner() -> None:
             pass
 
     learner_step = TickStep(
-        can_place=True, search=WallSearch(WallSearchSettings(lost_after_ticks=1))
+        can_place=True, search=WallSearch(WallSearchSettings(max_glimpses=0, lost_after_ticks=1))
     )
     for tick in range(5):
         assert learner_step.tick(OPEN, Learner(), tick).commands == (Move(-30.0),)
