@@ -11,8 +11,8 @@ tick watches the right-wall estimate the task's reinforcement uses. Once it has 
 the band's far edge for all but ``max_glimpses`` of the last ``lost_after_ticks`` (longer
 than any convex corner takes: a corner costs a few negative ticks) and is past it now, with
 nothing close ahead, the robot is lost, and the search drives instead of the policy. A
-share and not a run of ticks in a row: a robot circling between two walls brings its right
-side past one of them for a tick or two each turn, and a run of 40 is then never reached.
+share and not a run of ticks in a row: a robot circling between two walls brings one of them
+within reach on its right for a tick or two each turn, and a run of 40 is then never reached.
 The search:
 
 1. it turns in place to face the nearest echo, the nearest wall (a robot lost in the middle
@@ -72,9 +72,9 @@ class WallSearchSettings:
             lost: a robot circling between two walls (a 1.4 m passage) brings its right side
             within reach for a tick or two a turn, and one wall-following round a corner
             or across a recess for many more. 2, 4 and 8 drove the same policies alike
-            (seeds 0-39) but for the circling runs, which each of them finds; 8 let the
-            guard's first contacts through, and 2 is the nearest to the rule of 40 ticks
-            in a row (0).
+            (seeds 0-39) but for the circling runs, which each of them finds; with 8 two
+            guarded drives touched a wall, and 2 is the nearest to the rule of 40 ticks in
+            a row (0).
         front_m: a wall ahead, from the robot's centre: the straight run ends nearer than
             this, and the turn ends with nothing this near ahead (0.6: about the band's
             middle, so that the wall ends up on the right inside the band).
