@@ -120,10 +120,8 @@ class WallSearch:
     ) -> None:
         self.settings = settings or WallSearchSettings()
         self._far_edge_m = (task or TaskSettings()).band_m[1]
-        # Whether the wall was within reach on each of the last lost_after_ticks ticks,
-        # and how many of them it was.
+        # Whether the wall was within reach on each of the last lost_after_ticks ticks.
         self._reach: deque[bool] = deque(maxlen=self.settings.lost_after_ticks)
-        self._glimpses = 0
         self._turn_ticks = 0
         self._target = 0.0
         self.phase = Phase.OFF
@@ -138,24 +136,17 @@ class WallSearch:
 
     def reset(self) -> None:
         """Forget the ticks looked back over (a new episode, a placed robot)."""
-        self._forget()
-        self.phase = Phase.OFF
-
-    def _forget(self) -> None:
         self._reach.clear()
-        self._glimpses = 0
+        self.phase = Phase.OFF
 
     def _lost(self, within_reach: bool) -> bool:
         """Count this tick; the robot is lost (see the module's docstring)."""
         reach = self._reach
-        if len(reach) == reach.maxlen and reach[0]:
-            self._glimpses -= 1
         reach.append(within_reach)
-        self._glimpses += within_reach
         return (
             not within_reach
             and len(reach) == reach.maxlen
-            and self._glimpses <= self.settings.max_glimpses
+            and sum(reach) <= self.settings.max_glimpses
         )
 
     def check(self, obs: Observation, turn_deg_s: float) -> tuple[float, float]:
@@ -211,5 +202,5 @@ class WallSearch:
 
     def _hand_back(self, turn_deg_s: float) -> tuple[float, float]:
         self.phase = Phase.OFF
-        self._forget()
+        self._reach.clear()
         return turn_deg_s, LINEAR_SPEED_M_S
