@@ -109,8 +109,8 @@ def test_nothing_near_ahead_is_required_to_start_a_search() -> None:
 
 
 def test_a_robot_that_glimpses_its_wall_once_a_turn_is_lost() -> None:
-    # Circling between two walls: the right side passes one of them for a tick each turn,
-    # so no run of ticks out of reach is ever as long as the window.
+    # Circling between two walls: one of them comes within reach on the right for a tick
+    # each turn, so no run of ticks out of reach is ever as long as the window.
     search = WallSearch(WallSearchSettings(lost_after_ticks=10, max_glimpses=2))
     ticks = ([OPEN] * 4 + [WALL_ON_RIGHT]) * 2
     assert [search.check(obs, -30.0) for obs in ticks] == [(-30.0, LINEAR_SPEED_M_S)] * 10
@@ -207,6 +207,23 @@ def test_a_circling_policy_on_open_floor_finds_a_wall_and_keeps_finding_it() -> 
     xs, ys = np.array([p[0] for p in trace]), np.array([p[1] for p in trace])
     edge = np.minimum.reduce([xs, ys, 8.0 - xs, 8.0 - ys])
     assert edge.min() < 0.8  # it reached a wall
+
+
+def test_a_policy_circling_beside_a_wall_is_searched_for_again() -> None:
+    # Handed back 1 m off the west wall, the right-turning policy circles beside it, and
+    # each turn brings the wall within reach for a tick or two: never 40 ticks in a row out
+    # of reach, so the rule of a run of them (no glimpse allowed) never searches again.
+    beside = parse_map({**OPEN_ROOM.to_dict(), "starts": [[1.3, 4.0, 270.0]]})
+    pf = policy_from_bytes(turning_policy(perception_model(), -30.0))
+    runs = [
+        evaluate_policy(
+            pf, beside, minutes=3.0, seed=0, search=WallSearchSettings(max_glimpses=glimpses)
+        )
+        for glimpses in (0, WallSearchSettings().max_glimpses)
+    ]
+    in_a_row, share = runs
+    assert in_a_row.searches == 1 and in_a_row.fraction_ok < 0.1
+    assert share.searches > in_a_row.searches and share.fraction_ok > 3 * in_a_row.fraction_ok
 
 
 def test_door_traversal_policies_get_no_search() -> None:
