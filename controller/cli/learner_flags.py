@@ -143,7 +143,7 @@ def actions_from_flags(args: argparse.Namespace) -> tuple[float, ...] | None:
 
 
 def add_perception_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
-    """Add ``--perception`` and ``--close-ahead`` to ``parser``."""
+    """Add ``--perception``, ``--close-ahead`` and ``--min2`` to ``parser``."""
     kept = "; a resumed run keeps its own" if resumable else ""
     parser.add_argument(
         "--perception",
@@ -157,13 +157,22 @@ def add_perception_flags(parser: argparse.ArgumentParser, *, resumable: bool = F
         help="split every state of the perception in two by the hand-written follower's "
         "test for something close ahead (twice the states; docs/experiments/front-bit.md)",
     )
+    parser.add_argument(
+        "--min2",
+        action="store_true",
+        help="read the states from each sonar's lesser of its last two readings, while "
+        "learning and in every drive of the policy (docs/experiments/steadier-states.md)",
+    )
 
 
 def perception_from_flags(args: argparse.Namespace) -> Perception | None:
-    """The model ``--perception`` and ``--close-ahead`` ask for (None: the shipped one)."""
+    """The model ``--perception``, ``--close-ahead`` and ``--min2`` ask for (None: the
+    shipped one)."""
     model = Perception.load(args.perception) if args.perception else None
     if args.close_ahead:
         model = (model or default_perception(args.task)).with_close_ahead()
+    if args.min2:
+        model = (model or default_perception(args.task)).with_min2()
     return model
 
 

@@ -40,7 +40,7 @@ from controller.names import Task
 from controller.perception.model import Perception, default_perception
 from controller.policy.file import PolicyFile, PolicyFileError, decode_array, encode_array
 from controller.tasks import DoorGeometry, EpisodeState, Outcome, TaskMonitor
-from drivers.base import TICK_S, Observation, Pose
+from drivers.base import N_SONARS, TICK_S, Observation, Pose
 from sim.maps import MapSpec
 from sim.rng_state import rng_state_in, rng_state_out
 
@@ -147,6 +147,9 @@ class LearnerBase:
         self.last_reward = 0.0
         # The current episode: one entry per observation.
         self.ep_poses: list[Pose] = []
+        # The episode's last scan as the perception saw it, for a model that reads its
+        # states from the lesser of two (``Perception.min2``; None: not kept).
+        self.previous_scan: npt.NDArray[np.float64] | None = None
         self.ep_states: list[int] = []
         self.ep_rewards: list[float] = []
         self.ep_actions: list[int] = []
@@ -244,7 +247,13 @@ class LearnerBase:
                 self.monitor.restore_episode(*self.pending_episode)
                 self.pending_episode = None
         self.ep_monitor.append(self.monitor.episode_state())
-        s = self.perception.state(self._perceived(obs.sonar_m))
+        scan = self._perceived(obs.sonar_m)
+        if self.perception.min2:
+            # An episode's first scan is read as it is: the one before was elsewhere.
+            previous = self.previous_scan if self.ep_poses else None
+            self.previous_scan = np.array(scan, dtype=np.float64)
+            scan = self.perception.steadied(self.previous_scan, previous)
+        s = self.perception.state(scan)
         out = self.monitor.step(obs)
         if self.prev is not None:
             ps, pa = self.prev
@@ -461,6 +470,7 @@ class LearnerBase:
             "ep_states": ints_out(self.ep_states),
             "ep_rewards": floats_out(self.ep_rewards),
             "ep_actions": ints_out(self.ep_actions),
+            "previous_scan": None if self.previous_scan is None else floats_out(self.previous_scan),
             # The move the next observation scores: (state, action), or none after a
             # relocation.
             "prev_state": None if self.prev is None else self.prev[0],
@@ -504,6 +514,9 @@ class LearnerBase:
         self.ep_states = r.ints("ep_states", 0, n)
         self.ep_rewards = [float(v) for v in r.floats("ep_rewards")]
         self.ep_actions = r.ints("ep_actions", 0, n_act)
+        # Absent from the run states of learners that never kept it.
+        kept = r.raw.get("previous_scan")
+        self.previous_scan = None if kept is None else r.floats("previous_scan", N_SONARS)
         # Between ticks every observation of the episode has had its move.
         lengths = {
             len(self.ep_poses),

@@ -232,8 +232,14 @@ Turn = Callable[[Observation], float]
 def projected_turn(perception: Perception, table: npt.NDArray[np.int64]) -> Turn:
     """The turn rate of a projected table (indices into the default turn rates)."""
 
+    previous: npt.NDArray[np.float64] | None = None
+
     def turn(obs: Observation) -> float:
-        return float(ACTIONS_DEG_S[int(table[perception.state(obs.sonar_m)])])
+        nonlocal previous
+        scan = np.asarray(obs.sonar_m, dtype=np.float64)
+        state = perception.state(perception.steadied(scan, previous))
+        previous = scan
+        return float(ACTIONS_DEG_S[int(table[state])])
 
     return turn
 

@@ -16,6 +16,12 @@ As another option (``close_ahead``), every state is split in two by the hand-wri
 follower's test for something close ahead (``controller.perception.close_ahead``): 440
 states, the second half the first's units with a wall just ahead.
 
+As a third (``min2``), the states are read from each sonar's lesser of its last two
+readings (:meth:`Perception.steadied`): a drop-out or a reading that misses a wall for one
+tick does not move the robot to another state. The scan before is the caller's to keep (the
+learner within an episode, a driven policy for its drive): the state of one scan stays a
+function of the scan.
+
 A one-layer variant (a 220-unit map straight over the scaled ranges) exists to be
 measured against: ``nomad-learn perception check --model FILE`` reports how well a
 model's states hold a hand-written wall follower.
@@ -69,7 +75,7 @@ TASK_MODELS: dict[str, str] = {
 
 #: What a model file may hold, at the top and in each layer-1 group.
 _MODEL_KEYS = frozenset(
-    {"layers", "groups", "sonars", "states", "min_m", "max_m", "nearest_of", "close_ahead"}
+    {"layers", "groups", "sonars", "states", "min_m", "max_m", "nearest_of", "close_ahead", "min2"}
 )
 _GROUP_KEYS = frozenset({"sonars", "weights", "rows", "cols", "gain", "output"})
 
@@ -280,6 +286,11 @@ class Perception:
         #: Every state split in two by :func:`close_ahead`: state ``s + units`` is unit
         #: ``s`` with something close ahead.
         self.close_ahead: bool = split
+        steadied = params.get("min2", False)
+        if not isinstance(steadied, bool):
+            raise PerceptionError(f"'min2' must be true or false, got {steadied!r}")
+        #: The states are read from :meth:`steadied` ranges.
+        self.min2: bool = steadied
         self.content_hash: str = hashlib.sha256(
             msgpack.packb(params, use_bin_type=True)
         ).hexdigest()[:16]
@@ -339,6 +350,18 @@ class Perception:
     def with_close_ahead(self) -> Perception:
         """This model with every state split by :func:`close_ahead`."""
         return Perception.from_params(dict(self._params, close_ahead=True))
+
+    def with_min2(self) -> Perception:
+        """This model reading its states from :meth:`steadied` ranges."""
+        return Perception.from_params(dict(self._params, min2=True))
+
+    def steadied(self, sonar_m: FloatArray, previous: FloatArray | None) -> FloatArray:
+        """The ranges this model's states are read from: with :attr:`min2`, each sonar's
+        lesser of ``sonar_m`` and ``previous`` (the scan of the tick before; None at a
+        drive's or an episode's first tick), else ``sonar_m`` as it is."""
+        if not self.min2 or previous is None:
+            return sonar_m
+        return np.minimum(sonar_m, previous)
 
     @property
     def params(self) -> dict[str, Any]:

@@ -260,8 +260,11 @@ def handler(args: argparse.Namespace) -> int:
         perception = Perception.from_params(resume.perception)
         asked = perception_from_flags(args)
         if asked is not None and asked.content_hash != perception.content_hash:
+            flags = [
+                f for f, on in (("--close-ahead", args.close_ahead), ("--min2", args.min2)) if on
+            ]
             raise PolicyFileError(
-                f"{'--close-ahead' if args.close_ahead else args.perception} is not the "
+                f"{' '.join(flags) or args.perception} is not the "
                 f"perception the checkpoint was learnt with ({resume.perception_hash})"
             )
     else:
