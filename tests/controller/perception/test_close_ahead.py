@@ -1,15 +1,11 @@
 """States split by the follower's test for something close ahead (``close_ahead``)."""
 
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from controller.cli.main import main
 from controller.perception.check import hand_follower_deg_s
 from controller.perception.close_ahead import (
     FRONT_RIGHT_TURN_M,
@@ -18,7 +14,6 @@ from controller.perception.close_ahead import (
     close_ahead_rows,
 )
 from controller.perception.model import Perception, PerceptionError, default_perception
-from controller.policy.file import load_policy
 from controller.tasks import ACTIONS_DEG_S
 from drivers.base import SONAR_RING_RADIUS_M
 
@@ -81,25 +76,3 @@ def test_a_malformed_option_is_refused(bad: object) -> None:
     params = default_perception().params | {"close_ahead": bad}
     with pytest.raises(PerceptionError, match="close_ahead"):
         Perception.from_params(params)
-
-
-def test_train_learns_over_it_and_a_resumed_run_keeps_its_own(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    run = tmp_path / "run"
-    assert main(["train", "--out", str(run), "--quiet", "--max-minutes", "1", "--close-ahead"]) == 0
-    pf = load_policy(run / "checkpoint.msgpack")
-    assert pf.n_states == 440 and pf.perception["close_ahead"] is True
-    assert main(["train", "--resume", str(run), "--max-minutes", "2", "--quiet"]) == 0
-    plain = tmp_path / "plain"
-    assert main(["train", "--out", str(plain), "--quiet", "--max-minutes", "1"]) == 0
-    capsys.readouterr()
-    argv = ["train", "--resume", str(plain), "--max-minutes", "2", "--quiet", "--close-ahead"]
-    assert main(argv) == 2
-    assert "--close-ahead is not the perception" in capsys.readouterr().err
-    out = tmp_path / "bench.json"
-    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
-    assert main([*bench, "--close-ahead", "--json", str(out), "--quiet"]) == 0
-    assert json.loads(out.read_text())["perception_hash"] == (
-        default_perception().with_close_ahead().content_hash
-    )

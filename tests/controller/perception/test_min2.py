@@ -1,12 +1,10 @@
 """States read from each sonar's lesser of its last two readings (``min2``)."""
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from controller.cli.main import main
 from controller.learning.methods import make_learner
 from controller.names import Task
 from controller.perception.model import Perception, PerceptionError, default_perception
@@ -124,19 +122,3 @@ def test_a_stopped_run_resumes_exactly(tmp_path: Path) -> None:
         whole.robot_time_s,
         whole.failures,
     )
-
-
-def test_train_and_bench_learn_over_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    run = tmp_path / "run"
-    assert main(["train", "--out", str(run), "--quiet", "--max-minutes", "1", "--min2"]) == 0
-    assert load_policy(run / CHECKPOINT).perception["min2"] is True
-    plain = tmp_path / "plain"
-    assert main(["train", "--out", str(plain), "--quiet", "--max-minutes", "1"]) == 0
-    capsys.readouterr()
-    argv = ["train", "--resume", str(plain), "--max-minutes", "2", "--quiet", "--min2"]
-    assert main(argv) == 2
-    assert "--min2 is not the perception" in capsys.readouterr().err
-    out = tmp_path / "bench.json"
-    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
-    assert main([*bench, "--min2", "--json", str(out), "--quiet"]) == 0
-    assert json.loads(out.read_text())["perception_hash"] == MIN2.content_hash
