@@ -238,7 +238,7 @@ def projected_turn(perception: Perception, table: npt.NDArray[np.int64]) -> Turn
         nonlocal previous
         scan = np.asarray(obs.sonar_m, dtype=np.float64)
         state = perception.state(perception.steadied(scan, previous))
-        previous = scan
+        previous = scan.copy()  # the observation's array may be the driver's own
         return float(ACTIONS_DEG_S[int(table[state])])
 
     return turn
