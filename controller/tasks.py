@@ -26,10 +26,16 @@ from controller.names import TASKS, Task
 from drivers.base import SONAR_RING_RADIUS_M, Observation, Pose
 from drivers.errors import NomadLearnError
 
-#: The turn rates a learner chooses among (deg/s, positive counter-clockwise): nine,
-#: evenly spaced within the +-40 deg/s that keeps a 15.24 cm/s robot turning no tighter
-#: than a 22 cm radius.
+#: The paper reading's turn rates (deg/s, positive counter-clockwise): nine, evenly spaced
+#: within the +-40 deg/s that keeps a 15.24 cm/s robot turning no tighter than a 22 cm
+#: radius. ``--paper`` learns with them, and the perception gate's hand-written follower
+#: steers with them.
 ACTIONS_DEG_S: tuple[float, ...] = tuple(-40.0 + 10.0 * i for i in range(9))
+
+#: Wall following's turn rates: nine, evenly spaced within +-60 deg/s (a 15 cm radius at
+#: the tightest), so that a table can take a concave corner before the wall is within
+#: the near miss (docs/experiments/competence.md, "The default").
+WALL_ACTIONS_DEG_S: tuple[float, ...] = tuple(-60.0 + 15.0 * i for i in range(9))
 
 #: Door traversal's turn rates: left, straight and right. Crossing a door from a few metres
 #: in front of it asks for no fine steering, and a table with a third of the actions is
@@ -338,6 +344,12 @@ class TaskMonitor:
 
 def task_actions(task: str) -> tuple[float, ...]:
     """The turn rates a task's learner chooses among by default."""
+    return DOOR_ACTIONS_DEG_S if task == Task.DOOR_TRAVERSAL else WALL_ACTIONS_DEG_S
+
+
+def paper_actions(task: str) -> tuple[float, ...]:
+    """The turn rates ``--paper`` learns with: wall following's the paper reading's nine
+    (:data:`ACTIONS_DEG_S`), door traversal's its default three."""
     return DOOR_ACTIONS_DEG_S if task == Task.DOOR_TRAVERSAL else ACTIONS_DEG_S
 
 

@@ -9,6 +9,8 @@ from typing import Any
 
 from controller.learning.api import (
     DOOR_CONTACT_MARGIN_M,
+    WALL_NEAR_MISS_M,
+    WALL_WINDOW_CORNERS_DEG,
     ActionsError,
     LearnerSettings,
     SettingsError,
@@ -19,7 +21,7 @@ from controller.learning.api import (
     default_settings,
     paper_settings,
 )
-from controller.perception.model import Perception, default_perception
+from controller.perception.model import Perception, default_perception, paper_perception
 from controller.tasks import DOOR_ACTIONS_DEG_S
 
 
@@ -33,8 +35,10 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         "--paper",
         action="store_true",
         help="start from the paper's method read literally (argmax-Q greedy policy, no "
-        "adoption, every steady-vector state a gene, one-stretch window) instead of the "
-        "task's defaults; the other learner flags still apply on top",
+        "adoption, every steady-vector state a gene, one-stretch window; for wall "
+        "following the states fitted in training alone, turn rates within +-40 deg/s, no "
+        "near miss, no corner window) instead of the task's defaults; the other learner "
+        "flags still apply on top",
     )
     parser.add_argument(
         "--extend-pins",
@@ -76,7 +80,8 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         default=None,
         metavar="M",
         help="an echo within M metres of the robot's centre, on any sonar, is a contact "
-        "while learning: a failure, on the twin and on a robot alike (default: off; "
+        "while learning: a failure, on the twin and on a robot alike; 0 turns it off "
+        f"(default: {WALL_NEAR_MISS_M:g} for wall following, off for door traversal; "
         "docs/experiments/near-miss.md)",
     )
     parser.add_argument(
@@ -95,8 +100,9 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         metavar="DEG",
         help="wall following: a greedy window converges only once it has also taken a "
         "left and a right turn of DEG degrees within 30 ticks (a concave and a convex "
-        "corner), moving to a random start every 500 clean ticks until it has (default 0: "
-        "any window, the paper's)",
+        "corner), moving to a random start every 500 clean ticks until it has; 0 turns it "
+        f"off (default: {WALL_WINDOW_CORNERS_DEG:g} for wall following, off for door "
+        "traversal and the paper's)",
     )
     parser.add_argument(
         "--all-genes",
@@ -119,7 +125,8 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         default=None,
         metavar="LIST",
         help="turn rates, a comma list of deg/s within +-60 such as --actions=-40,0,40 "
-        f"(default: nine from -40 to 40; door traversal three, "
+        f"(default: nine from -60 to 60 for wall following, from -40 to 40 with --paper; "
+        "door traversal three, "
         f"{', '.join(f'{a:g}' for a in DOOR_ACTIONS_DEG_S)}{kept})",
     )
 
@@ -166,9 +173,11 @@ def add_perception_flags(parser: argparse.ArgumentParser, *, resumable: bool = F
 
 
 def perception_from_flags(args: argparse.Namespace) -> Perception | None:
-    """The model ``--perception``, ``--close-ahead`` and ``--min2`` ask for (None: the
-    shipped one)."""
+    """The model ``--perception``, ``--close-ahead``, ``--min2`` and ``--paper`` ask for
+    (None: the shipped one)."""
     model = Perception.load(args.perception) if args.perception else None
+    if model is None and args.paper:
+        model = paper_perception(args.task)
     if args.close_ahead:
         model = (model or default_perception(args.task)).with_close_ahead()
     if args.min2:
@@ -215,7 +224,9 @@ def learner_settings_from_flags(
             raise SettingsError("--search-ticks must be 0 (off) or a number of ticks")
         task["search_ticks"] = int(search)
     if args.near_miss is not None:
-        task["near_miss_m"] = check_near_miss(args.near_miss, "--near-miss")
+        # 0 is "off": the default may be on, and a flag must be able to undo it.
+        off = args.near_miss == 0
+        task["near_miss_m"] = None if off else check_near_miss(args.near_miss, "--near-miss")
     if task:
         base = dataclasses.replace(base, task=dataclasses.replace(base.task, **task))
     if actions is not None:

@@ -20,7 +20,7 @@ from controller.learning.ga import GASettings
 from controller.learning.markov import MarkovSettings
 from controller.learning.ttd import TTDSettings
 from controller.policy.file import PolicyFile
-from controller.tasks import ACTIONS_DEG_S, TaskSettings, task_actions
+from controller.tasks import ACTIONS_DEG_S, TaskSettings, paper_actions, task_actions
 from drivers.base import MAX_TURN_DEG_S, SONAR_MIN_M, SONAR_RING_RADIUS_M, Observation, Pose
 from drivers.errors import NomadLearnError
 from sim.twin import check_bumper_margin
@@ -35,6 +35,15 @@ DOOR_CONTACT_MARGIN_M = 0.04
 #: (docs/experiments/door-frame.md, "A longer window for an early one").
 DOOR_EARLY_UNTIL_TICKS = 4000
 DOOR_EARLY_CONVERGE_TICKS = 4000
+
+#: Wall following: an echo within 0.39 m of the robot's centre (0.22 m from the sonar ring)
+#: is a contact while learning (``TaskSettings.near_miss_m``), so that a table learns to
+#: keep clear of a wall and not only off it (docs/experiments/competence.md, "The default").
+WALL_NEAR_MISS_M = 0.39
+#: Wall following: a convergence window must take a concave and a convex corner of at least
+#: this many degrees (``CycleSettings.window_corners_deg``), so that a window round the
+#: free-standing box alone does not count (docs/experiments/corner-window.md).
+WALL_WINDOW_CORNERS_DEG = 70.0
 
 
 class SettingsError(NomadLearnError):
@@ -304,8 +313,10 @@ class LearnerSettings:
         use_ga: run the GA exploration stage (False: greedy stage and TTD only).
         fill_unmet: a policy file gives states never met the action of the nearest
             met state instead of the argmax of their initial random Q-values.
-        actions_deg_s: the turn rates the learner chooses from (docs/method.md: nine, -40 to
-            +40 deg/s; door traversal's default, :func:`default_settings`, three).
+        actions_deg_s: the turn rates the learner chooses from (here the paper reading's
+            nine, -40 to +40 deg/s, which a record without them was learnt with; the
+            tasks' own, :func:`default_settings`: nine within +-60 for wall following,
+            three for door traversal).
     """
 
     ttd: TTDSettings = field(default_factory=TTDSettings)
@@ -321,8 +332,10 @@ class LearnerSettings:
 
 def default_settings(task: str) -> LearnerSettings:
     """A task's default settings: docs/method.md's, and for wall following extended pins
-    (``CycleSettings.extend_pins``) and a solution adopted 0.5 m past its problem
-    (``adopt_at_progress``, ``progress_m``), which door traversal does not take; for door
+    (``CycleSettings.extend_pins``), a solution adopted 0.5 m past its problem
+    (``adopt_at_progress``, ``progress_m``), a near miss counted a contact
+    (:data:`WALL_NEAR_MISS_M`) and a window that must take both kinds of corner
+    (:data:`WALL_WINDOW_CORNERS_DEG`), which door traversal does not take; for door
     traversal a learning twin whose bumpers close 4 cm before the body touches
     (``contact_margin_m``) and a window begun in a run's first 20 minutes twice as long
     (``early_until_ticks``), which wall following does not take, and the task's own turn
@@ -330,9 +343,14 @@ def default_settings(task: str) -> LearnerSettings:
     s = dataclasses.replace(LearnerSettings(), actions_deg_s=task_actions(task))
     if task == "wall-following":
         cycle = dataclasses.replace(
-            s.cycle, extend_pins=True, adopt_at_progress=True, progress_m=0.5
+            s.cycle,
+            extend_pins=True,
+            adopt_at_progress=True,
+            progress_m=0.5,
+            window_corners_deg=WALL_WINDOW_CORNERS_DEG,
         )
-        s = dataclasses.replace(s, cycle=cycle)
+        rule = dataclasses.replace(s.task, near_miss_m=WALL_NEAR_MISS_M)
+        s = dataclasses.replace(s, cycle=cycle, task=rule)
     if task == "door-traversal":
         cycle = dataclasses.replace(
             s.cycle,
@@ -350,8 +368,10 @@ def paper_settings(task: str) -> LearnerSettings:
     a local problem is solved only by a chromosome lasting ``max_fitness`` ticks, a
     chromosome holds every state the steady vector keeps, the window is one stretch, and a
     contact is the body's own (``contact_margin_m`` 0, as in :class:`LearnerSettings`).
-    Where the paper is silent the defaults stay (docs/method.md): the task's turn rates."""
-    s = dataclasses.replace(LearnerSettings(), actions_deg_s=task_actions(task))
+    No near miss and no corner window; where the paper is silent the earlier choices stay
+    (docs/method.md): nine turn rates within +-40 deg/s for wall following
+    (:func:`controller.tasks.paper_actions`)."""
+    s = dataclasses.replace(LearnerSettings(), actions_deg_s=paper_actions(task))
     cycle = dataclasses.replace(
         s.cycle,
         imprint=False,

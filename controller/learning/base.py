@@ -26,7 +26,7 @@ from controller.learning.api import (
     check_actions,
     settings_to_dict,
 )
-from controller.learning.corners import MOVE_EVERY_TICKS, CornerCertificate
+from controller.learning.corners import CORNER_WAIT_TICKS, MOVE_EVERY_TICKS, CornerCertificate
 from controller.learning.markov import TransitionCounts
 from controller.learning.snapshot import (
     StateReader,
@@ -292,6 +292,16 @@ class LearnerBase:
     def end_cut(self, s: int) -> None:
         """Flush TTD for an episode cut short (time limit, relocation) in state ``s``."""
         self.ttd.end_episode("cut", s)
+
+    def window_holds(self, window_start_s: float) -> bool:
+        """The greedy window begun at ``window_start_s`` converges now: it has its ticks
+        (:meth:`window_ticks`) and both corners, or has gone on
+        :data:`~controller.learning.corners.CORNER_WAIT_TICKS` clean ticks past them
+        without the corner it lacks."""
+        needed = self.window_ticks(window_start_s)
+        if self.clean_run < needed:
+            return False
+        return self.corners.certified or self.clean_run >= needed + CORNER_WAIT_TICKS
 
     def window_moves_now(self, s: int, window_start_s: float) -> Relocate | None:
         """Put the greedy window begun at ``window_start_s`` at a random start, every

@@ -1,4 +1,4 @@
-"""A convergence window that must take both kinds of corner (ours, off by default).
+"""A convergence window that must take both kinds of corner (ours; wall following's default).
 
 Half the default runs converge going round `training`'s free-standing box: a loop of
 convex corners only, so the window certifies a policy that has never met a concave one
@@ -7,7 +7,9 @@ window counts as converged only once it also holds a left turn and a right turn 
 least that many degrees, each within ``CORNER_TICKS`` ticks: for a right-wall follower a
 concave corner and a convex one. A window that has its ticks without both goes on, and
 is put at a random start every ``MOVE_EVERY_TICKS`` clean ticks after that (a robot
-circling one obstacle would never meet the other kind), as a window segment is.
+circling one obstacle would never meet the other kind), as a window segment is, for at
+most ``CORNER_WAIT_TICKS`` clean ticks more: a room without a corner of one kind cannot
+hold it, and its window converges then.
 
 The turns are read from the odometry heading each tick, as a robot has it.
 """
@@ -24,6 +26,11 @@ from controller.policy.file import PolicyFileError
 CORNER_TICKS = 30
 #: A window with its ticks but not both corners moves to a random start this often.
 MOVE_EVERY_TICKS = 500
+#: A window with its ticks goes on at most this many clean ticks more for the corner it
+#: lacks; past them it converges without it. A room may have no corner of one kind (a
+#: plain rectangle has no convex one, for a robot inside it), and a run there, on the twin
+#: or on a robot, must still end.
+CORNER_WAIT_TICKS = 2000
 
 
 class CornerCertificate:

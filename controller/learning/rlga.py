@@ -477,11 +477,7 @@ class RLGALearner(LearnerBase):
                 self.end_success()
                 return self.relocate(self.random_start())
             self.corners.step(self.window_start_s, obs.pose.heading)
-            if (
-                not self.converged
-                and self.clean_run >= self.window_ticks(self.window_start_s)
-                and self.corners.certified
-            ):
+            if not self.converged and self.window_holds(self.window_start_s):
                 self.mark_converged(self.window_start_s)
             moved = self.window_moves_now(s, self.window_start_s)
             if moved is not None:

@@ -41,11 +41,7 @@ class TTDLearner(LearnerBase):
             return self.relocate(self.random_start())
         if trial:
             self.corners.step(self._trial_start_s, obs.pose.heading)
-            if (
-                not self.converged
-                and self.clean_run >= self.window_ticks(self._trial_start_s)
-                and self.corners.certified
-            ):
+            if not self.converged and self.window_holds(self._trial_start_s):
                 self.mark_converged(self._trial_start_s)
             moved = self.window_moves_now(s, self._trial_start_s)
             if moved is not None:

@@ -462,6 +462,11 @@ def fit_command(args: argparse.Namespace) -> int:
         l2_shape=args.state_grid,
         nearest=int(args.nearest_of),
     )
+    # Options of how the states are read, not of the fit: the maps are the same either way.
+    if args.close_ahead:
+        model = model.with_close_ahead()
+    if args.min2:
+        model = model.with_min2()
     model.save(Path(args.out))
     out = {
         "out": str(args.out),

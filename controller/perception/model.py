@@ -65,12 +65,18 @@ SONAR_GROUPS: dict[str, tuple[tuple[int, ...], ...]] = {
     "front-right": (FRONT_SONARS, RIGHT_SONARS),
     "all-round": (LEFT_SONARS, FRONT_SONARS, RIGHT_SONARS),
 }
-DEFAULT_MODEL = "perception.msgpack"
-# One shipped model per task, each fitted on scans of that task's training map.
+# One shipped model per task. Wall following's is fitted with layer-1 maps of 10 x 10 units
+# on scans of 18 rooms drawn at random (``sim rooms --seed 11 --rooms 18``), its states
+# split by the follower's test for something close ahead and read from each sonar's
+# lesser of its last two readings; the door's on scans of its training map
+# (docs/experiments/competence.md, "The default").
 TASK_MODELS: dict[str, str] = {
-    Task.WALL_FOLLOWING: DEFAULT_MODEL,
+    Task.WALL_FOLLOWING: "perception-wall.msgpack",
     Task.DOOR_TRAVERSAL: "perception-door.msgpack",
 }
+# What ``--paper`` reads its states with: for wall following the model fitted on scans of
+# ``training`` alone, with neither split nor filter.
+PAPER_MODELS: dict[str, str] = TASK_MODELS | {Task.WALL_FOLLOWING: "perception-training.msgpack"}
 
 
 #: What a model file may hold, at the top and in each layer-1 group.
@@ -537,7 +543,17 @@ def fit_perception(
 def default_perception(task: str = Task.WALL_FOLLOWING) -> Perception:
     """The fitted model shipped with the package for ``task``
     (``controller/perception/models/``)."""
-    name = TASK_MODELS.get(task)
+    return _shipped(TASK_MODELS, task)
+
+
+@functools.cache
+def paper_perception(task: str = Task.WALL_FOLLOWING) -> Perception:
+    """The shipped model ``--paper`` learns over for ``task``."""
+    return _shipped(PAPER_MODELS, task)
+
+
+def _shipped(models: dict[str, str], task: str) -> Perception:
+    name = models.get(task)
     if name is None:
         raise PerceptionError(f"no perception model for task {task!r}")
     ref = resources.files("controller.perception").joinpath("models", name)

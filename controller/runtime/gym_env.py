@@ -9,7 +9,7 @@ robot-minutes, the paper's convergence window):
   front of it, between its posts.
 
 Actions are the task's turn rates (:func:`~controller.tasks.task_actions`): ``Discrete(9)``,
--40 to +40 deg/s, for wall following and ``Discrete(3)`` for door traversal. The
+-60 to +60 deg/s, for wall following and ``Discrete(3)`` for door traversal. The
 observation is a float32 vector of 17: ``0.15 / range`` for each of the 16 sonars (near
 readings get the resolution, 1.0 at the blanking distance) and 1.0 if a bumper is closed.
 
@@ -17,7 +17,8 @@ The env is the same ground the project's learners stand on: each action is comma
 through the control loop's tick (:class:`~controller.runtime.step.TickStep`: a bumper
 stops the robot whatever the action), and the reinforcement, failure and success are the
 task's own rules (:class:`~controller.tasks.TaskMonitor`). The reward is the
-reinforcement, -1 or 0, except on a failure (5 negative ticks in a row, or a contact),
+reinforcement, -1 or 0, except on a failure (5 negative ticks in a row, a contact, or for
+wall following a near miss),
 which ends the episode with the value the learners give a failure's successor,
 ``-1 / (1 - gamma)``: with a bare -1, ending an episode early on a contact collects fewer
 negative ticks than carrying on, and an outside learner learns to crash. ``terminated``
@@ -34,7 +35,7 @@ import numpy as np
 import numpy.typing as npt
 from gymnasium import spaces
 
-from controller.learning.api import Decision
+from controller.learning.api import Decision, default_settings
 from controller.learning.ttd import TTDSettings
 from controller.names import TASKS, Task
 from controller.runtime.evaluation import door_of
@@ -78,7 +79,8 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
         max_episode_ticks: ticks before ``truncated`` (for direct use; the registered
             ids leave it to Gymnasium's ``TimeLimit``).
         noise: sonar noise and drop-outs.
-        rules: reinforcement and failure constants (the learners' defaults).
+        rules: reinforcement and failure constants (default: the task's learners' own,
+            with wall following's near miss).
         gamma: the discount whose ``-1 / (1 - gamma)`` a failure is worth (the
             learners' TTD discount by default).
     """
@@ -103,7 +105,7 @@ class NomadEnv(gymnasium.Env[ObsArray, np.int64]):
         self.door = door_of(task, self.map_spec)
         self.max_episode_ticks = max_episode_ticks
         self.noise = noise
-        self.rules = rules or TaskSettings()
+        self.rules = rules or default_settings(task).task
         self.failure_reward = TTDSettings(gamma=gamma).terminal_failure_value
         self.actions = task_actions(task)
         self.action_space = spaces.Discrete(len(self.actions))

@@ -160,6 +160,18 @@ def register(subparsers: Any) -> None:
         "(1: its own, the paper's; 3: with its two neighbours, so that an echo a steep wall "
         "reflects away is filled by a neighbour's)",
     )
+    fit.add_argument(
+        "--close-ahead",
+        action="store_true",
+        help="record in the model that every state is split by the follower's test for "
+        "something close ahead, as train --close-ahead does (wall following's shipped model)",
+    )
+    fit.add_argument(
+        "--min2",
+        action="store_true",
+        help="record in the model that its states are read from each sonar's lesser of its "
+        "last two readings, as train --min2 does (wall following's shipped model)",
+    )
     fit.add_argument("--json", action="store_true", help="print one JSON object")
     fit.set_defaults(func=fit_handler)
 

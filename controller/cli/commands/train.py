@@ -261,7 +261,13 @@ def handler(args: argparse.Namespace) -> int:
         asked = perception_from_flags(args)
         if asked is not None and asked.content_hash != perception.content_hash:
             flags = [
-                f for f, on in (("--close-ahead", args.close_ahead), ("--min2", args.min2)) if on
+                f
+                for f, on in (
+                    ("--close-ahead", args.close_ahead),
+                    ("--min2", args.min2),
+                    ("--paper", args.paper and not args.perception),
+                )
+                if on
             ]
             raise PolicyFileError(
                 f"{' '.join(flags) or args.perception} is not the "

@@ -27,8 +27,8 @@ from .worker_kills import assert_one_failed_row, kill_twice, start_bench
 
 pytest.importorskip("ray")
 
-# Short runs: seed 2 converges in 16 robot-minutes (so a test drive and a re-drive
-# count), seeds 3 and 4 reach the 30-minute cap; about a second each.
+# Short runs: seeds 2 and 4 converge within 15 and 22 robot-minutes (so test drives and
+# re-drives count), seed 3 reaches the 30-minute cap; about a second each.
 BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "2", "--max-minutes", "30"]
 BENCH += ["--redrives", "1", "--workers", "2", "--quiet"]
 # The Ray processes listen on loopback only and send no usage statistics.
@@ -59,7 +59,7 @@ def local_result(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     out = tmp_path_factory.mktemp("local") / "local.json"
     assert main([*BENCH, "--methods", "rlga,ttd", "--json", str(out)]) == 0
     result: dict[str, Any] = json.loads(out.read_text())
-    assert [r["converged"] for r in result["runs"]["rlga"]] == [True, False, False]
+    assert [r["converged"] for r in result["runs"]["rlga"]] == [True, False, True]
     assert result["runs"]["rlga"][0]["test"] is not None
     return result
 

@@ -34,7 +34,7 @@ from controller.learning.api import LearnerSettings, SettingsError, default_sett
 from controller.perception.model import default_perception
 from sim.maps import load_map
 
-# Runs of about a second: seed 2 converges in 16 robot-minutes, seed 3 reaches the cap.
+# Runs of about a second: seed 2 converges within 15 robot-minutes, seed 3 reaches the cap.
 SHORT = ["--seeds", "2", "--first-seed", "2", "--max-minutes", "30", "--redrives", "1"]
 
 

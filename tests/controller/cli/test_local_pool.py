@@ -19,7 +19,8 @@ from controller.cli.main import main
 
 from .worker_kills import assert_one_failed_row, kill_twice, start_bench
 
-# Short runs: seed 2 converges in 16 robot-minutes, seeds 3 and 4 reach the 30-minute cap.
+# Short runs: seeds 2 and 4 converge within 15 and 22 robot-minutes, seed 3 reaches the
+# 30-minute cap.
 BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "2", "--max-minutes", "30"]
 BENCH += ["--redrives", "1", "--quiet", "--methods", "rlga"]
 # CPU time a worker has used before it is taken to be inside a run (clock ticks: 10 ms).

@@ -1,5 +1,5 @@
-"""``--near-miss``: the learner's failure rule takes it; a distance no sonar can meet is
-refused before anything runs."""
+"""``--near-miss``: the learner's failure rule takes it, wall following's default has it
+and 0 turns it off; a distance no sonar can meet is refused before anything runs."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from controller.cli.learner_flags import add_learner_flags, learner_settings_from_flags
 from controller.cli.main import main
-from controller.learning.api import SettingsError
+from controller.learning.api import WALL_NEAR_MISS_M, SettingsError
 from controller.learning.methods import make_learner
 from sim.maps import load_map
 
@@ -23,8 +23,12 @@ def _parser() -> argparse.ArgumentParser:
 
 def test_the_flag_reaches_the_learners_failure_rule() -> None:
     parser = _parser()
-    off = learner_settings_from_flags(parser.parse_args([]), None)
-    assert off.task.near_miss_m is None
+    default = learner_settings_from_flags(parser.parse_args([]), None)
+    assert default.task.near_miss_m == WALL_NEAR_MISS_M
+    for args in (["--near-miss", "0"], ["--paper"]):
+        assert learner_settings_from_flags(parser.parse_args(args), None).task.near_miss_m is None
+    door = learner_settings_from_flags(parser.parse_args(["--task", "door-traversal"]), None)
+    assert door.task.near_miss_m is None
     on = learner_settings_from_flags(
         parser.parse_args(["--near-miss", "0.405", "--search-ticks", "30"]), None
     )

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from controller.cli.learner_flags import add_learner_flags, learner_settings_from_flags
-from controller.learning.api import SettingsError, default_settings
-from controller.learning.corners import CORNER_TICKS, CornerCertificate
+from controller.learning.api import WALL_WINDOW_CORNERS_DEG, SettingsError, default_settings
+from controller.learning.corners import CORNER_TICKS, CORNER_WAIT_TICKS, CornerCertificate
 from controller.policy.file import PolicyFileError
 from controller.runtime.training import run_learning
 
@@ -106,9 +106,28 @@ def test_the_flag_sets_the_rule_and_refuses_a_turn_that_cannot_be() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--task", default=TASK)
     add_learner_flags(parser)
-    args = parser.parse_args(["--window-corners", "70"])
-    assert learner_settings_from_flags(args, None).cycle.window_corners_deg == 70.0
-    assert learner_settings_from_flags(parser.parse_args([]), None).cycle.window_corners_deg == 0
+    args = parser.parse_args(["--window-corners", "90"])
+    assert learner_settings_from_flags(args, None).cycle.window_corners_deg == 90.0
+    default = learner_settings_from_flags(parser.parse_args([]), None)
+    assert default.cycle.window_corners_deg == WALL_WINDOW_CORNERS_DEG == 70.0
+    for off in (["--window-corners", "0"], ["--paper"]):
+        settings = learner_settings_from_flags(parser.parse_args(off), None)
+        assert settings.cycle.window_corners_deg == 0
     for bad in ("-5", "400", "nan"):
         with pytest.raises(SettingsError, match="--window-corners"):
             learner_settings_from_flags(parser.parse_args(["--window-corners", bad]), None)
+
+
+def test_a_room_without_a_convex_corner_converges_once_the_wait_is_over() -> None:
+    # `room` is a plain rectangle: a right-wall follower inside it only ever turns left.
+    # Its window holds its 2,000 ticks, then CORNER_WAIT_TICKS more, and converges.
+    settings = default_settings(TASK)
+    assert settings.cycle.window_corners_deg == WALL_WINDOW_CORNERS_DEG
+    plain = run_learning(TASK, "rlga", 0, map_name="room", max_minutes=60.0, settings=settings)
+    assert plain.converged and plain.learning_time_s is not None
+    window = plain.ticks - round(plain.learning_time_s / 0.3)
+    assert window == settings.cycle.converge_ticks + CORNER_WAIT_TICKS + 1
+    # In `training`, which has both kinds, a window converges once it has both.
+    both = run_learning(TASK, "rlga", 0, max_minutes=60.0, settings=settings)
+    assert both.converged and both.learning_time_s is not None
+    assert both.ticks - round(both.learning_time_s / 0.3) < window

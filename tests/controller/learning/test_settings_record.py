@@ -33,6 +33,8 @@ def test_a_record_with_a_margin_the_twin_cannot_take_is_refused(bad: float) -> N
 
 def test_a_record_keeps_its_near_miss_and_refuses_one_no_sonar_can_meet() -> None:
     raw = settings_to_dict(default_settings("wall-following"))
+    assert settings_from_dict(raw).task.near_miss_m == 0.39
+    raw["task"]["near_miss_m"] = None
     assert settings_from_dict(raw).task.near_miss_m is None
     raw["task"]["near_miss_m"] = 0.405
     assert settings_from_dict(raw).task.near_miss_m == 0.405

@@ -13,7 +13,7 @@ from controller.perception.close_ahead import (
     close_ahead,
     close_ahead_rows,
 )
-from controller.perception.model import Perception, PerceptionError, default_perception
+from controller.perception.model import Perception, PerceptionError, paper_perception
 from controller.tasks import ACTIONS_DEG_S
 from drivers.base import SONAR_RING_RADIUS_M
 
@@ -38,7 +38,7 @@ def _scans(n: int) -> np.ndarray:
 
 
 def test_each_state_is_split_in_two_and_read_alike_on_both_paths() -> None:
-    plain = default_perception()
+    plain = paper_perception()
     split = plain.with_close_ahead()
     assert (plain.n_states, split.n_states, split.units) == (220, 440, 220)
     assert split.close_ahead and not plain.close_ahead
@@ -55,7 +55,7 @@ def test_each_state_is_split_in_two_and_read_alike_on_both_paths() -> None:
 
 
 def test_an_unpinned_state_takes_a_state_on_its_own_side_while_there_is_one() -> None:
-    split = default_perception().with_close_ahead()
+    split = paper_perception().with_close_ahead()
     allowed = np.zeros(440, dtype=bool)
     allowed[[5, 300]] = True
     near = split.nearest_within(allowed)
@@ -65,7 +65,7 @@ def test_an_unpinned_state_takes_a_state_on_its_own_side_while_there_is_one() ->
     # Within a side it is the plain model's nearest unit.
     allowed = np.zeros(440, dtype=bool)
     allowed[[5, 17, 225, 237]] = True
-    plain_near = default_perception().nearest_within(allowed[:220])
+    plain_near = paper_perception().nearest_within(allowed[:220])
     got = split.nearest_within(allowed)
     assert np.array_equal(got[:220], plain_near)
     assert np.array_equal(got[220:], plain_near + 220)
@@ -73,6 +73,6 @@ def test_an_unpinned_state_takes_a_state_on_its_own_side_while_there_is_one() ->
 
 @pytest.mark.parametrize("bad", ["yes", 1, None])
 def test_a_malformed_option_is_refused(bad: object) -> None:
-    params = default_perception().params | {"close_ahead": bad}
+    params = paper_perception().params | {"close_ahead": bad}
     with pytest.raises(PerceptionError, match="close_ahead"):
         Perception.from_params(params)

@@ -7,7 +7,7 @@ import pytest
 
 from controller.learning.methods import make_learner
 from controller.names import Task
-from controller.perception.model import Perception, PerceptionError, default_perception
+from controller.perception.model import Perception, PerceptionError, paper_perception
 from controller.policy.file import CHECKPOINT, PolicyFile, load_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.training import run_learning
@@ -15,7 +15,7 @@ from controller.tasks import ACTIONS_DEG_S
 from drivers.base import SONAR_MAX_M, Observation, Pose
 from sim.maps import load_map
 
-MIN2 = default_perception().with_min2()
+MIN2 = paper_perception().with_min2()
 # A wall 0.4 m off on the right, and the same scan with sonar 12's echo lost for a tick.
 WALL = np.full(16, 2.0)
 WALL[[11, 12, 13]] = [0.45, 0.4, 0.45]
@@ -28,16 +28,16 @@ def _obs(scan: np.ndarray) -> Observation:
 
 
 def test_the_option_is_a_parameter_of_the_model() -> None:
-    assert not default_perception().min2 and MIN2.min2
+    assert not paper_perception().min2 and MIN2.min2
     assert Perception.from_params(MIN2.params).min2
-    assert MIN2.content_hash != default_perception().content_hash
-    assert MIN2.n_states == default_perception().n_states
+    assert MIN2.content_hash != paper_perception().content_hash
+    assert MIN2.n_states == paper_perception().n_states
 
 
 @pytest.mark.parametrize("bad", [1, "yes", None])
 def test_a_malformed_option_is_refused(bad: object) -> None:
     with pytest.raises(PerceptionError, match="min2"):
-        Perception.from_params(default_perception().params | {"min2": bad})
+        Perception.from_params(paper_perception().params | {"min2": bad})
 
 
 def test_the_ranges_read_are_the_lesser_of_two_scans() -> None:
@@ -45,7 +45,7 @@ def test_the_ranges_read_are_the_lesser_of_two_scans() -> None:
     assert np.array_equal(MIN2.steadied(WALL, DROPPED), WALL)
     # A first scan, and any scan of a model without the option, is read as it is.
     assert MIN2.steadied(DROPPED, None) is DROPPED
-    assert default_perception().steadied(DROPPED, WALL) is DROPPED
+    assert paper_perception().steadied(DROPPED, WALL) is DROPPED
 
 
 def test_a_driven_policy_does_not_see_a_drop_out_for_a_tick() -> None:
@@ -58,10 +58,10 @@ def test_a_driven_policy_does_not_see_a_drop_out_for_a_tick() -> None:
     # Two ticks on, the drop-out is the tick before and the lesser reading is the wall's.
     policy.decide(_obs(WALL))
     assert policy.last_state == MIN2.state(WALL)
-    plain = GreedyPolicy(_policy_file(default_perception(), table))
+    plain = GreedyPolicy(_policy_file(paper_perception(), table))
     plain.decide(_obs(WALL))
     plain.decide(_obs(DROPPED))
-    assert plain.last_state == default_perception().state(DROPPED)
+    assert plain.last_state == paper_perception().state(DROPPED)
 
 
 def _policy_file(model: Perception, table: np.ndarray) -> PolicyFile:

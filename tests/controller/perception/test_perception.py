@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from controller.cli.main import main
+from controller.names import Task
 from controller.perception.model import (
     NEAREST_OF,
     Perception,
@@ -17,6 +18,7 @@ from controller.perception.model import (
     default_perception,
     fit_perception,
     nearest_of,
+    paper_perception,
     scale_ranges,
 )
 
@@ -92,22 +94,31 @@ def test_bad_models_are_refused(tmp_path: Path) -> None:
         Perception.load(tmp_path / "bad")
 
 
-def test_shipped_model_loads() -> None:
+def test_shipped_models_load() -> None:
+    # Wall following's: 220 units split by something close ahead, read through min2.
     p = default_perception()
-    assert p.n_states == 220
+    assert (p.units, p.n_states, p.close_ahead, p.min2) == (220, 440, True, True)
     assert len(p.content_hash) == 16
+    # What --paper reads its states with: the fit in `training`, neither split nor filtered.
+    paper = paper_perception()
+    assert (paper.n_states, paper.close_ahead, paper.min2) == (220, False, False)
+    door = default_perception(Task.DOOR_TRAVERSAL)
+    assert paper_perception(Task.DOOR_TRAVERSAL).content_hash == door.content_hash
 
 
 def test_fit_command_writes_the_model_it_is_asked_for(tmp_path: Path) -> None:
-    def fit(out: Path) -> Perception:
+    def fit(out: Path, *options: str) -> Perception:
         argv = ["perception", "fit", "--out", str(out), "--ticks", "1500", "--seed", "3"]
-        assert main([*argv, "--l1-units", "5", "--disturb", "0.1"]) == 0
+        assert main([*argv, "--l1-units", "5", "--disturb", "0.1", *options]) == 0
         return Perception.load(out)
 
     model = fit(tmp_path / "fit.msgpack")
     assert model.n_states == 220
     assert [(g["rows"], g["cols"]) for g in model.params["groups"]] == [(5, 5), (5, 5)]
     assert fit(tmp_path / "again.msgpack").content_hash == model.content_hash
+    # The shipped wall-following model's two options, recorded over the same maps.
+    both = fit(tmp_path / "both.msgpack", "--close-ahead", "--min2")
+    assert both.content_hash == model.with_close_ahead().with_min2().content_hash
     door = tmp_path / "door.msgpack"
     argv = ["perception", "fit", "--out", str(door), "--ticks", "1500", "--l1-units", "4"]
     assert main([*argv, "--task", "door-traversal", "--groups", "all-round"]) == 0

@@ -11,14 +11,15 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import controller.runtime.gym_env  # noqa: F401 - registers the environments
+from controller.learning.api import WALL_NEAR_MISS_M
 from controller.runtime.gym_env import NomadEnv
-from controller.tasks import ACTIONS_DEG_S, DOOR_ACTIONS_DEG_S
+from controller.tasks import DOOR_ACTIONS_DEG_S, WALL_ACTIONS_DEG_S, TaskSettings
 
 IDS = ["nomad-learn/WallFollowing-v0", "nomad-learn/DoorTraversal-v0"]
 
 
 @pytest.mark.parametrize(
-    ("env_id", "rates"), [(IDS[0], ACTIONS_DEG_S), (IDS[1], DOOR_ACTIONS_DEG_S)]
+    ("env_id", "rates"), [(IDS[0], WALL_ACTIONS_DEG_S), (IDS[1], DOOR_ACTIONS_DEG_S)]
 )
 def test_check_env_passes(env_id: str, rates: tuple[float, ...]) -> None:
     env = gymnasium.make(env_id)
@@ -54,7 +55,7 @@ def test_same_seed_same_episode(env_id: str) -> None:
 def test_wall_following_straight_along_the_wall_is_clean_then_truncates() -> None:
     env = NomadEnv(max_episode_ticks=20, noise=False)
     obs, _ = env.reset(seed=0, options={"start": (1.5, 0.5, 0.0)})
-    straight = int(np.flatnonzero(np.asarray(ACTIONS_DEG_S) == 0.0)[0])
+    straight = int(np.flatnonzero(np.asarray(WALL_ACTIONS_DEG_S) == 0.0)[0])
     for _k in range(20):
         obs, r, term, trunc, info = env.step(straight)
         assert r == 0.0 and not term
@@ -129,12 +130,24 @@ def test_a_crossing_beside_the_posts_is_no_success(tmp_path: Path) -> None:
 
 
 def test_a_contact_stops_the_robot_whatever_the_action() -> None:
-    env = NomadEnv(noise=False, max_episode_ticks=400)
+    # Without the near miss, which would end the episode before the bumper closes.
+    env = NomadEnv(noise=False, max_episode_ticks=400, rules=TaskSettings())
     env.reset(seed=0, options={"start": (9.6, 3.0, 0.0)})  # 15 cm from the east wall
-    straight = int(np.flatnonzero(np.asarray(ACTIONS_DEG_S) == 0.0)[0])
+    straight = int(np.flatnonzero(np.asarray(WALL_ACTIONS_DEG_S) == 0.0)[0])
     for _ in range(400):
         _, r, term, _, info = env.step(straight)
         if term:
             break
     assert term and info["failure"] and r == env.failure_reward
     assert info["collisions"] == 1
+
+
+def test_wall_followings_reward_has_its_learners_near_miss() -> None:
+    env = NomadEnv(noise=False, max_episode_ticks=400)
+    assert env.rules.near_miss_m == WALL_NEAR_MISS_M
+    env.reset(seed=0, options={"start": (9.6, 3.0, 0.0)})
+    straight = int(np.flatnonzero(np.asarray(WALL_ACTIONS_DEG_S) == 0.0)[0])
+    _, r, term, _, info = env.step(straight)
+    # 15 cm from the wall is within the near miss: a failure at once, with no contact.
+    assert term and info["failure"] and r == env.failure_reward
+    assert info["collisions"] == 0

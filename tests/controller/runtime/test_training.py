@@ -22,7 +22,7 @@ from controller.perception.model import Perception
 from controller.policy.file import CHECKPOINT, PolicyFile, load_policy, policy_to_bytes
 from controller.runtime.evaluation import evaluate_policy, redrive_policy
 from controller.runtime.training import run_learning
-from controller.tasks import ACTIONS_DEG_S, DOOR_ACTIONS_DEG_S
+from controller.tasks import ACTIONS_DEG_S, DOOR_ACTIONS_DEG_S, WALL_ACTIONS_DEG_S
 from drivers.base import ROBOT_RADIUS_M, Pose
 from sim.driver import SimDriver
 from sim.maps import MapSpec, load_map
@@ -47,7 +47,7 @@ def test_learner_is_push_style_and_relocates(small_perception: Perception) -> No
             assert all(isinstance(p, Pose) for p in d.path)
             drv.place_sync(d.pose)
         else:
-            assert -40.0 <= d <= 40.0
+            assert -60.0 <= d <= 60.0
             drv.command_sync(d)
     st = learner.status
     assert relocations > 0 and st.ticks > 0 and st.robot_time_s == st.ticks * 0.3
@@ -66,12 +66,16 @@ def test_a_contact_margin_makes_near_misses_failures_of_the_learning_twin(
     small_perception: Perception,
 ) -> None:
     # A 0.15 m margin: hugging the wall at the band's lower edge (0.125 m of clearance)
-    # becomes a contact, so the same seed fails more often in the same robot time.
-    plain = run_learning("wall-following", "rlga", 4, perception=small_perception, max_minutes=4)
+    # becomes a contact, so the same seed fails more often in the same robot time. The
+    # default's near miss already fails a robot that close, so it is off on both sides.
     base = default_settings("wall-following")
+    base = dataclasses.replace(base, task=dataclasses.replace(base.task, near_miss_m=None))
     wide = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, contact_margin_m=0.15))
-    near = run_learning(
-        "wall-following", "rlga", 4, perception=small_perception, max_minutes=4, settings=wide
+    plain, near = (
+        run_learning(
+            "wall-following", "rlga", 4, perception=small_perception, max_minutes=4, settings=s
+        )
+        for s in (base, wide)
     )
     assert len(near.failures) > len(plain.failures)
 
@@ -94,7 +98,8 @@ def test_door_traversal_learns_with_a_contact_margin_and_the_paper_reading_witho
     # Door traversal's own turn rates, in the settings, the paper's reading and the record.
     for settings in (default_settings, paper_settings):
         assert settings("door-traversal").actions_deg_s == DOOR_ACTIONS_DEG_S
-        assert settings("wall-following").actions_deg_s == ACTIONS_DEG_S
+    assert default_settings("wall-following").actions_deg_s == WALL_ACTIONS_DEG_S
+    assert paper_settings("wall-following").actions_deg_s == ACTIONS_DEG_S
     assert json.loads(out.read_text())["actions_deg_s"] == list(DOOR_ACTIONS_DEG_S)
     assert "turn rates -20, 0, 20 deg/s" in md.read_text()
     # The body's own bumpers, side by side: --contact-margin 0.
