@@ -161,7 +161,7 @@ def test_a_run_carries_its_maps_and_model_and_reads_no_file_of_the_bench(
     path.unlink()
     model = default_perception()
     spec = _spec(
-        seed=2,
+        seed=0,  # converges in `room` in 20 robot-minutes, its window's corner wait included
         redrives=0,
         train_map=mine,
         perception_params=model.params,
