@@ -16,9 +16,9 @@ from controller.learning.api import (
     SettingsError,
     check_actions,
     check_contact_margin,
-    check_near_miss,
     check_progress,
     default_settings,
+    near_miss_or_off,
     paper_settings,
 )
 from controller.perception.model import Perception, default_perception, paper_perception
@@ -100,7 +100,8 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         metavar="DEG",
         help="wall following: a greedy window converges only once it has also taken a "
         "left and a right turn of DEG degrees within 30 ticks (a concave and a convex "
-        "corner), moving to a random start every 500 clean ticks until it has; 0 turns it "
+        "corner), moving to a random start every 500 clean ticks until it has, 2,000 at "
+        "most; 0 turns it "
         f"off (default: {WALL_WINDOW_CORNERS_DEG:g} for wall following, off for door "
         "traversal and the paper's)",
     )
@@ -224,9 +225,7 @@ def learner_settings_from_flags(
             raise SettingsError("--search-ticks must be 0 (off) or a number of ticks")
         task["search_ticks"] = int(search)
     if args.near_miss is not None:
-        # 0 is "off": the default may be on, and a flag must be able to undo it.
-        off = args.near_miss == 0
-        task["near_miss_m"] = None if off else check_near_miss(args.near_miss, "--near-miss")
+        task["near_miss_m"] = near_miss_or_off(args.near_miss, "--near-miss")
     if task:
         base = dataclasses.replace(base, task=dataclasses.replace(base.task, **task))
     if actions is not None:

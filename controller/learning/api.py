@@ -100,6 +100,15 @@ def check_near_miss(value: object, what: str = "near_miss_m") -> float | None:
     return float(value)
 
 
+def near_miss_or_off(value: object, what: str = "near_miss_m") -> float | None:
+    """A near-miss distance a user sets (``--near-miss``, ``[learn.settings.task]``): 0
+    turns it off, since wall following's default has one and a config file has no null to
+    undo it with; anything else is :func:`check_near_miss`'s."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value == 0:
+        return None
+    return check_near_miss(value, what)
+
+
 def check_progress(value: object, what: str = "progress_m") -> float | None:
     """A progress distance: None (off) or metres above 0. Raises :class:`SettingsError`
     naming ``what``."""

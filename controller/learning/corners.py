@@ -1,7 +1,7 @@
 """A convergence window that must take both kinds of corner (ours; wall following's default).
 
-Half the default runs converge going round `training`'s free-standing box: a loop of
-convex corners only, so the window certifies a policy that has never met a concave one
+Half the earlier default's runs converged going round `training`'s free-standing box: a
+loop of convex corners only, so the window certified a policy that had never met a concave one
 (docs/experiments/box-loop.md). With ``CycleSettings.window_corners_deg`` set, a greedy
 window counts as converged only once it also holds a left turn and a right turn of at
 least that many degrees, each within ``CORNER_TICKS`` ticks: for a right-wall follower a

@@ -36,9 +36,9 @@ from controller.learning.api import (
     LearnerSettings,
     check_actions,
     check_contact_margin,
-    check_near_miss,
     check_progress,
     default_settings,
+    near_miss_or_off,
 )
 from controller.learning.methods import make_learner
 from controller.names import ONLINE_METHODS, TASKS, Task
@@ -492,8 +492,10 @@ def learner_settings(
     check_actions(settings.actions_deg_s, "[learn.settings] actions_deg_s")
     check_progress(settings.cycle.progress_m, "[learn.settings.cycle] progress_m")
     check_contact_margin(settings.cycle.contact_margin_m, "[learn.settings.cycle] contact_margin_m")
-    check_near_miss(settings.task.near_miss_m, "[learn.settings.task] near_miss_m")
-    return settings
+    near_miss = near_miss_or_off(settings.task.near_miss_m, "[learn.settings.task] near_miss_m")
+    return dataclasses.replace(
+        settings, task=dataclasses.replace(settings.task, near_miss_m=near_miss)
+    )
 
 
 def _override(obj: Any, overrides: Mapping[str, Any], where: str) -> Any:

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from controller.cli.commands.run import learner_settings
 from controller.cli.main import main
+from controller.learning.api import WALL_NEAR_MISS_M
 from controller.policy.file import load_policy
 
 NOMAD_LEARN = [sys.executable, "-m", "controller.cli.main"]
@@ -210,6 +212,14 @@ def test_learn_takes_a_setting_from_the_config_and_refuses_a_bad_value(
         config.write_text(f"[learn.settings.{section}]\n{key} = {bad}\n")
         assert main([*argv, "--fresh"]) == 2
         assert f"[learn.settings.{section}] {key}" in capsys.readouterr().err
+
+
+def test_a_config_turns_wall_followings_near_miss_off_with_0() -> None:
+    # TOML has no null: 0 undoes the default's near miss, as --near-miss 0 does.
+    assert learner_settings({}).task.near_miss_m == WALL_NEAR_MISS_M
+    assert learner_settings({"task": {"near_miss_m": 0}}).task.near_miss_m is None
+    assert learner_settings({"task": {"near_miss_m": 0.45}}).task.near_miss_m == 0.45
+    assert learner_settings({}, "door-traversal").task.near_miss_m is None
 
 
 def test_learn_on_the_twin_takes_a_contact_margin_and_refuses_a_bad_one(
