@@ -36,9 +36,11 @@ DOOR_CONTACT_MARGIN_M = 0.04
 DOOR_EARLY_UNTIL_TICKS = 4000
 DOOR_EARLY_CONVERGE_TICKS = 4000
 
-#: Wall following: an echo within 0.39 m of the robot's centre (0.22 m from the sonar ring)
-#: is a contact while learning (``TaskSettings.near_miss_m``), so that a table learns to
-#: keep clear of a wall and not only off it (docs/experiments/competence.md, "The default").
+#: Wall following: an echo within 0.39 m of the robot's centre is a contact while learning
+#: (``TaskSettings.near_miss_m``), so that a table learns to keep clear of a wall and not
+#: only off it. The robot reports whole inches, so this is a sonar at its 6-inch floor
+#: (0.152 m from the ring, 0.377 m from the centre) (docs/experiments/competence.md, "The
+#: default").
 WALL_NEAR_MISS_M = 0.39
 #: Wall following: a convergence window must take a concave and a convex corner of at least
 #: this many degrees (``CycleSettings.window_corners_deg``), so that a window round the
