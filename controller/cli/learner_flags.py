@@ -163,13 +163,15 @@ def add_perception_flags(parser: argparse.ArgumentParser, *, resumable: bool = F
         "--close-ahead",
         action="store_true",
         help="split every state of the perception in two by the hand-written follower's "
-        "test for something close ahead (twice the states; docs/experiments/front-bit.md)",
+        "test for something close ahead (twice the states; wall following's shipped model "
+        "has it already; docs/experiments/front-bit.md)",
     )
     parser.add_argument(
         "--min2",
         action="store_true",
         help="read the states from each sonar's lesser of its last two readings, while "
-        "learning and in every drive of the policy (docs/experiments/steadier-states.md)",
+        "learning and in every drive of the policy (wall following's shipped model does "
+        "already; docs/experiments/steadier-states.md)",
     )
 
 
