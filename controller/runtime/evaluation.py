@@ -163,6 +163,10 @@ class EvalResult:
         contact_states: for each contact, the policy's states in the ticks before it (up to
             :data:`APPROACH_TICKS`, oldest first): which of its table's states lead into
             walls (the policy file's ``learner_state`` says which were pinned or met).
+        contact_learnt: for each contact, whether the state just before it is one the
+            learner labelled learnt (the policy file's ``learnt``): False says the policy
+            met the wall from a state it was never taught in, a place its training room
+            did not show it (docs/experiments/competence.md, "Where contacts begin").
         frame_contacts: in a map with a door, the contacts at its frame
             (:meth:`sim.maps.Door.frame_touched`); the rest are elsewhere (0 without a door).
         guarded: the collision guard checked every turn.
@@ -185,6 +189,7 @@ class EvalResult:
     stuck_ticks: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
     contact_states: list[list[int]] = field(default_factory=list)
+    contact_learnt: list[bool] = field(default_factory=list)
     frame_contacts: int = 0
     guarded: bool = False
     guard_turns: int = 0
@@ -331,6 +336,7 @@ def evaluate_policy(
         stuck_ticks=stuck,
         contacts=score.contacts,
         contact_states=approach.before,
+        contact_learnt=[bool(states) and bool(pf.learnt[states[-1]]) for states in approach.before],
         frame_contacts=at_frame,
         guarded=step.guard is not None,
         guard_turns=stats.guard_turns,
