@@ -167,6 +167,9 @@ class EvalResult:
             learner labelled learnt (the policy file's ``learnt``): False says the policy
             met the wall from a state it was never taught in, a place its training room
             did not show it (docs/experiments/competence.md, "Where contacts begin").
+        learnt_ticks: ticks whose state, as the policy's perception read it, is labelled
+            learnt (against ``ticks``: how much of the drive went through what it was
+            taught).
         frame_contacts: in a map with a door, the contacts at its frame
             (:meth:`sim.maps.Door.frame_touched`); the rest are elsewhere (0 without a door).
         guarded: the collision guard checked every turn.
@@ -190,6 +193,7 @@ class EvalResult:
     contacts: list[tuple[float, float]] = field(default_factory=list)
     contact_states: list[list[int]] = field(default_factory=list)
     contact_learnt: list[bool] = field(default_factory=list)
+    learnt_ticks: int = 0
     frame_contacts: int = 0
     guarded: bool = False
     guard_turns: int = 0
@@ -204,14 +208,19 @@ APPROACH_TICKS = 5
 
 class _ContactStates:
     """A sink keeping the policy's last states, and the list of them at each contact the
-    drive's score counts (its rule for a contact's onset, not another)."""
+    drive's score counts (its rule for a contact's onset, not another); and counting the
+    ticks driven from a state ``learnt`` labels learnt."""
 
-    def __init__(self, score: TaskScore) -> None:
+    def __init__(self, score: TaskScore, learnt: npt.NDArray[np.bool_]) -> None:
         self.score = score
+        self.learnt = learnt
         self.recent: deque[int] = deque(maxlen=APPROACH_TICKS)
         self.before: list[list[int]] = []
+        self.learnt_ticks = 0
 
     def __call__(self, record: TickRecord) -> None:
+        if record.state is not None:
+            self.learnt_ticks += bool(self.learnt[record.state])
         if len(self.score.contacts) > len(self.before):
             self.before.append(list(self.recent))
         elif record.state is not None and not record.bumped:
@@ -294,7 +303,7 @@ def evaluate_policy(
     n = round(minutes * 60.0 / TICK_S)
     score = step.score
     assert score is not None
-    approach = _ContactStates(score)
+    approach = _ContactStates(score, pf.learnt)
     sinks: list[Callable[[TickRecord], None]] = [approach]
     if record is not None or hits is not None:
 
@@ -337,6 +346,7 @@ def evaluate_policy(
         contacts=score.contacts,
         contact_states=approach.before,
         contact_learnt=[bool(states) and bool(pf.learnt[states[-1]]) for states in approach.before],
+        learnt_ticks=approach.learnt_ticks,
         frame_contacts=at_frame,
         guarded=step.guard is not None,
         guard_turns=stats.guard_turns,

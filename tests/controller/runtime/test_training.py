@@ -240,10 +240,12 @@ def test_evaluate_says_where_the_robot_met_walls(
     assert all(0 <= s < small_perception.n_states for ss in ev.contact_states for s in ss)
     # Whether each contact came from a state the learner labelled learnt: nothing is
     # learnt yet, and once every state is, every contact comes from a learnt one.
-    assert ev.contact_learnt == [False] * len(ev.contacts)
+    assert ev.contact_learnt == [False] * len(ev.contacts) and ev.learnt_ticks == 0
     pf.learnt[:] = True
     taught = evaluate_policy(pf, test_map, minutes=2.0)
     assert taught.contact_learnt == [True] * len(taught.contacts) and taught.contacts
+    # Every state read was labelled learnt; the ticks of the back-offs read none.
+    assert 0 < taught.learnt_ticks <= taught.ticks
     pf.learnt[:] = False
     clear = evaluate_policy(pf, test_map, minutes=2.0, backoff=False)
     assert len(clear.contacts) == 1  # pressed against one wall: a single onset
