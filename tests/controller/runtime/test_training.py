@@ -244,7 +244,7 @@ def test_evaluate_says_where_the_robot_met_walls(
     pf.learnt[:] = True
     taught = evaluate_policy(pf, test_map, minutes=2.0)
     assert taught.contact_learnt == [True] * len(taught.contacts) and taught.contacts
-    # Every state read was labelled learnt; the ticks of the back-offs read none.
+    # With every state labelled learnt, every tick that read a state counts.
     assert 0 < taught.learnt_ticks <= taught.ticks
     pf.learnt[:] = False
     clear = evaluate_policy(pf, test_map, minutes=2.0, backoff=False)
