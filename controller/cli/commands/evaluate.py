@@ -129,4 +129,11 @@ def handler(args: argparse.Namespace) -> int:
             shown = ", ".join(f"({x:.2f}, {y:.2f})" for x, y in res.contacts[:10])
             more = f" and {len(res.contacts) - 10} more" if len(res.contacts) > 10 else ""
             print(f"contacts at (x, y) m: {shown}{more}")
+            # Where contacts begin: a contact from a state the learner never labelled learnt
+            # asks for a training room that shows that place, not a longer run.
+            print(
+                f"{sum(res.contact_learnt)} of {len(res.contact_learnt)} contacts came from a "
+                f"state labelled learnt; {100 * res.learnt_ticks / res.ticks:.0f} % of the "
+                "ticks read one"
+            )
     return 0

@@ -258,6 +258,14 @@ def test_evaluate_says_where_the_robot_met_walls(
     assert png.stat().st_size > 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [tuple(c) for c in printed["contacts"]] == ev.contacts  # same seed, same run
+    # Read by a person: where the contacts were, and whether they came from learnt states.
+    assert main(["evaluate", "--policy", str(policy), "--minutes", "2"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[-2].startswith("contacts at (x, y) m: ")
+    assert lines[-1] == (
+        f"0 of {len(ev.contacts)} contacts came from a state labelled learnt; 0 % of the ticks "
+        "read one"
+    )
 
 
 def test_train_and_bench_take_a_perception_model(
