@@ -208,8 +208,8 @@ APPROACH_TICKS = 5
 
 class _ContactStates:
     """A sink keeping the policy's last states, and the list of them at each contact the
-    drive's score counts (its rule for a contact's onset, not another); and counting the
-    ticks driven from a state ``learnt`` labels learnt."""
+    drive's score counts (its rule for a contact's onset, not another); and the count of
+    ticks whose state ``learnt`` labels learnt."""
 
     def __init__(self, score: TaskScore, learnt: npt.NDArray[np.bool_]) -> None:
         self.score = score
