@@ -461,6 +461,7 @@ def fit_command(args: argparse.Namespace) -> int:
         n_states=args.state_grid[0] * args.state_grid[1],
         l2_shape=args.state_grid,
         nearest=int(args.nearest_of),
+        max_m=float(args.max_range),
     )
     # Options of how the states are read, not of the fit: the maps are the same either way.
     if args.close_ahead:
@@ -473,6 +474,7 @@ def fit_command(args: argparse.Namespace) -> int:
         "perception_hash": model.content_hash,
         "layers": model.layers,
         "nearest_of": model.nearest_of,
+        "max_m": model.max_m,
         "scans": len(scans),
         "map": map_name,
         "wall_s": time.perf_counter() - t0,

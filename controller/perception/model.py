@@ -5,12 +5,18 @@ right: 14, 13, 12, 11, 10; for a task that needs both sides, left: 6, 5, 4, 3, 2
 each passes on its winning unit's weights (a quantised, denoised copy of the group's scan)
 or, as an option, the unit's two grid coordinates. Layer 2 is a map of 220 units (the
 paper's; another grid is an option) over the layer-1 outputs; its winner is the state. Ranges are
-clipped to [0.15, 3.0] m and scaled as ``0.15 / range`` so that the near readings, which
-decide a move, get the resolution. As an option (``nearest_of``), each sonar's input is first
-the nearest reading of the sonars centred on it (itself and its neighbours on the ring): a
-wall struck beyond the specular limit sends no echo to one transducer while its neighbour
-still sees it, and without that the lost echo reads as open floor and moves the scan to
-another state from one tick to the next.
+clipped to [0.15, ``max_m``] m and scaled as ``0.15 / range`` so that the near readings, which
+decide a move, get the resolution. ``max_m`` is the model's own (recorded in the file):
+3.0 m by default; wall following's shipped model sees no farther than 1.2 m, so that the
+fit does not spend states on far readings (the far side of a room, a corner 2 m ahead),
+which a right-wall follower has no use for yet and which differ from room to room
+(docs/experiments/competence.md, "How far the states see").
+
+As an option (``nearest_of``), each sonar's input is first the nearest reading of the
+sonars centred on it (itself and its neighbours on the ring): a wall struck beyond the
+specular limit sends no echo to one transducer while its neighbour still sees it, and
+without that the lost echo reads as open floor and moves the scan to another state from
+one tick to the next.
 
 As another option (``close_ahead``), every state is split in two by the hand-written
 follower's test for something close ahead (``controller.perception.close_ahead``): 440
@@ -66,10 +72,10 @@ SONAR_GROUPS: dict[str, tuple[tuple[int, ...], ...]] = {
     "all-round": (LEFT_SONARS, FRONT_SONARS, RIGHT_SONARS),
 }
 # One shipped model per task. Wall following's is fitted with layer-1 maps of 10 x 10 units
-# on scans of 18 rooms drawn at random (``sim rooms --seed 11 --rooms 18``), its states
-# split by the follower's test for something close ahead and read from each sonar's
-# lesser of its last two readings; the door's on scans of its training map
-# (docs/experiments/competence.md, "The default").
+# on scans of 18 rooms drawn at random (``sim rooms --seed 11 --rooms 18``) read to 1.2 m,
+# its states split by the follower's test for something close ahead and read from each
+# sonar's lesser of its last two readings; the door's on scans of its training map
+# (docs/experiments/competence.md, "The default" and "How far the states see").
 TASK_MODELS: dict[str, str] = {
     Task.WALL_FOLLOWING: "perception-wall.msgpack",
     Task.DOOR_TRAVERSAL: "perception-door.msgpack",
@@ -115,10 +121,11 @@ def nearest_of(sonar_m: npt.ArrayLike, width: int) -> FloatArray:
     return r[..., _ring_windows(width)].min(axis=-2)
 
 
-def scale_ranges(sonar_m: npt.ArrayLike, width: int = 1) -> FloatArray:
-    """``0.15 / clip(range, 0.15, 3.0)``: 1 when touching, 0.05 at 3 m and beyond; with
-    ``width`` > 1, of the nearest reading of each sonar's window (:func:`nearest_of`)."""
-    r = np.clip(nearest_of(sonar_m, width), MIN_RANGE_M, MAX_RANGE_M)
+def scale_ranges(sonar_m: npt.ArrayLike, width: int = 1, max_m: float = MAX_RANGE_M) -> FloatArray:
+    """``0.15 / clip(range, 0.15, max_m)``: 1 when touching, 0.05 at 3 m and beyond (with
+    ``max_m`` 3); with ``width`` > 1, of the nearest reading of each sonar's window
+    (:func:`nearest_of`)."""
+    r = np.clip(nearest_of(sonar_m, width), MIN_RANGE_M, max_m)
     return MIN_RANGE_M / r
 
 
@@ -282,6 +289,17 @@ class Perception:
             raise PerceptionError(f"'nearest_of' must be one of {NEAREST_OF}, got {width!r}")
         #: The ring window each sonar's input is the nearest reading of (1: its own).
         self.nearest_of: int = int(width)
+        # ``min_m`` is recorded but not read: every model's states start at the sonars'
+        # 0.15 m floor, which is also the scaling's numerator.
+        reach = params.get("max_m", MAX_RANGE_M)
+        if isinstance(reach, bool) or not isinstance(reach, (int, float)):
+            raise PerceptionError(f"'max_m' must be a number, got {reach!r}")
+        if not MIN_RANGE_M < reach <= MAX_RANGE_M:
+            raise PerceptionError(
+                f"'max_m' must be above {MIN_RANGE_M} and at most {MAX_RANGE_M}, got {reach!r}"
+            )
+        #: The farthest range the states tell apart: every reading beyond reads as this.
+        self.max_m: float = float(reach)
         self._w2 = _dec(params.get("states"), "states")
         if self._w2.shape[1] != dim:
             raise PerceptionError(f"'states': width {self._w2.shape[1]}, expected {dim}")
@@ -397,7 +415,7 @@ class Perception:
 
     def features(self, sonar_m: npt.ArrayLike) -> FloatArray:
         """The last layer's input for a batch ``(n, 16)`` of scans."""
-        scaled = scale_ranges(np.atleast_2d(sonar_m), self.nearest_of)
+        scaled = scale_ranges(np.atleast_2d(sonar_m), self.nearest_of, self.max_m)
         if self.layers == 1:
             return scaled[:, list(self._sonars)]
         return np.concatenate([g.outputs(scaled) for g in self._l1], axis=1)
@@ -420,7 +438,7 @@ class Perception:
         r = np.asarray(sonar_m, dtype=np.float64).reshape(-1)
         if self.nearest_of > 1:
             r = nearest_of(r, self.nearest_of)
-        scaled = MIN_RANGE_M / np.minimum(np.maximum(r, MIN_RANGE_M), MAX_RANGE_M)
+        scaled = MIN_RANGE_M / np.minimum(np.maximum(r, MIN_RANGE_M), self.max_m)
         index = 0
         for sonars, w, w_sq, stride in groups:
             index += stride * int(np.argmin(w_sq - 2.0 * (w @ scaled[sonars])))
@@ -471,6 +489,7 @@ def fit_perception(
     epochs: int = 30,
     l1_output: str = "codebook",
     nearest: int = 1,
+    max_m: float = MAX_RANGE_M,
 ) -> Perception:
     """Fit a perception model on scans ``(n, 16)`` in metres.
 
@@ -489,12 +508,15 @@ def fit_perception(
         nearest: each sonar's input is the nearest reading of this many sonars centred
             on it (:data:`NEAREST_OF`; 1, its own reading, leaves it out of the file, so
             that a model fitted without it keeps its content hash).
+        max_m: the farthest range the states tell apart (recorded in the model).
     """
     if l2_shape[0] * l2_shape[1] != n_states:
         raise PerceptionError(f"state grid {l2_shape} does not hold {n_states} states")
     if nearest not in NEAREST_OF:
         raise PerceptionError(f"nearest: expected one of {NEAREST_OF}, got {nearest!r}")
-    scaled = scale_ranges(scans, nearest)
+    if not MIN_RANGE_M < max_m <= MAX_RANGE_M:
+        raise PerceptionError(f"max_m: expected above {MIN_RANGE_M} to {MAX_RANGE_M}, got {max_m}")
+    scaled = scale_ranges(scans, nearest, max_m)
     window: dict[str, Any] = {} if nearest == 1 else {"nearest_of": nearest}
     if layers == 1:
         sonars = tuple(dict.fromkeys(i for g in groups for i in g))
@@ -505,7 +527,7 @@ def fit_perception(
                 "sonars": list(sonars),
                 "states": _enc(w2),
                 "min_m": MIN_RANGE_M,
-                "max_m": MAX_RANGE_M,
+                "max_m": max_m,
             }
             | window
         )
@@ -533,7 +555,7 @@ def fit_perception(
             "groups": maps,
             "states": _enc(w2),
             "min_m": MIN_RANGE_M,
-            "max_m": MAX_RANGE_M,
+            "max_m": max_m,
         }
         | window
     )

@@ -13,7 +13,14 @@ from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
 from controller.perception.check import FollowerPolicy, door_gate, fit_command, gate
-from controller.perception.model import NEAREST_OF, SONAR_GROUPS, Perception, default_perception
+from controller.perception.model import (
+    MAX_RANGE_M,
+    MIN_RANGE_M,
+    NEAREST_OF,
+    SONAR_GROUPS,
+    Perception,
+    default_perception,
+)
 from controller.policy.file import PolicyFile, load_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.evaluation import BAR_CLEAN, BAR_MINUTES, room_drives
@@ -36,6 +43,15 @@ def _map_side(text: str) -> int:
     value = int(text)
     if not 2 <= value <= 32:
         raise argparse.ArgumentTypeError(f"{text} units a side: expected 2 to 32")
+    return value
+
+
+def _reach(text: str) -> float:
+    value = float(text)
+    if not MIN_RANGE_M < value <= MAX_RANGE_M:
+        raise argparse.ArgumentTypeError(
+            f"{text} m: expected above {MIN_RANGE_M} and at most {MAX_RANGE_M}"
+        )
     return value
 
 
@@ -159,6 +175,14 @@ def register(subparsers: Any) -> None:
         help="each sonar's input is the nearest reading of the N sonars centred on it "
         "(1: its own, the paper's; 3: with its two neighbours, so that an echo a steep wall "
         "reflects away is filled by a neighbour's)",
+    )
+    fit.add_argument(
+        "--max-range",
+        type=_reach,
+        default=MAX_RANGE_M,
+        metavar="M",
+        help="the farthest range the states tell apart, metres: every reading beyond reads "
+        "as M (3.0; wall following's shipped model: 1.2)",
     )
     fit.add_argument(
         "--close-ahead",

@@ -27,9 +27,9 @@ from .worker_kills import assert_one_failed_row, kill_twice, start_bench
 
 pytest.importorskip("ray")
 
-# Short runs: seeds 2 and 4 converge within 15 and 22 robot-minutes (so test drives and
-# re-drives count), seed 3 reaches the 30-minute cap; about a second each.
-BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "2", "--max-minutes", "30"]
+# Short runs: seeds 29 and 31 learn within 6 and 7 robot-minutes (so test drives and
+# re-drives count), seed 30 reaches the 30-minute cap; about a second each.
+BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "29", "--max-minutes", "30"]
 BENCH += ["--redrives", "1", "--workers", "2", "--quiet"]
 # The Ray processes listen on loopback only and send no usage statistics.
 RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
@@ -55,7 +55,7 @@ def _runs(result: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
 
 @pytest.fixture(scope="module")
 def local_result(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """rlga and ttd, seeds 2-4, in the local pool."""
+    """rlga and ttd, seeds 29-31, in the local pool."""
     out = tmp_path_factory.mktemp("local") / "local.json"
     assert main([*BENCH, "--methods", "rlga,ttd", "--json", str(out)]) == 0
     result: dict[str, Any] = json.loads(out.read_text())

@@ -34,8 +34,8 @@ from controller.learning.api import LearnerSettings, SettingsError, default_sett
 from controller.perception.model import default_perception
 from sim.maps import load_map
 
-# Runs of about a second: seed 2 converges within 15 robot-minutes, seed 3 reaches the cap.
-SHORT = ["--seeds", "2", "--first-seed", "2", "--max-minutes", "30", "--redrives", "1"]
+# Runs of about a second: seed 4 learns within 13 robot-minutes, seed 5 reaches the cap.
+SHORT = ["--seeds", "2", "--first-seed", "4", "--max-minutes", "30", "--redrives", "1"]
 
 
 def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
@@ -161,7 +161,7 @@ def test_a_run_carries_its_maps_and_model_and_reads_no_file_of_the_bench(
     path.unlink()
     model = default_perception()
     spec = _spec(
-        seed=0,  # converges in `room` in 20 robot-minutes, its window's corner wait included
+        seed=1,  # converges in `room` within 21 robot-minutes, its window's corner wait included
         redrives=0,
         train_map=mine,
         perception_params=model.params,

@@ -19,9 +19,9 @@ from controller.cli.main import main
 
 from .worker_kills import assert_one_failed_row, kill_twice, start_bench
 
-# Short runs: seeds 2 and 4 converge within 15 and 22 robot-minutes, seed 3 reaches the
+# Short runs: seeds 29 and 31 learn within 6 and 7 robot-minutes, seed 30 reaches the
 # 30-minute cap.
-BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "2", "--max-minutes", "30"]
+BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "29", "--max-minutes", "30"]
 BENCH += ["--redrives", "1", "--quiet", "--methods", "rlga"]
 # CPU time a worker has used before it is taken to be inside a run (clock ticks: 10 ms).
 BUSY_TICKS = 20

@@ -137,16 +137,17 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     # The twin standing in for a real robot: nothing teleports it, so every collision
     # is backed away from and every relocation is driven.
     out = tmp_path / "out"
-    common = ["run", "--driver", "sim", "--fast", "--no-place", "--seed", "2", "--json"]
+    common = ["run", "--driver", "sim", "--fast", "--no-place", "--json"]
     learn = ["--learn", "--task", "wall-following", "--ticks", "1000", "--out", str(out)]
-    assert main([*common, *learn]) == 0
+    assert main([*common, "--seed", "2", *learn]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["end_reason"] == "tick budget reached (1000 ticks)"
     assert summary["backoffs"] > 3 and summary["relocations"] > 3
     assert summary["retrace_ticks"] > 0
     # A barely learnt policy without the guard hits walls often: each time it backs off
-    # and carries on.
-    policy = ["--policy", str(out / "checkpoint.msgpack"), "--ticks", "2000"]
+    # and carries on. (Its drive has a seed of its own: from seed 5's start this policy
+    # meets the walls that its 1,000 ticks of learning never reached.)
+    policy = ["--seed", "5", "--policy", str(out / "checkpoint.msgpack"), "--ticks", "2000"]
     assert main([*common, *policy, "--no-guard"]) == 0
     unguarded = json.loads(capsys.readouterr().out)
     assert unguarded["end_reason"] == "tick budget reached (2000 ticks)"

@@ -42,6 +42,6 @@ def assert_one_failed_row(
     assert bench.returncode == 1, err
     result = json.loads(out.read_text())
     (run,) = result["runs"]["rlga"]
-    assert run["failed"] and run["seed"] == 2 and why in run["error"], run
+    assert run["failed"] and run["seed"] == 29 and why in run["error"], run
     assert result["methods"]["rlga"]["runs"] == 1 and result["methods"]["rlga"]["failed"] == 1
     assert "| rlga | 1 (1 failed) | 0 |" in md.read_text()

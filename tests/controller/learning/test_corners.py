@@ -119,15 +119,17 @@ def test_the_flag_sets_the_rule_and_refuses_a_turn_that_cannot_be() -> None:
 
 
 def test_a_room_without_a_convex_corner_converges_once_the_wait_is_over() -> None:
-    # `room` is a plain rectangle: a right-wall follower inside it only ever turns left.
-    # Its window holds its 2,000 ticks, then CORNER_WAIT_TICKS more, and converges.
+    # `room` is a plain rectangle: a right-wall follower inside it turns left at every
+    # corner. Seed 1's window there never turns right: it holds its 2,000 ticks, then
+    # CORNER_WAIT_TICKS more, and converges. (A policy that weaves may turn right 70 deg on
+    # a straight wall and so converge with the 2,000: seed 0's does.)
     settings = default_settings(TASK)
     assert settings.cycle.window_corners_deg == WALL_WINDOW_CORNERS_DEG
-    plain = run_learning(TASK, "rlga", 0, map_name="room", max_minutes=60.0, settings=settings)
+    plain = run_learning(TASK, "rlga", 1, map_name="room", max_minutes=60.0, settings=settings)
     assert plain.converged and plain.learning_time_s is not None
     window = plain.ticks - round(plain.learning_time_s / 0.3)
     assert window == settings.cycle.converge_ticks + CORNER_WAIT_TICKS + 1
     # In `training`, which has both kinds, a window converges once it has both.
-    both = run_learning(TASK, "rlga", 0, max_minutes=60.0, settings=settings)
+    both = run_learning(TASK, "rlga", 1, max_minutes=60.0, settings=settings)
     assert both.converged and both.learning_time_s is not None
     assert both.ticks - round(both.learning_time_s / 0.3) < window

@@ -86,6 +86,32 @@ def test_same_seed_same_model_and_round_trip(tmp_path: Path, small_perception: P
     assert 0 <= back.state(scans[0]) < 220
 
 
+def test_a_model_tells_ranges_apart_only_as_far_as_its_own_reach() -> None:
+    rng = np.random.default_rng(0)
+    scans = rng.uniform(0.2, 4.0, size=(600, 16))
+    far = fit_perception(scans, np.random.default_rng(1), epochs=4)
+    near = fit_perception(scans, np.random.default_rng(1), epochs=4, max_m=1.2)
+    assert (far.max_m, near.max_m) == (3.0, 1.2) and near.params["max_m"] == 1.2
+    assert Perception.from_bytes(near.to_bytes()).max_m == 1.2
+    # Beyond its reach a model reads every range alike, on the batch and the per-tick path.
+    beyond = scans.copy()
+    beyond[scans > 1.2] = 6.48
+    assert np.array_equal(near.features(beyond), near.features(scans))
+    assert np.array_equal(near.states(beyond), near.states(scans))
+    assert [near.state(s) for s in beyond[:100]] == near.states(scans[:100]).tolist()
+    assert not np.array_equal(far.features(beyond), far.features(scans))
+    assert scale_ranges([1.0, 1.2, 2.0], max_m=1.2).tolist() == pytest.approx([0.15, 0.125, 0.125])
+
+
+@pytest.mark.parametrize(
+    "reach", [{"max_m": "far"}, {"max_m": True}, {"max_m": 0.1}, {"max_m": 4.0}]
+)
+def test_a_model_with_a_range_it_cannot_be_read_with_is_refused(reach: dict[str, object]) -> None:
+    params = dict(default_perception().params) | reach
+    with pytest.raises(PerceptionError, match="'max_m'"):
+        Perception.from_params(params)
+
+
 def test_bad_models_are_refused(tmp_path: Path) -> None:
     with pytest.raises(PerceptionError):
         Perception.from_params({"layers": 2, "groups": "x"})
@@ -119,6 +145,7 @@ def test_fit_command_writes_the_model_it_is_asked_for(tmp_path: Path) -> None:
     # The shipped wall-following model's two options, recorded over the same maps.
     both = fit(tmp_path / "both.msgpack", "--close-ahead", "--min2")
     assert both.content_hash == model.with_close_ahead().with_min2().content_hash
+    assert fit(tmp_path / "near.msgpack", "--max-range", "1.2").max_m == 1.2
     door = tmp_path / "door.msgpack"
     argv = ["perception", "fit", "--out", str(door), "--ticks", "1500", "--l1-units", "4"]
     assert main([*argv, "--task", "door-traversal", "--groups", "all-round"]) == 0
@@ -129,7 +156,14 @@ def test_fit_command_writes_the_model_it_is_asked_for(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     "bad",
-    [["--disturb", "1.5"], ["--l1-units", "1"], ["--state-grid", "220"], ["--nearest-of", "2"]],
+    [
+        ["--disturb", "1.5"],
+        ["--l1-units", "1"],
+        ["--state-grid", "220"],
+        ["--nearest-of", "2"],
+        ["--max-range", "0.1"],
+        ["--max-range", "5"],
+    ],
 )
 def test_fit_command_refuses_bad_options(tmp_path: Path, bad: list[str]) -> None:
     with pytest.raises(SystemExit) as exc:

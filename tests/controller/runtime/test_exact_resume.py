@@ -220,8 +220,8 @@ def _train(*args: str) -> subprocess.CompletedProcess[str]:
 
 def test_a_run_killed_with_sigkill_resumes_exactly(tmp_path: Path) -> None:
     # A cap of 120 robot-minutes (24,000 ticks, a second or two of drive): long enough to
-    # be killed between two checkpoints (ttd seed 102 converges later).
-    flags = ["--method", "ttd", "--seed", "102", "--max-minutes", "120"]
+    # be killed between two checkpoints (ttd seed 101 converges later).
+    flags = ["--method", "ttd", "--seed", "101", "--max-minutes", "120"]
     whole = json.loads(_train(*flags, "--out", str(tmp_path / "whole")).stdout)
     assert whole["ticks"] == 24_000 and not whole["converged"]
     out = tmp_path / "killed"
