@@ -121,6 +121,21 @@ def nearest_of(sonar_m: npt.ArrayLike, width: int) -> FloatArray:
     return r[..., _ring_windows(width)].min(axis=-2)
 
 
+def check_reach(reach: object) -> float:
+    """A model's ``max_m``: a number above the sonars' 0.15 m floor and at most 3.0 m (a
+    reach beyond would give far readings a resolution no model was fitted with)."""
+    if (
+        isinstance(reach, bool)
+        or not isinstance(reach, (int, float))
+        or not MIN_RANGE_M < reach <= MAX_RANGE_M
+    ):
+        raise PerceptionError(
+            f"'max_m' must be a number above {MIN_RANGE_M} and at most {MAX_RANGE_M} m, "
+            f"got {reach!r}"
+        )
+    return float(reach)
+
+
 def scale_ranges(sonar_m: npt.ArrayLike, width: int = 1, max_m: float = MAX_RANGE_M) -> FloatArray:
     """``0.15 / clip(range, 0.15, max_m)``: 1 when touching, 0.05 at 3 m and beyond (with
     ``max_m`` 3); with ``width`` > 1, of the nearest reading of each sonar's window
@@ -291,15 +306,8 @@ class Perception:
         self.nearest_of: int = int(width)
         # ``min_m`` is recorded but not read: every model's states start at the sonars'
         # 0.15 m floor, which is also the scaling's numerator.
-        reach = params.get("max_m", MAX_RANGE_M)
-        if isinstance(reach, bool) or not isinstance(reach, (int, float)):
-            raise PerceptionError(f"'max_m' must be a number, got {reach!r}")
-        if not MIN_RANGE_M < reach <= MAX_RANGE_M:
-            raise PerceptionError(
-                f"'max_m' must be above {MIN_RANGE_M} and at most {MAX_RANGE_M}, got {reach!r}"
-            )
         #: The farthest range the states tell apart: every reading beyond reads as this.
-        self.max_m: float = float(reach)
+        self.max_m: float = check_reach(params.get("max_m", MAX_RANGE_M))
         self._w2 = _dec(params.get("states"), "states")
         if self._w2.shape[1] != dim:
             raise PerceptionError(f"'states': width {self._w2.shape[1]}, expected {dim}")
@@ -514,8 +522,7 @@ def fit_perception(
         raise PerceptionError(f"state grid {l2_shape} does not hold {n_states} states")
     if nearest not in NEAREST_OF:
         raise PerceptionError(f"nearest: expected one of {NEAREST_OF}, got {nearest!r}")
-    if not MIN_RANGE_M < max_m <= MAX_RANGE_M:
-        raise PerceptionError(f"max_m: expected above {MIN_RANGE_M} to {MAX_RANGE_M}, got {max_m}")
+    max_m = check_reach(max_m)
     scaled = scale_ranges(scans, nearest, max_m)
     window: dict[str, Any] = {} if nearest == 1 else {"nearest_of": nearest}
     if layers == 1:

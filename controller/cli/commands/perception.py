@@ -15,10 +15,11 @@ from controller.names import TASKS, Task
 from controller.perception.check import FollowerPolicy, door_gate, fit_command, gate
 from controller.perception.model import (
     MAX_RANGE_M,
-    MIN_RANGE_M,
     NEAREST_OF,
     SONAR_GROUPS,
     Perception,
+    PerceptionError,
+    check_reach,
     default_perception,
 )
 from controller.policy.file import PolicyFile, load_policy
@@ -47,12 +48,10 @@ def _map_side(text: str) -> int:
 
 
 def _reach(text: str) -> float:
-    value = float(text)
-    if not MIN_RANGE_M < value <= MAX_RANGE_M:
-        raise argparse.ArgumentTypeError(
-            f"{text} m: expected above {MIN_RANGE_M} and at most {MAX_RANGE_M}"
-        )
-    return value
+    try:
+        return check_reach(float(text))
+    except PerceptionError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _state_grid(text: str) -> tuple[int, int]:
