@@ -216,7 +216,6 @@ class _ContactStates:
         self.learnt = learnt
         self.recent: deque[int] = deque(maxlen=APPROACH_TICKS)
         self.before: list[list[int]] = []
-        self.before_learnt: list[bool] = []
         self.learnt_ticks = 0
 
     def __call__(self, record: TickRecord) -> None:
@@ -224,7 +223,6 @@ class _ContactStates:
             self.learnt_ticks += bool(self.learnt[record.state])
         if len(self.score.contacts) > len(self.before):
             self.before.append(list(self.recent))
-            self.before_learnt.append(bool(self.recent) and bool(self.learnt[self.recent[-1]]))
         elif record.state is not None and not record.bumped:
             self.recent.append(int(record.state))
 
@@ -347,7 +345,7 @@ def evaluate_policy(
         stuck_ticks=stuck,
         contacts=score.contacts,
         contact_states=approach.before,
-        contact_learnt=approach.before_learnt,
+        contact_learnt=[bool(b) and bool(pf.learnt[b[-1]]) for b in approach.before],
         learnt_ticks=approach.learnt_ticks,
         frame_contacts=at_frame,
         guarded=step.guard is not None,
