@@ -140,8 +140,9 @@ def scale_ranges(sonar_m: npt.ArrayLike, width: int = 1, max_m: float = MAX_RANG
     """``0.15 / clip(range, 0.15, max_m)``: 1 when touching, 0.05 at 3 m and beyond (with
     ``max_m`` 3); with ``width`` > 1, of the nearest reading of each sonar's window
     (:func:`nearest_of`)."""
-    r = np.clip(nearest_of(sonar_m, width), MIN_RANGE_M, max_m)
-    return MIN_RANGE_M / r
+    # minimum(maximum()) rather than clip: the same floats, at a third of clip's cost on the
+    # one scan of a tick (state() reads it every 300 ms, the twin's benches every 60 us).
+    return MIN_RANGE_M / np.minimum(np.maximum(nearest_of(sonar_m, width), MIN_RANGE_M), max_m)
 
 
 def grid(rows: int, cols: int) -> FloatArray:
@@ -444,9 +445,7 @@ class Perception:
         if table is None and self.layers == 2:
             return int(self.states(np.asarray(sonar_m).reshape(1, -1))[0])
         r = np.asarray(sonar_m, dtype=np.float64).reshape(-1)
-        if self.nearest_of > 1:
-            r = nearest_of(r, self.nearest_of)
-        scaled = MIN_RANGE_M / np.minimum(np.maximum(r, MIN_RANGE_M), self.max_m)
+        scaled = scale_ranges(r, self.nearest_of, self.max_m)
         index = 0
         for sonars, w, w_sq, stride in groups:
             index += stride * int(np.argmin(w_sq - 2.0 * (w @ scaled[sonars])))
