@@ -46,6 +46,11 @@ WALL_NEAR_MISS_M = 0.39
 #: this many degrees (``CycleSettings.window_corners_deg``), so that a window round the
 #: free-standing box alone does not count (docs/experiments/corner-window.md).
 WALL_WINDOW_CORNERS_DEG = 70.0
+#: Wall following: a close-ahead state the learner left fewer times than this, and never
+#: pinned, takes the follower's hardest left turn in a policy file
+#: (``LearnerSettings.reflex_visits``; docs/experiments/competence.md, "The close-ahead
+#: reflex").
+WALL_REFLEX_VISITS = 10
 
 
 class SettingsError(NomadLearnError):
@@ -324,6 +329,10 @@ class LearnerSettings:
         use_ga: run the GA exploration stage (False: greedy stage and TTD only).
         fill_unmet: a policy file gives states never met the action of the nearest
             met state instead of the argmax of their initial random Q-values.
+        reflex_visits: a policy file gives a state with something close ahead (a model
+            with ``close_ahead``) that the learner left fewer times than this, and that
+            no solved problem pinned, the follower's hardest left turn
+            (:func:`~controller.perception.close_ahead.reflex_action`); 0: off.
         actions_deg_s: the turn rates the learner chooses from (here the paper reading's
             nine, -40 to +40 deg/s, which a record without them was learnt with; the
             tasks' own, :func:`default_settings`: nine within +-60 for wall following,
@@ -338,6 +347,7 @@ class LearnerSettings:
     use_markov: bool = True
     use_ga: bool = True
     fill_unmet: bool = True
+    reflex_visits: int = 0
     actions_deg_s: tuple[float, ...] = ACTIONS_DEG_S
 
 
@@ -345,8 +355,9 @@ def default_settings(task: str) -> LearnerSettings:
     """A task's default settings: docs/method.md's, and for wall following extended pins
     (``CycleSettings.extend_pins``), a solution adopted 0.5 m past its problem
     (``adopt_at_progress``, ``progress_m``), a near miss counted a contact
-    (:data:`WALL_NEAR_MISS_M`) and a window that must take both kinds of corner
-    (:data:`WALL_WINDOW_CORNERS_DEG`), which door traversal does not take; for door
+    (:data:`WALL_NEAR_MISS_M`), a window that must take both kinds of corner
+    (:data:`WALL_WINDOW_CORNERS_DEG`) and the close-ahead reflex in the states learning
+    left untaught (:data:`WALL_REFLEX_VISITS`), which door traversal does not take; for door
     traversal a learning twin whose bumpers close 4 cm before the body touches
     (``contact_margin_m``) and a window begun in a run's first 20 minutes twice as long
     (``early_until_ticks``), which wall following does not take, and the task's own turn
@@ -361,7 +372,7 @@ def default_settings(task: str) -> LearnerSettings:
             window_corners_deg=WALL_WINDOW_CORNERS_DEG,
         )
         rule = dataclasses.replace(s.task, near_miss_m=WALL_NEAR_MISS_M)
-        s = dataclasses.replace(s, cycle=cycle, task=rule)
+        s = dataclasses.replace(s, cycle=cycle, task=rule, reflex_visits=WALL_REFLEX_VISITS)
     if task == "door-traversal":
         cycle = dataclasses.replace(
             s.cycle,

@@ -37,6 +37,7 @@ from controller.learning.snapshot import (
 )
 from controller.learning.ttd import TTD
 from controller.names import Task
+from controller.perception.close_ahead import reflex_action
 from controller.perception.model import Perception, default_perception
 from controller.policy.file import PolicyFile, PolicyFileError, decode_array, encode_array
 from controller.tasks import DoorGeometry, EpisodeState, Outcome, TaskMonitor
@@ -339,21 +340,39 @@ class LearnerBase:
         """The greedy action of every state."""
         return self.ttd.greedy_policy()
 
+    def pinned_states(self) -> npt.NDArray[np.bool_]:
+        """The states a solved problem gave an action (none for a method without pins)."""
+        return np.zeros(self.n_states, dtype=bool)
+
     def policy_table(self) -> npt.NDArray[np.int64]:
         """The greedy table a policy file carries.
 
         A state the robot never met still holds the random Q-values it started with,
         which mean nothing; it takes the greedy action of the nearest met state (the
         units of the map are ordered, so a near unit stands for a similar scan).
+
+        With ``reflex_visits``, a state with something close ahead that the robot left
+        fewer times than that, and that no solved problem pinned, takes the follower's
+        turn there instead (:func:`~controller.perception.close_ahead.reflex_action`).
+        Learning rarely meets such a state, because a failure ends the episode before
+        the robot is that close; a policy meets them in rooms with features its training
+        room lacks, after a turn that went wrong, and the nearest met state's turn there
+        is a guess that drives into the wall as often as not
+        (docs/experiments/competence.md, "The close-ahead reflex").
         """
-        table = self.greedy_table()
-        if not self.settings.fill_unmet:
-            return table
+        table = self.greedy_table().copy()
         c = self.counts.counts
-        met = (c.sum(axis=1) > 0) | (c.sum(axis=0) > 0)
-        if met.all() or not met.any():
-            return table
-        return table[self.perception.nearest_within(met)]
+        left = c.sum(axis=1)
+        met = (left > 0) | (c.sum(axis=0) > 0)
+        if self.settings.fill_unmet and met.any() and not met.all():
+            table = table[self.perception.nearest_within(met)]
+        untaught = (
+            self.perception.close_ahead_states()
+            & (left < self.settings.reflex_visits)
+            & ~self.pinned_states()
+        )
+        table[untaught] = reflex_action(self.actions)
+        return table
 
     def checkpoint(self) -> PolicyFile:
         """A snapshot of what has been learnt (no I/O)."""

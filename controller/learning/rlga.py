@@ -109,6 +109,10 @@ class RLGALearner(LearnerBase):
         near = self._nearest_pinned()
         return int(self.pinned[near[s]]) if near is not None else int(np.argmax(self.ttd.q[s]))
 
+    def pinned_states(self) -> npt.NDArray[np.bool_]:
+        """The states a solved problem pinned."""
+        return self.pinned >= 0
+
     def greedy_table(self) -> IntArray:
         """The greedy policy: pinned actions where a solved problem left one, else argmax Q
         (with ``extend_pins``: the nearest pinned state's action)."""

@@ -5,6 +5,9 @@ something within ``FRONT_TURN_M`` of the robot's centre, or sonar 14 within
 ``FRONT_RIGHT_TURN_M`` (a corner closing on the front right). A perception model with
 ``close_ahead`` splits every state by the same test, so that a state no longer stands for
 a scan with a wall just ahead and one without (docs/experiments/front-bit.md).
+
+The same test gives a policy file its turn in the close-ahead states its learner never
+taught (:func:`reflex_action`; ``LearnerSettings.reflex_visits``).
 """
 
 from __future__ import annotations
@@ -24,6 +27,12 @@ def close_ahead(sonar_m: npt.ArrayLike) -> bool:
     s = np.asarray(sonar_m, dtype=np.float64).reshape(-1)
     front = min(float(s[i]) for i in _FRONT) + SONAR_RING_RADIUS_M
     return front < FRONT_TURN_M or float(s[14]) + SONAR_RING_RADIUS_M < FRONT_RIGHT_TURN_M
+
+
+def reflex_action(actions_deg_s: npt.ArrayLike) -> int:
+    """The follower's turn when something is close ahead: the index of the hardest left
+    turn (the largest rate, positive counter-clockwise) among ``actions_deg_s``."""
+    return int(np.argmax(np.asarray(actions_deg_s, dtype=np.float64)))
 
 
 def close_ahead_rows(sonar_m: npt.ArrayLike) -> npt.NDArray[np.bool_]:

@@ -380,6 +380,13 @@ class Perception:
         """Units of the last layer."""
         return int(self._w2.shape[0])
 
+    def close_ahead_states(self) -> npt.NDArray[np.bool_]:
+        """Which states are of the close-ahead half (none without :attr:`close_ahead`)."""
+        mask = np.zeros(self.n_states, dtype=bool)
+        if self.close_ahead:
+            mask[self.units :] = True
+        return mask
+
     def with_close_ahead(self) -> Perception:
         """This model with every state split by :func:`close_ahead`."""
         return Perception.from_params(dict(self._params, close_ahead=True))

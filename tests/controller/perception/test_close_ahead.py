@@ -12,9 +12,10 @@ from controller.perception.close_ahead import (
     FRONT_TURN_M,
     close_ahead,
     close_ahead_rows,
+    reflex_action,
 )
 from controller.perception.model import Perception, PerceptionError, paper_perception
-from controller.tasks import ACTIONS_DEG_S
+from controller.tasks import ACTIONS_DEG_S, WALL_ACTIONS_DEG_S
 from drivers.base import SONAR_RING_RADIUS_M
 
 SCAN = arrays(np.float64, 16, elements=st.floats(0.15, 6.48))
@@ -69,6 +70,20 @@ def test_an_unpinned_state_takes_a_state_on_its_own_side_while_there_is_one() ->
     got = split.nearest_within(allowed)
     assert np.array_equal(got[:220], plain_near)
     assert np.array_equal(got[220:], plain_near + 220)
+
+
+def test_the_reflex_is_the_followers_turn_and_the_close_half_its_states() -> None:
+    assert ACTIONS_DEG_S[reflex_action(ACTIONS_DEG_S)] == max(ACTIONS_DEG_S) == 40.0
+    assert WALL_ACTIONS_DEG_S[reflex_action(WALL_ACTIONS_DEG_S)] == 60.0
+    assert reflex_action([20.0, 0.0, -20.0]) == 0  # the order of the rates is the table's
+    plain = paper_perception()
+    assert not plain.close_ahead_states().any()
+    mask = plain.with_close_ahead().close_ahead_states()
+    assert mask.shape == (440,) and not mask[:220].any() and mask[220:].all()
+    near = np.full(16, 3.0)
+    near[0] = 0.4
+    split = plain.with_close_ahead()
+    assert mask[split.state(near)] and not mask[split.state(np.full(16, 3.0))]
 
 
 @pytest.mark.parametrize("bad", ["yes", 1, None])

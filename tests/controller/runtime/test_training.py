@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from controller.learning.api import (
+    WALL_REFLEX_VISITS,
     LearnerSettings,
     OnlineLearner,
     Relocate,
@@ -173,6 +174,47 @@ def test_policy_file_fills_states_never_met(small_perception: Perception) -> Non
     nearest = small_perception.nearest_within(met)
     assert np.all(met[nearest])
     assert np.array_equal(pf.greedy[~met], table[nearest[~met]])
+
+
+def _learn_ticks(learner: OnlineLearner, drv: SimDriver, n: int) -> None:
+    for _ in range(n):
+        d = learner.act(drv.observe_sync())
+        if isinstance(d, Relocate):
+            drv.place_sync(d.pose)
+        else:
+            drv.command_sync(d)
+
+
+@pytest.mark.parametrize("method", ["rlga", "ttd"])
+def test_close_ahead_states_left_untaught_take_the_reflex(
+    small_perception: Perception, method: str
+) -> None:
+    split = small_perception.with_close_ahead()
+    spec = load_map("training")
+    tables = {}
+    for visits in (0, 5):
+        settings = dataclasses.replace(default_settings("wall-following"), reflex_visits=visits)
+        learner = make_learner(
+            "wall-following", method, 6, spec, settings=settings, perception=split
+        )
+        _learn_ticks(learner, SimDriver(spec, seed=6), 1500)
+        assert isinstance(learner, LearnerBase)
+        tables[visits] = learner.checkpoint().greedy
+    left = learner.counts.counts.sum(axis=1)
+    untaught = split.close_ahead_states() & (left < 5) & ~learner.pinned_states()
+    assert 0 < untaught.sum() < 220
+    assert learner.pinned_states().any() == (method == "rlga")
+    # The reflex is the hardest left turn; every other state keeps the table's turn.
+    assert set(tables[5][untaught].tolist()) == {int(np.argmax(WALL_ACTIONS_DEG_S))}
+    assert np.array_equal(tables[5][~untaught], tables[0][~untaught])
+    # The same run with the reflex off is the run before it: the reflex is the file's alone.
+    assert not np.array_equal(tables[5], tables[0])
+
+
+def test_the_reflex_is_wall_followings_and_off_for_the_paper_and_doors() -> None:
+    assert default_settings("wall-following").reflex_visits == WALL_REFLEX_VISITS == 10
+    assert default_settings("door-traversal").reflex_visits == 0
+    assert paper_settings("wall-following").reflex_visits == 0
 
 
 def test_evaluate_backs_a_held_robot_off_as_the_loop_does(
