@@ -34,7 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.names import Task
-from controller.perception.close_ahead import close_ahead
+from controller.perception.close_ahead import close_ahead, reflex_action
 from controller.perception.model import (
     SONAR_GROUPS,
     Perception,
@@ -72,7 +72,7 @@ def hand_follower_deg_s(sonar_m: npt.NDArray[np.float64]) -> float:
     """
     s = sonar_m
     if close_ahead(s):
-        return max(ACTIONS_DEG_S)
+        return ACTIONS_DEG_S[reflex_action(ACTIONS_DEG_S)]
     d = right_wall_distance_m(s)
     w = math.degrees(-FOLLOW_GAIN * (d - TARGET_M) + ALIGN_GAIN * (s[11] - s[13]))
     if d > BAND_FAR_M and min(s[13], s[14]) + SONAR_RING_RADIUS_M < GAP_FAR_SIDE_M:
