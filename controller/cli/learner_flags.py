@@ -10,6 +10,7 @@ from typing import Any
 from controller.learning.api import (
     DOOR_CONTACT_MARGIN_M,
     WALL_NEAR_MISS_M,
+    WALL_REFLEX_VISITS,
     WALL_WINDOW_CORNERS_DEG,
     ActionsError,
     LearnerSettings,
@@ -104,6 +105,16 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         "most; 0 turns it "
         f"off (default: {WALL_WINDOW_CORNERS_DEG:g} for wall following, off for door "
         "traversal and the paper's)",
+    )
+    parser.add_argument(
+        "--reflex-visits",
+        type=int,
+        default=None,
+        metavar="N",
+        help="a policy file gives the close-ahead states the learner left fewer than N "
+        "times, and never pinned, the follower's hardest left turn; 0 turns it off "
+        f"(default: {WALL_REFLEX_VISITS} for wall following, off for door traversal and "
+        "the paper's; the learning run itself is the same)",
     )
     parser.add_argument(
         "--all-genes",
@@ -230,6 +241,10 @@ def learner_settings_from_flags(
         task["near_miss_m"] = near_miss_or_off(args.near_miss, "--near-miss")
     if task:
         base = dataclasses.replace(base, task=dataclasses.replace(base.task, **task))
+    if args.reflex_visits is not None:
+        if args.reflex_visits < 0:
+            raise SettingsError("--reflex-visits must be 0 (off) or a number of visits")
+        base = dataclasses.replace(base, reflex_visits=int(args.reflex_visits))
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     return base
