@@ -32,6 +32,7 @@ from controller.learning.snapshot import (
     StateReader,
     floats_out,
     ints_out,
+    mask_out,
     pose_out,
     poses_out,
 )
@@ -177,6 +178,11 @@ class LearnerBase:
         self.gene_masks = 0
         self.candidate_genes = 0
         self.kept_genes = 0
+        # The states the greedy window under way has driven through, and when it began: at
+        # convergence, the states the convergence window passed with their turn, which the
+        # close-ahead reflex leaves as they are (policy_table).
+        self.window_met = np.zeros(self.n_states, dtype=bool)
+        self.window_met_start_s: float | None = None
         if resume is not None:
             self._restore(resume)
 
@@ -324,6 +330,14 @@ class LearnerBase:
         self.corners.moved()
         return self.relocate(self.random_start())
 
+    def note_window_state(self, s: int, window_start_s: float) -> None:
+        """Record that the greedy window begun at ``window_start_s`` drove through ``s``
+        (a new window starts a new record)."""
+        if self.window_met_start_s != window_start_s:
+            self.window_met_start_s = window_start_s
+            self.window_met[:] = False
+        self.window_met[s] = True
+
     def mark_converged(self, window_start_s: float) -> None:
         """Record convergence: the clean window began at ``window_start_s``."""
         if not self.converged:
@@ -352,8 +366,9 @@ class LearnerBase:
         units of the map are ordered, so a near unit stands for a similar scan).
 
         With ``reflex_visits``, a state with something close ahead that the robot left
-        fewer times than that, and that no solved problem pinned, takes the follower's
-        turn there instead (:func:`~controller.perception.close_ahead.reflex_action`).
+        fewer times than that, that no solved problem pinned and that the greedy window
+        under way (at convergence, the convergence window) did not pass, takes the
+        follower's turn there instead (:func:`~controller.perception.close_ahead.reflex_action`).
         Learning rarely meets such a state, because a failure ends the episode before
         the robot is that close; a policy meets them in rooms with features its training
         room lacks, after a turn that went wrong, and the nearest met state's turn there
@@ -370,6 +385,7 @@ class LearnerBase:
             self.perception.close_ahead_states()
             & (left < self.settings.reflex_visits)
             & ~self.pinned_states()
+            & ~self.window_met
         )
         table[untaught] = reflex_action(self.actions)
         return table
@@ -510,6 +526,8 @@ class LearnerBase:
             "window_pose": pose_out(self.window_pose),
             "converged_from": pose_out(self.converged_from),
             "corners": self.corners.state(),
+            "window_met": mask_out(self.window_met),
+            "window_met_start_s": self.window_met_start_s,
             "monitor": {
                 "streak": streak,
                 "crossed": crossed,
@@ -565,6 +583,11 @@ class LearnerBase:
         # A checkpoint from before the corner rule has no record of it: a fresh one.
         if isinstance(raw, dict) and "corners" in raw:
             self.corners.restore(raw["corners"])
+        # One from before the window's record has none: the next window starts one.
+        if isinstance(raw, dict) and "window_met" in raw:
+            self.window_met = r.mask("window_met", n)
+            start = raw.get("window_met_start_s")
+            self.window_met_start_s = None if start is None else r.number("window_met_start_s")
         mon = r.map("monitor")
         self.monitor.restore_episode(
             mon.integer("streak"), mon.flag("crossed"), mon.number("side"), mon.flag("searching")

@@ -487,6 +487,7 @@ class RLGALearner(LearnerBase):
             if moved is not None:
                 return moved
             self.clean_run += 1
+            self.note_window_state(s, self.window_start_s)
             return self.command(s, self._greedy_action(s))
         # explore
         if out.failed:

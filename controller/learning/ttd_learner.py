@@ -47,6 +47,7 @@ class TTDLearner(LearnerBase):
             if moved is not None:
                 return moved
             self.clean_run += 1
+            self.note_window_state(s, self._trial_start_s)
             return self.command(s, self.ttd.greedy(s))
         if self._learn_ticks >= self.settings.cycle.trial_every:
             self._learn_ticks = 0

@@ -201,7 +201,11 @@ def test_close_ahead_states_left_untaught_take_the_reflex(
         assert isinstance(learner, LearnerBase)
         tables[visits] = learner.checkpoint().greedy
     left = learner.counts.counts.sum(axis=1)
-    untaught = split.close_ahead_states() & (left < 5) & ~learner.pinned_states()
+    # The greedy window under way drove through its states with their turns: they keep them.
+    assert learner.window_met.any()
+    untaught = (
+        split.close_ahead_states() & (left < 5) & ~learner.pinned_states() & ~learner.window_met
+    )
     assert 0 < untaught.sum() < 220
     assert learner.pinned_states().any() == (method == "rlga")
     # The reflex is the hardest left turn; every other state keeps the table's turn.
@@ -831,3 +835,31 @@ def test_a_solution_that_changes_an_earlier_pin_is_counted_and_the_count_resumes
     before.restore_run_state({**state, "rlga": cycle})
     assert before.repins == 0
     assert np.array_equal(before.last_pin, learner.pinned)
+
+
+def test_the_window_record_resets_with_each_window_and_resumes(
+    small_perception: Perception,
+) -> None:
+    spec = load_map("training")
+    learner = make_learner("wall-following", "ttd", 4, spec, perception=small_perception)
+    assert isinstance(learner, LearnerBase)
+    learner.note_window_state(3, 60.0)
+    learner.note_window_state(7, 60.0)
+    assert np.flatnonzero(learner.window_met).tolist() == [3, 7]
+    state = learner.run_state()
+    learner.note_window_state(5, 90.0)  # a new window: a new record
+    assert np.flatnonzero(learner.window_met).tolist() == [5]
+
+    again = make_learner("wall-following", "ttd", 4, spec, perception=small_perception)
+    assert isinstance(again, LearnerBase)
+    again.restore_run_state(state)
+    assert np.flatnonzero(again.window_met).tolist() == [3, 7]
+    again.note_window_state(9, 60.0)  # the same window goes on
+    assert np.flatnonzero(again.window_met).tolist() == [3, 7, 9]
+    # A run state written before the record: none, and the next window starts one.
+    older = make_learner("wall-following", "ttd", 4, spec, perception=small_perception)
+    assert isinstance(older, LearnerBase)
+    older.restore_run_state(
+        {k: v for k, v in state.items() if k not in ("window_met", "window_met_start_s")}
+    )
+    assert not older.window_met.any() and older.window_met_start_s is None
