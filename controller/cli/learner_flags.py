@@ -112,7 +112,8 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         default=None,
         metavar="N",
         help="a policy file gives the close-ahead states the learner left fewer than N "
-        "times, and never pinned, the follower's hardest left turn; 0 turns it off "
+        "times, never pinned and not passed by the convergence window, the follower's "
+        "hardest left turn; 0 turns it off "
         f"(default: {WALL_REFLEX_VISITS} for wall following, off for door traversal and "
         "the paper's; the learning run itself is the same)",
     )

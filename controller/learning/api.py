@@ -46,8 +46,9 @@ WALL_NEAR_MISS_M = 0.39
 #: this many degrees (``CycleSettings.window_corners_deg``), so that a window round the
 #: free-standing box alone does not count (docs/experiments/corner-window.md).
 WALL_WINDOW_CORNERS_DEG = 70.0
-#: Wall following: a close-ahead state the learner left fewer times than this, and never
-#: pinned, takes the follower's hardest left turn in a policy file
+#: Wall following: a close-ahead state the learner left fewer times than this, never pinned
+#: and not passed by the convergence window, takes the follower's hardest left turn in a
+#: policy file
 #: (``LearnerSettings.reflex_visits``; docs/experiments/competence.md, "The close-ahead
 #: reflex").
 WALL_REFLEX_VISITS = 10
@@ -330,8 +331,9 @@ class LearnerSettings:
         fill_unmet: a policy file gives states never met the action of the nearest
             met state instead of the argmax of their initial random Q-values.
         reflex_visits: a policy file gives a state with something close ahead (a model
-            with ``close_ahead``) that the learner left fewer times than this, and that
-            no solved problem pinned, the follower's hardest left turn
+            with ``close_ahead``) that the learner left fewer times than this, that no
+            solved problem pinned and that the convergence window did not pass, the
+            follower's hardest left turn
             (:func:`~controller.perception.close_ahead.reflex_action`); 0: off.
         actions_deg_s: the turn rates the learner chooses from (here the paper reading's
             nine, -40 to +40 deg/s, which a record without them was learnt with; the
