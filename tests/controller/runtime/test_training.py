@@ -840,9 +840,14 @@ def test_a_solution_that_changes_an_earlier_pin_is_counted_and_the_count_resumes
 def test_the_window_record_resets_with_each_window_and_resumes(
     small_perception: Perception,
 ) -> None:
-    spec = load_map("training")
-    learner = make_learner("wall-following", "ttd", 4, spec, perception=small_perception)
-    assert isinstance(learner, LearnerBase)
+    def fresh() -> LearnerBase:
+        made = make_learner(
+            "wall-following", "ttd", 4, load_map("training"), perception=small_perception
+        )
+        assert isinstance(made, LearnerBase)
+        return made
+
+    learner = fresh()
     learner.note_window_state(3, 60.0)
     learner.note_window_state(7, 60.0)
     assert np.flatnonzero(learner.window_met).tolist() == [3, 7]
@@ -850,15 +855,13 @@ def test_the_window_record_resets_with_each_window_and_resumes(
     learner.note_window_state(5, 90.0)  # a new window: a new record
     assert np.flatnonzero(learner.window_met).tolist() == [5]
 
-    again = make_learner("wall-following", "ttd", 4, spec, perception=small_perception)
-    assert isinstance(again, LearnerBase)
+    again = fresh()
     again.restore_run_state(state)
     assert np.flatnonzero(again.window_met).tolist() == [3, 7]
     again.note_window_state(9, 60.0)  # the same window goes on
     assert np.flatnonzero(again.window_met).tolist() == [3, 7, 9]
     # A run state written before the record: none, and the next window starts one.
-    older = make_learner("wall-following", "ttd", 4, spec, perception=small_perception)
-    assert isinstance(older, LearnerBase)
+    older = fresh()
     older.restore_run_state(
         {k: v for k, v in state.items() if k not in ("window_met", "window_met_start_s")}
     )
