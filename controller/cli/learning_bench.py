@@ -161,6 +161,12 @@ def _cycle_notes(result: dict[str, Any]) -> str:
     near = result.get("near_miss_m")
     if near:
         text += f"; an echo within {near:g} m of the centre is a contact while learning"
+    reflex = result.get("reflex_visits")
+    if reflex:
+        text += (
+            f"; the policy files give close-ahead states left fewer than {reflex} times, not"
+            " pinned and not in the convergence window, the hardest left turn"
+        )
     return text
 
 
@@ -434,6 +440,7 @@ def learning_result(
         "progress_m": settings.cycle.progress_m,
         "contact_margin_m": settings.cycle.contact_margin_m,
         "near_miss_m": settings.task.near_miss_m,
+        "reflex_visits": settings.reflex_visits,
         "methods": {m: run_stats(rs) for m, rs in by_method.items()},
         "rooms": inputs.rooms,
     }

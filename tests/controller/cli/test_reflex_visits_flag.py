@@ -5,6 +5,8 @@ runs."""
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 import pytest
 
@@ -36,3 +38,13 @@ def test_a_negative_count_is_refused(capsys: pytest.CaptureFixture[str]) -> None
         _visits("--reflex-visits", "-1")
     assert main(["train", "--reflex-visits", "-1", "--max-minutes", "1", "--quiet"]) == 2
     assert "--reflex-visits" in capsys.readouterr().err
+
+
+def test_the_bench_reports_the_threshold_it_ran_with(tmp_path: Path) -> None:
+    out, md = tmp_path / "bench.json", tmp_path / "bench.md"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "ttd", "--max-minutes", "1"]
+    for flags, want in (([], WALL_REFLEX_VISITS), (["--reflex-visits", "0"], 0)):
+        argv = [*bench, *flags, "--json", str(out), "--markdown", str(md), "--quiet"]
+        assert main(argv) == 0
+        assert json.loads(out.read_text())["reflex_visits"] == want
+        assert ("fewer than 10 times" in md.read_text()) == bool(want)
