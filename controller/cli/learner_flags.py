@@ -18,6 +18,7 @@ from controller.learning.api import (
     check_actions,
     check_contact_margin,
     check_progress,
+    check_reflex_visits,
     default_settings,
     near_miss_or_off,
     paper_settings,
@@ -243,9 +244,8 @@ def learner_settings_from_flags(
     if task:
         base = dataclasses.replace(base, task=dataclasses.replace(base.task, **task))
     if args.reflex_visits is not None:
-        if args.reflex_visits < 0:
-            raise SettingsError("--reflex-visits must be 0 (off) or a number of visits")
-        base = dataclasses.replace(base, reflex_visits=int(args.reflex_visits))
+        visits = check_reflex_visits(int(args.reflex_visits), "--reflex-visits")
+        base = dataclasses.replace(base, reflex_visits=visits)
     if actions is not None:
         base = dataclasses.replace(base, actions_deg_s=actions)
     return base

@@ -93,6 +93,14 @@ def check_contact_margin(value: object, what: str = "contact_margin_m") -> float
 NEAR_MISS_RANGE_M = (SONAR_RING_RADIUS_M + SONAR_MIN_M, 1.0)
 
 
+def check_reflex_visits(value: int, what: str = "reflex_visits") -> int:
+    """A close-ahead reflex threshold (``LearnerSettings.reflex_visits``): 0 (off) or a
+    number of visits. Raises :class:`SettingsError` naming ``what``."""
+    if value < 0:
+        raise SettingsError(f"{what} must be 0 (off) or a number of visits, got {value}")
+    return value
+
+
 def check_near_miss(value: object, what: str = "near_miss_m") -> float | None:
     """A near-miss distance (``TaskSettings.near_miss_m``): None (off) or metres from the
     robot's centre within :data:`NEAR_MISS_RANGE_M`. Raises :class:`SettingsError` naming
@@ -423,6 +431,7 @@ def settings_from_dict(raw: object, where: str = "settings") -> LearnerSettings:
     settings: LearnerSettings = _fields_from(LearnerSettings(), raw, where)
     check_contact_margin(settings.cycle.contact_margin_m, f"{where}.cycle.contact_margin_m")
     check_near_miss(settings.task.near_miss_m, f"{where}.task.near_miss_m")
+    check_reflex_visits(settings.reflex_visits, f"{where}.reflex_visits")
     return settings
 
 

@@ -37,6 +37,7 @@ from controller.learning.api import (
     check_actions,
     check_contact_margin,
     check_progress,
+    check_reflex_visits,
     default_settings,
     near_miss_or_off,
 )
@@ -492,6 +493,7 @@ def learner_settings(
     check_actions(settings.actions_deg_s, "[learn.settings] actions_deg_s")
     check_progress(settings.cycle.progress_m, "[learn.settings.cycle] progress_m")
     check_contact_margin(settings.cycle.contact_margin_m, "[learn.settings.cycle] contact_margin_m")
+    check_reflex_visits(settings.reflex_visits, "[learn.settings] reflex_visits")
     near_miss = near_miss_or_off(settings.task.near_miss_m, "[learn.settings.task] near_miss_m")
     return dataclasses.replace(
         settings, task=dataclasses.replace(settings.task, near_miss_m=near_miss)

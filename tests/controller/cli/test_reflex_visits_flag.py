@@ -12,7 +12,13 @@ import pytest
 
 from controller.cli.learner_flags import add_learner_flags, learner_settings_from_flags
 from controller.cli.main import main
-from controller.learning.api import WALL_REFLEX_VISITS, SettingsError
+from controller.learning.api import (
+    WALL_REFLEX_VISITS,
+    SettingsError,
+    default_settings,
+    settings_from_dict,
+    settings_to_dict,
+)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -48,3 +54,11 @@ def test_the_bench_reports_the_threshold_it_ran_with(tmp_path: Path) -> None:
         assert main(argv) == 0
         assert json.loads(out.read_text())["reflex_visits"] == want
         assert ("fewer than 10 times" in md.read_text()) == bool(want)
+
+
+def test_a_negative_count_in_a_settings_record_is_refused() -> None:
+    raw = settings_to_dict(default_settings("wall-following"))
+    assert settings_from_dict(raw).reflex_visits == WALL_REFLEX_VISITS
+    raw["reflex_visits"] = -1
+    with pytest.raises(SettingsError, match="reflex_visits"):
+        settings_from_dict(raw)
