@@ -122,6 +122,13 @@ def right_wall_distance_m(sonar_m: npt.NDArray[np.float64]) -> float:
     return SONAR_RING_RADIUS_M + float(min(np.asarray(sonar_m)[_RIGHT].tolist()))
 
 
+def band_side(right_wall_m: float, settings: TaskSettings) -> int:
+    """Wall following: where the wall on the right is against the band: -1 nearer than
+    it, 0 within it, 1 beyond it (or no wall in range)."""
+    lo, hi = settings.band_m
+    return -1 if right_wall_m < lo else (1 if right_wall_m > hi else 0)
+
+
 @dataclass(frozen=True)
 class DoorGeometry:
     """A door in the odometry frame: two posts.
@@ -222,9 +229,7 @@ def reinforcement(
     if task == Task.WALL_FOLLOWING:
         if bumped:
             return -1.0
-        d = right_wall_distance_m(obs.sonar_m)
-        lo, hi = settings.band_m
-        return 0.0 if lo <= d <= hi else -1.0
+        return 0.0 if band_side(right_wall_distance_m(obs.sonar_m), settings) == 0 else -1.0
     if task == Task.DOOR_TRAVERSAL:
         if door is None:
             raise TaskError("door traversal needs the door's posts (map 'door' or config)")

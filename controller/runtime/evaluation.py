@@ -57,6 +57,8 @@ def room_stats(drives: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "collisions_total": sum(d["collisions"] for d in drives),
         "runs_with_collision": sum(1 for d in drives if d["collisions"] > 0),
         "longest_negative_max": max((d.get("longest_negative", 0) for d in drives), default=0),
+        "far_ticks_total": sum(d.get("far_ticks", 0) for d in drives),
+        "negative_total": sum(d.get("negative_reinforcements", 0) for d in drives),
     }
 
 
@@ -147,6 +149,8 @@ class EvalResult:
         map: map name.
         ticks: ticks run.
         negative_reinforcements: ticks with a negative reinforcement.
+        far_ticks: wall following: those of them with the wall on the right beyond the
+            band or out of range (the rest are too near it, a near miss or a contact).
         failures: times the failure rule fired (the robot then carries on).
         collisions: contact onsets counted by the twin.
         fraction_ok: share of ticks without negative reinforcement.
@@ -188,6 +192,7 @@ class EvalResult:
     longest_run: int
     policy_id: str
     longest_negative: int = 0
+    far_ticks: int = 0
     backoffs: int = 0
     stuck_ticks: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
@@ -340,6 +345,7 @@ def evaluate_policy(
         fraction_ok=1.0 - score.negative / n,
         longest_run=score.longest_run,
         longest_negative=score.longest_negative,
+        far_ticks=score.far,
         policy_id=pf.policy_id,
         backoffs=stats.backoffs,
         stuck_ticks=stuck,

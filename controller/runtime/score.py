@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from controller.tasks import Outcome, TaskMonitor
+from controller.names import Task
+from controller.tasks import Outcome, TaskMonitor, band_side, near_miss, right_wall_distance_m
 from drivers.base import Observation, Pose
 
 
@@ -33,6 +34,9 @@ class TaskScore:
             again shows a few seconds.
         contacts: the robot's centre ``(x, y)``, in metres, at each tick a bumper closed
             after a tick it was open: the places a policy meets walls.
+        far: wall following: the negative ticks with the wall on the right beyond the
+            band, or none in range (the others are too near it, a near miss or a
+            contact): how much of a policy's shortfall is drifting off its wall.
     """
 
     monitor: TaskMonitor
@@ -43,6 +47,7 @@ class TaskScore:
     longest_run: int = 0
     longest_negative: int = 0
     contacts: list[tuple[float, float]] = field(default_factory=list)
+    far: int = 0
     _run: int = 0
     _negative_run: int = 0
     _was_bumped: bool = False
@@ -62,6 +67,7 @@ class TaskScore:
         self.ticks += 1
         if out.reward < 0:
             self.negative += 1
+            self.far += self._too_far(obs)
             self._negative_run += 1
             self.longest_negative = max(self.longest_negative, self._negative_run)
         else:
@@ -77,6 +83,16 @@ class TaskScore:
         if out.succeeded:
             self.successes += 1
         return out
+
+    def _too_far(self, obs: Observation) -> bool:
+        """A negative tick of wall following's with the robot too far from its wall."""
+        m = self.monitor
+        return (
+            m.task == Task.WALL_FOLLOWING
+            and not obs.bumped
+            and not near_miss(obs, m.settings)
+            and band_side(right_wall_distance_m(obs.sonar_m), m.settings) > 0
+        )
 
     def count_lost(self, ticks: int) -> None:
         """``ticks`` the drive could not run (the robot stuck): each counts as negative."""

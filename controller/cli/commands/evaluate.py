@@ -11,6 +11,7 @@ from typing import Any
 from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
 from controller.cli.observe_flags import add_observe_flags, check_observe_args, observe_session
+from controller.names import Task
 from controller.policy.file import load_policy
 from controller.runtime.evaluation import evaluate_policy
 from controller.runtime.guard import GuardSettings
@@ -113,6 +114,12 @@ def handler(args: argparse.Namespace) -> int:
             f"{res.failures} failures, {res.collisions} collisions"
             + (f" ({res.frame_contacts} at the door's frame)" if spec.door is not None else "")
             + f", longest run {res.longest_run}, longest negative stretch {res.longest_negative}"
+            + (
+                f", {res.far_ticks} of {res.negative_reinforcements} negative ticks too far "
+                "from the wall"
+                if pf.task == Task.WALL_FOLLOWING
+                else ""
+            )
             + (
                 f"; the guard bent {res.guard_turns} turns and turned in place on "
                 f"{res.guard_stops} ticks"

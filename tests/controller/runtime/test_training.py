@@ -751,9 +751,17 @@ def test_room_table_counts_the_runs_meeting_the_bar() -> None:
     from controller.runtime.evaluation import room_stats
 
     def drive(clean: float, contacts: int, lost: int) -> dict[str, object]:
-        return {"fraction_ok": clean, "collisions": contacts, "longest_negative": lost}
+        negative = round((1.0 - clean) * 2000)
+        return {
+            "fraction_ok": clean,
+            "collisions": contacts,
+            "longest_negative": lost,
+            "negative_reinforcements": negative,
+            "far_ticks": negative - contacts,
+        }
 
     st = room_stats([drive(0.99, 0, 3), drive(0.94, 0, 9), drive(0.999, 1, 2), drive(1.0, 0, 0)])
+    assert st["negative_total"] == 20 + 120 + 2 and st["far_ticks_total"] == 20 + 120 + 1
     assert st["drives"] == 4 and st["meeting_bar"] == 2
     assert st["collisions_total"] == 1 and st["runs_with_collision"] == 1
     assert st["longest_negative_max"] == 9

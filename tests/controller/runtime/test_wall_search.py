@@ -195,6 +195,7 @@ def test_a_circling_policy_on_open_floor_finds_a_wall_and_keeps_finding_it() -> 
     pf = policy_from_bytes(turning_policy(perception_model(), -30.0))
     alone = evaluate_policy(pf, OPEN_ROOM, minutes=5.0, seed=0)
     assert alone.longest_negative == alone.ticks  # never once in the band
+    assert alone.far_ticks == alone.negative_reinforcements  # and never near a wall
     trace: list[tuple[float, float, float]] = []
     found = evaluate_policy(
         pf, OPEN_ROOM, minutes=5.0, seed=0, search=WallSearchSettings(), record=trace
