@@ -112,9 +112,10 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         type=int,
         default=None,
         metavar="N",
-        help="a policy file gives the close-ahead states the learner left fewer than N "
-        "times, never pinned and not passed by the convergence window, the follower's "
-        "hardest left turn; 0 turns it off "
+        help="a policy file gives the states the learner left fewer than N times, never "
+        "pinned and not passed by the convergence window, the hand-written follower's "
+        "turn if something is close ahead in them (its hardest left) or a near miss is "
+        "read in them (its most frequent turn there); 0 turns it off "
         f"(default: {WALL_REFLEX_VISITS} for wall following, off for door traversal and "
         "the paper's; the learning run itself is the same)",
     )

@@ -164,8 +164,9 @@ def _cycle_notes(result: dict[str, Any]) -> str:
     reflex = result.get("reflex_visits")
     if reflex:
         text += (
-            f"; the policy files give close-ahead states left fewer than {reflex} times, not"
-            " pinned and not in the convergence window, the hardest left turn"
+            f"; the policy files give the states left fewer than {reflex} times, not pinned"
+            " and not in the convergence window, the follower's turn where something is"
+            " close ahead (the hardest left) or a near miss is read"
         )
     return text
 

@@ -48,9 +48,9 @@ WALL_NEAR_MISS_M = 0.39
 WALL_WINDOW_CORNERS_DEG = 70.0
 #: Wall following: a close-ahead state the learner left fewer times than this, never pinned
 #: and not passed by the convergence window, takes the follower's hardest left turn in a
-#: policy file
+#: policy file, and such a state a near miss is read in, the follower's turn there
 #: (``LearnerSettings.reflex_visits``; docs/experiments/competence.md, "The close-ahead
-#: reflex").
+#: reflex" and "The near-miss reflex").
 WALL_REFLEX_VISITS = 10
 
 
@@ -94,7 +94,7 @@ NEAR_MISS_RANGE_M = (SONAR_RING_RADIUS_M + SONAR_MIN_M, 1.0)
 
 
 def check_reflex_visits(value: int, what: str = "reflex_visits") -> int:
-    """A close-ahead reflex threshold (``LearnerSettings.reflex_visits``): 0 (off) or a
+    """A reflex threshold (``LearnerSettings.reflex_visits``): 0 (off) or a
     number of visits. Raises :class:`SettingsError` naming ``what``."""
     if value < 0:
         raise SettingsError(f"{what} must be 0 (off) or a number of visits, got {value}")
@@ -338,11 +338,13 @@ class LearnerSettings:
         use_ga: run the GA exploration stage (False: greedy stage and TTD only).
         fill_unmet: a policy file gives states never met the action of the nearest
             met state instead of the argmax of their initial random Q-values.
-        reflex_visits: a policy file gives a state with something close ahead (a model
-            with ``close_ahead``) that the learner left fewer times than this, that no
-            solved problem pinned and that the convergence window did not pass, the
-            follower's hardest left turn
-            (:func:`~controller.perception.close_ahead.reflex_action`); 0: off.
+        reflex_visits: a policy file gives a state that the learner left fewer times
+            than this, that no solved problem pinned and that the convergence window did
+            not pass, the hand-written follower's turn, if something is close ahead in it
+            (a model with ``close_ahead``: the hardest left,
+            :func:`~controller.perception.close_ahead.reflex_action`) or, in wall
+            following, a near miss is read in it (``task.near_miss_m``:
+            :func:`~controller.perception.near_miss.near_miss_turns`); 0: off.
         actions_deg_s: the turn rates the learner chooses from (here the paper reading's
             nine, -40 to +40 deg/s, which a record without them was learnt with; the
             tasks' own, :func:`default_settings`: nine within +-60 for wall following,
@@ -366,7 +368,7 @@ def default_settings(task: str) -> LearnerSettings:
     (``CycleSettings.extend_pins``), a solution adopted 0.5 m past its problem
     (``adopt_at_progress``, ``progress_m``), a near miss counted a contact
     (:data:`WALL_NEAR_MISS_M`), a window that must take both kinds of corner
-    (:data:`WALL_WINDOW_CORNERS_DEG`) and the close-ahead reflex in the states learning
+    (:data:`WALL_WINDOW_CORNERS_DEG`) and the reflex (close ahead, near miss) in the states learning
     left untaught (:data:`WALL_REFLEX_VISITS`), which door traversal does not take; for door
     traversal a learning twin whose bumpers close 4 cm before the body touches
     (``contact_margin_m``) and a window begun in a run's first 20 minutes twice as long

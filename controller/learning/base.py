@@ -40,6 +40,7 @@ from controller.learning.ttd import TTD
 from controller.names import Task
 from controller.perception.close_ahead import reflex_action
 from controller.perception.model import Perception, default_perception
+from controller.perception.near_miss import near_miss_turns
 from controller.policy.file import PolicyFile, PolicyFileError, decode_array, encode_array
 from controller.tasks import DoorGeometry, EpisodeState, Outcome, TaskMonitor
 from drivers.base import N_SONARS, TICK_S, Observation, Pose
@@ -180,9 +181,17 @@ class LearnerBase:
         self.kept_genes = 0
         # The states the greedy window under way has driven through, and when it began: at
         # convergence, the states the convergence window passed with their turn, which the
-        # close-ahead reflex leaves as they are (policy_table).
+        # reflex leaves as they are (policy_table).
         self.window_met = np.zeros(self.n_states, dtype=bool)
         self.window_met_start_s: float | None = None
+        # The follower's turn in the states a near miss ends learning in (-1: not one), for
+        # the reflex (policy_table); read here, before any tick, because it drives the
+        # follower on the twin for about 2 s.
+        self.near_miss_turns = (
+            near_miss_turns(self.perception, settings.task.near_miss_m, self.actions)
+            if task == Task.WALL_FOLLOWING and settings.reflex_visits > 0
+            else np.full(self.n_states, -1, dtype=np.int64)
+        )
         if resume is not None:
             self._restore(resume)
 
@@ -365,15 +374,18 @@ class LearnerBase:
         which mean nothing; it takes the greedy action of the nearest met state (the
         units of the map are ordered, so a near unit stands for a similar scan).
 
-        With ``reflex_visits``, a state with something close ahead that the robot left
-        fewer times than that, that no solved problem pinned and that the greedy window
-        under way (at convergence, the convergence window) did not pass, takes the
-        follower's turn there instead (:func:`~controller.perception.close_ahead.reflex_action`).
-        Learning rarely meets such a state, because a failure ends the episode before
-        the robot is that close; a policy meets them in rooms with features its training
-        room lacks, after a turn that went wrong, and the nearest met state's turn there
-        is a guess that drives into the wall as often as not
-        (docs/experiments/competence.md, "The close-ahead reflex").
+        With ``reflex_visits``, a state the robot left fewer times than that, that no
+        solved problem pinned and that the greedy window under way (at convergence, the
+        convergence window) did not pass, takes the hand-written follower's turn there
+        instead, if it is one of two kinds. With something close ahead, the follower's
+        hardest left (:func:`~controller.perception.close_ahead.reflex_action`). With a
+        near miss read in it, the follower's most frequent turn there
+        (:func:`~controller.perception.near_miss.near_miss_turns`). Learning rarely or
+        never meets such a state, because a failure ends the episode before the robot is
+        that close. A policy meets them in rooms with features its training room lacks,
+        after a turn that went wrong, and the nearest met state's turn there is a guess
+        that drives into the wall as often as not (docs/experiments/competence.md, "The
+        close-ahead reflex" and "The near-miss reflex").
         """
         table = self.greedy_table().copy()
         c = self.counts.counts
@@ -381,13 +393,10 @@ class LearnerBase:
         met = (left > 0) | (c.sum(axis=0) > 0)
         if self.settings.fill_unmet and met.any() and not met.all():
             table = table[self.perception.nearest_within(met)]
-        untaught = (
-            self.perception.close_ahead_states()
-            & (left < self.settings.reflex_visits)
-            & ~self.pinned_states()
-            & ~self.window_met
-        )
-        table[untaught] = reflex_action(self.actions)
+        untaught = (left < self.settings.reflex_visits) & ~self.pinned_states() & ~self.window_met
+        table[untaught & self.perception.close_ahead_states()] = reflex_action(self.actions)
+        near = untaught & (self.near_miss_turns >= 0)
+        table[near] = self.near_miss_turns[near]
         return table
 
     def checkpoint(self) -> PolicyFile:

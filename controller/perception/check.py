@@ -209,14 +209,21 @@ def gather_door_scans(
     return scans, labels
 
 
+def label_counts(
+    perception: Perception, scans: npt.NDArray[np.float64], labels: npt.NDArray[np.int64]
+) -> npt.NDArray[np.float64]:
+    """How many scans of each state ``(n_states, actions)`` carry each label."""
+    counts = np.zeros((perception.n_states, len(ACTIONS_DEG_S)))
+    np.add.at(counts, (perception.states(scans), labels), 1.0)
+    return counts
+
+
 def project(
     perception: Perception, scans: npt.NDArray[np.float64], labels: npt.NDArray[np.int64]
 ) -> tuple[npt.NDArray[np.int64], float, int]:
     """The most frequent label per state, the action purity, and states used."""
-    states = perception.states(scans)
     n_a = len(ACTIONS_DEG_S)
-    counts = np.zeros((perception.n_states, n_a))
-    np.add.at(counts, (states, labels), 1.0)
+    counts = label_counts(perception, scans, labels)
     table = np.argmax(counts, axis=1).astype(np.int64)
     unseen = counts.sum(axis=1) == 0
     table[unseen] = n_a // 2  # straight ahead where the follower never was

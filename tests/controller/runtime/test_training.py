@@ -203,14 +203,18 @@ def test_close_ahead_states_left_untaught_take_the_reflex(
     left = learner.counts.counts.sum(axis=1)
     # The greedy window under way drove through its states with their turns: they keep them.
     assert learner.window_met.any()
-    untaught = (
-        split.close_ahead_states() & (left < 5) & ~learner.pinned_states() & ~learner.window_met
-    )
+    taught = (left >= 5) | learner.pinned_states() | learner.window_met
+    untaught = split.close_ahead_states() & ~taught
     assert 0 < untaught.sum() < 220
     assert learner.pinned_states().any() == (method == "rlga")
-    # The reflex is the hardest left turn; every other state keeps the table's turn.
+    # The reflex is the hardest left turn with something close ahead, and the follower's
+    # turn where a near miss is read; every other state keeps the table's turn.
     assert set(tables[5][untaught].tolist()) == {int(np.argmax(WALL_ACTIONS_DEG_S))}
-    assert np.array_equal(tables[5][~untaught], tables[0][~untaught])
+    near = (learner.near_miss_turns >= 0) & ~taught
+    assert near.any() and not (near & untaught).any()
+    assert np.array_equal(tables[5][near], learner.near_miss_turns[near])
+    kept = ~untaught & ~near
+    assert np.array_equal(tables[5][kept], tables[0][kept])
     # The same run with the reflex off is the run before it: the reflex is the file's alone.
     assert not np.array_equal(tables[5], tables[0])
 
