@@ -144,10 +144,19 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     assert summary["end_reason"] == "tick budget reached (1000 ticks)"
     assert summary["backoffs"] > 3 and summary["relocations"] > 3
     assert summary["retrace_ticks"] > 0
+    # The same learning with the reflex off: its file keeps the table's guesses where the
+    # robot brushes a wall, and the drives below are made to meet walls.
+    config = tmp_path / "no-reflex.toml"
+    config.write_text("[learn.settings]\nreflex_visits = 0\n", "utf-8")
+    out_bare = tmp_path / "bare"
+    bare = [*learn[:-2], "--out", str(out_bare), "--config", str(config)]
+    assert main([*common, "--seed", "2", *bare]) == 0
+    capsys.readouterr()
     # A barely learnt policy without the guard hits walls often: each time it backs off
     # and carries on. (Its drive has a seed of its own: from seed 5's start this policy
     # meets the walls that its 1,000 ticks of learning never reached.)
-    policy = ["--seed", "5", "--policy", str(out / "checkpoint.msgpack"), "--ticks", "2000"]
+    drive = ["--seed", "5", "--ticks", "2000"]
+    policy = [*drive, "--policy", str(out_bare / "checkpoint.msgpack")]
     assert main([*common, *policy, "--no-guard"]) == 0
     unguarded = json.loads(capsys.readouterr().out)
     assert unguarded["end_reason"] == "tick budget reached (2000 ticks)"
@@ -159,6 +168,11 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     assert guarded["end_reason"] == "tick budget reached (2000 ticks)"
     assert guarded["guard_turns"] + guarded["guard_stops"] > 0
     assert guarded["bumper_stops"] < unguarded["bumper_stops"]
+    # The default's file, from the same learning, turns away where a wall brushes the
+    # robot (the reflex) and meets fewer walls on its own.
+    reflex = [*drive, "--policy", str(out / "checkpoint.msgpack"), "--no-guard"]
+    assert main([*common, *reflex]) == 0
+    assert json.loads(capsys.readouterr().out)["bumper_stops"] < unguarded["bumper_stops"]
 
 
 def _learn_on_the_twin(config: Path, task: str, out: Path) -> list[str]:

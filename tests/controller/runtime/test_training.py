@@ -156,7 +156,11 @@ def test_evaluate_counts_clean_ticks(small_perception: Perception) -> None:
 
 def test_policy_file_fills_states_never_met(small_perception: Perception) -> None:
     spec = load_map("training")
-    learner = make_learner("wall-following", "rlga", 6, spec, perception=small_perception)
+    # The reflex off: it gives some met states the follower's turn (tested below).
+    settings = dataclasses.replace(default_settings("wall-following"), reflex_visits=0)
+    learner = make_learner(
+        "wall-following", "rlga", 6, spec, settings=settings, perception=small_perception
+    )
     drv = SimDriver(spec, seed=6)
     for _ in range(400):
         d = learner.act(drv.observe_sync())
