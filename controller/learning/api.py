@@ -368,9 +368,9 @@ def default_settings(task: str) -> LearnerSettings:
     (``CycleSettings.extend_pins``), a solution adopted 0.5 m past its problem
     (``adopt_at_progress``, ``progress_m``), a near miss counted a contact
     (:data:`WALL_NEAR_MISS_M`), a window that must take both kinds of corner
-    (:data:`WALL_WINDOW_CORNERS_DEG`) and the reflex (close ahead, near miss) in the states learning
-    left untaught (:data:`WALL_REFLEX_VISITS`), which door traversal does not take; for door
-    traversal a learning twin whose bumpers close 4 cm before the body touches
+    (:data:`WALL_WINDOW_CORNERS_DEG`) and the reflex (close ahead, near miss) in the states
+    learning left untaught (:data:`WALL_REFLEX_VISITS`), which door traversal does not take;
+    for door traversal a learning twin whose bumpers close 4 cm before the body touches
     (``contact_margin_m``) and a window begun in a run's first 20 minutes twice as long
     (``early_until_ticks``), which wall following does not take, and the task's own turn
     rates (:func:`controller.tasks.task_actions`; all measured: docs/experiments/)."""

@@ -27,10 +27,14 @@ from controller.perception.model import Perception
 from controller.tasks import ACTIONS_DEG_S, default_map
 from drivers.base import SONAR_RING_RADIUS_M
 
-#: The follower's scans the near-miss states are read from: as many as the perception gate
-#: projects a model from by default, from one seed, so every learner gets the same turns.
+#: The follower's scans the near-miss states are read from: as many as `perception fit`
+#: gathers by default, from one seed, so that every learner gets the same turns.
 FOLLOWER_SCANS = 30_000
 FOLLOWER_SCANS_SEED = 0
+
+# The turns by model, rate and near miss: each learner of a bench or a test session asks
+# again for the same model's.
+_TURNS: dict[tuple[str, float, tuple[float, ...]], npt.NDArray[np.int64]] = {}
 
 
 @functools.cache
@@ -53,10 +57,6 @@ def near_miss_turns(
     if key not in _TURNS:
         _TURNS[key] = _turns(perception, near_miss_m, actions_deg_s)
     return _TURNS[key].copy()
-
-
-# Each learner of a bench or a test session asks again for the same model's turns.
-_TURNS: dict[tuple[str, float, tuple[float, ...]], npt.NDArray[np.int64]] = {}
 
 
 def _turns(
