@@ -262,12 +262,14 @@ def markdown(result: dict[str, Any]) -> str:
             "",
             f"Converged policies driven 10 minutes in each room, alone and with the guard: "
             f"runs meeting the bar (no contact, at least {100 * BAR_CLEAN:.0f} % clean ticks), "
-            "clean ticks (mean / min), contacts (runs with one), and the longest stretch of "
-            "negative ticks in a row (a lost wall).",
+            "clean ticks (mean / min), contacts (runs with one), the longest stretch of "
+            "negative ticks in a row (a lost wall), and the share of the negative ticks with "
+            "the wall beyond the band (too far from it, not too near).",
             "",
             "| method | room | alone: meeting the bar | clean | contacts | longest negative "
-            "| guarded: meeting the bar | clean | contacts | longest negative |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| too far | guarded: meeting the bar | clean | contacts | longest negative "
+            "| too far |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, st in result["methods"].items():
             for room, by in st.get("rooms", {}).items():
@@ -275,14 +277,20 @@ def markdown(result: dict[str, Any]) -> str:
                 for how in ("alone", "guarded"):
                     r = by[how]
                     if not r["drives"]:
-                        cells.append("- | - | - | -")
+                        cells.append("- | - | - | - | -")
                         continue
+                    negative = r.get("negative_total", 0)
+                    far = (
+                        f"{100 * r.get('far_ticks_total', 0) / negative:.0f} %"
+                        if negative and result.get("task") == Task.WALL_FOLLOWING
+                        else "-"
+                    )
                     cells.append(
                         f"{r['meeting_bar']} of {r['drives']}"
                         f" | {100 * r['fraction_ok_mean']:.1f} %"
                         f" / {100 * r['fraction_ok_min']:.1f} %"
                         f" | {r['collisions_total']} ({r['runs_with_collision']})"
-                        f" | {r['longest_negative_max']}"
+                        f" | {r['longest_negative_max']} | {far}"
                     )
                 lines.append(f"| {name} | {room} | {cells[0]} | {cells[1]} |")
     if result.get("speedup_mean") is not None:
