@@ -2,9 +2,10 @@
 
 import numpy as np
 
+from controller.learning.api import WALL_NEAR_MISS_M
 from controller.perception.model import default_perception
 from controller.perception.near_miss import near_miss_turns
-from controller.tasks import WALL_ACTIONS_DEG_S, TaskSettings
+from controller.tasks import WALL_ACTIONS_DEG_S
 from drivers.base import SONAR_RING_RADIUS_M
 
 #: The sonars' shortest range, 6 inches: what they read with a wall brushing that side.
@@ -13,8 +14,7 @@ FLOOR_M = 0.1524
 
 def test_a_wall_brushing_the_right_side_turns_the_robot_away_from_it() -> None:
     model = default_perception("wall-following")
-    near_m = TaskSettings(near_miss_m=0.39).near_miss_m
-    turns = near_miss_turns(model, near_m, WALL_ACTIONS_DEG_S)
+    turns = near_miss_turns(model, WALL_NEAR_MISS_M, WALL_ACTIONS_DEG_S)
     assert turns.shape == (model.n_states,)
     chosen = turns >= 0
     # A few states, none of the close-ahead half (that half is the close-ahead reflex's).
@@ -23,10 +23,11 @@ def test_a_wall_brushing_the_right_side_turns_the_robot_away_from_it() -> None:
     assert set(turns[chosen].tolist()) <= set(range(len(WALL_ACTIONS_DEG_S)))
     # The three sonars facing a wall on the right at their floor (the two beside them meet
     # it too obliquely to echo), open floor elsewhere: a state the robot reads a near miss
-    # in (the ring plus 6 inches is within 0.39 m), whose turn is a left one, away from it.
+    # in (the ring plus 6 inches is within the near miss), whose turn is a left one, away
+    # from it.
     scan = np.full(16, 6.48)
     scan[11:14] = FLOOR_M
-    assert SONAR_RING_RADIUS_M + FLOOR_M < 0.39
+    assert SONAR_RING_RADIUS_M + FLOOR_M < WALL_NEAR_MISS_M
     state = model.state(scan)
     assert turns[state] >= 0 and WALL_ACTIONS_DEG_S[turns[state]] > 0
 
