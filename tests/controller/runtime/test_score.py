@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from controller.learning.api import WALL_NEAR_MISS_M
 from controller.names import Task
 from controller.runtime.score import TaskScore
 from controller.tasks import DoorGeometry, TaskMonitor, TaskSettings
@@ -19,7 +20,8 @@ def obs(right: float, *, front: float = 3.0, bump: bool = False) -> Observation:
 
 
 def test_only_the_ticks_beyond_the_band_count_as_too_far() -> None:
-    score = TaskScore(TaskMonitor(Task.WALL_FOLLOWING, settings=TaskSettings(near_miss_m=0.39)))
+    rules = TaskSettings(near_miss_m=WALL_NEAR_MISS_M)
+    score = TaskScore(TaskMonitor(Task.WALL_FOLLOWING, settings=rules))
     for o in (
         obs(0.3),  # 0.525 m from the centre: in the band
         obs(1.0),  # beyond it
