@@ -112,6 +112,11 @@ def near_miss(obs: Observation, settings: TaskSettings) -> bool:
     return nearest < settings.near_miss_m
 
 
+def touched(obs: Observation, settings: TaskSettings) -> bool:
+    """A contact, as the task counts one: a bumper closed, or (when set) a near miss."""
+    return obs.bumped or near_miss(obs, settings)
+
+
 def followed_wall_side(task: str) -> str | None:
     """The side a task keeps a wall on: ``"right"`` for wall following, else None."""
     return "right" if task == Task.WALL_FOLLOWING else None
@@ -225,7 +230,7 @@ def reinforcement(
         settings: band and door constants.
         side: door traversal: the side of the door line the episode began on.
     """
-    bumped = obs.bumped or near_miss(obs, settings)
+    bumped = touched(obs, settings)
     if task == Task.WALL_FOLLOWING:
         if bumped:
             return -1.0
@@ -331,7 +336,7 @@ class TaskMonitor:
         if self.searching and r == 0:
             self.searching = False
         limit = self.settings.search_ticks if self.searching else self.settings.fail_streak
-        failed = obs.bumped or near_miss(obs, self.settings) or self.streak >= limit
+        failed = touched(obs, self.settings) or self.streak >= limit
         return Outcome(
             reward=r, failed=failed, succeeded=succeeded and not failed, streak=self.streak
         )

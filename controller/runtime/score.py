@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from controller.names import Task
-from controller.tasks import Outcome, TaskMonitor, band_side, near_miss, right_wall_distance_m
+from controller.tasks import Outcome, TaskMonitor, band_side, right_wall_distance_m, touched
 from drivers.base import Observation, Pose
 
 
@@ -89,8 +89,7 @@ class TaskScore:
         m = self.monitor
         return (
             m.task == Task.WALL_FOLLOWING
-            and not obs.bumped
-            and not near_miss(obs, m.settings)
+            and not touched(obs, m.settings)
             and band_side(right_wall_distance_m(obs.sonar_m), m.settings) > 0
         )
 
