@@ -364,8 +364,11 @@ def paper_actions(task: str) -> tuple[float, ...]:
 
 
 def default_map(task: str) -> str:
-    """The built-in map a task is learnt in."""
-    return "door" if task == Task.DOOR_TRAVERSAL else "training"
+    """The built-in map a task is learnt in. Wall following's is ``training-joined``: the
+    training room with its box joined to the south wall, so that nothing stands free and
+    the outline has two 1 m bays (docs/experiments/competence.md, "The training room
+    joined")."""
+    return "door" if task == Task.DOOR_TRAVERSAL else "training-joined"
 
 
 def default_test_map(task: str) -> str:

@@ -52,6 +52,11 @@ from drivers.base import SONAR_RING_RADIUS_M, Observation, Pose
 from sim.driver import SimDriver
 from sim.maps import MapError, MapSpec, load_map
 
+#: The room the hand-written follower drives in for the gate, the fits and the reflex's
+#: near-miss states: ``training``, the room the shipped states and reflex were measured
+#: over, whatever room a task is learnt in.
+FOLLOWER_MAP = "training"
+
 # The follower's constants: the best of a grid over gains, target and turning distances
 # at the learner's nine turn rates, judged by the competence bar in `test`, `corridor` and
 # `room` (docs/experiments/competence.md#what-stops-a-policy-in-test).
@@ -392,12 +397,12 @@ def gate(
     projected from that world's scans.
     """
     if scans_map is None:
-        scans_map = default_map(Task.WALL_FOLLOWING)
+        scans_map = FOLLOWER_MAP
     spec = scans_map if isinstance(scans_map, MapSpec) else load_map(scans_map)
     scans, labels = gather_scans(spec, max(ticks * 3, 10_000), seed)
     table, purity, used = project(perception, scans, labels)
     projected = projected_turn(perception, table)
-    maps = {m: asdict(run_table(projected, m, ticks, seed)) for m in ("training", "test")}
+    maps = {m: asdict(run_table(projected, m, ticks, seed)) for m in (FOLLOWER_MAP, "test")}
     out = _gate_header(perception, purity, used) | {
         "task": Task.WALL_FOLLOWING,
         "scans_map": spec.name,
@@ -408,7 +413,7 @@ def gate(
     }
     if policy is not None:
         out["policy"] = {
-            "maps": {m: asdict(run_table(policy, m, ticks, seed)) for m in ("training", "test")}
+            "maps": {m: asdict(run_table(policy, m, ticks, seed)) for m in (FOLLOWER_MAP, "test")}
         }
     return out, table
 
@@ -444,7 +449,7 @@ def door_gate(
 def fit_command(args: argparse.Namespace) -> int:
     """``nomad-learn perception fit``."""
     t0 = time.perf_counter()
-    map_name = "door" if args.task == Task.DOOR_TRAVERSAL else (args.map or "training")
+    map_name = "door" if args.task == Task.DOOR_TRAVERSAL else (args.map or FOLLOWER_MAP)
     if args.task == Task.DOOR_TRAVERSAL:
         if args.map is not None:
             # The door scans come from the door scenario's own start poses, not from a map.

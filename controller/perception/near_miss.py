@@ -21,10 +21,9 @@ import functools
 import numpy as np
 import numpy.typing as npt
 
-from controller.names import Task
-from controller.perception.check import gather_scans, label_counts
+from controller.perception.check import FOLLOWER_MAP, gather_scans, label_counts
 from controller.perception.model import Perception
-from controller.tasks import ACTIONS_DEG_S, default_map
+from controller.tasks import ACTIONS_DEG_S
 from drivers.base import SONAR_RING_RADIUS_M
 
 #: The follower's scans the near-miss states are read from: as many as `perception fit`
@@ -39,9 +38,9 @@ _TURNS: dict[tuple[str, float, tuple[float, ...]], npt.NDArray[np.int64]] = {}
 
 @functools.cache
 def _follower_scans() -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int64]]:
-    """The follower's scans in wall following's training room and its turn for each (one
-    drive of about 2 s on the twin, once a process)."""
-    return gather_scans(default_map(Task.WALL_FOLLOWING), FOLLOWER_SCANS, FOLLOWER_SCANS_SEED)
+    """The follower's scans in its room (``training``) and its turn for each (one drive of
+    about 2 s on the twin, once a process)."""
+    return gather_scans(FOLLOWER_MAP, FOLLOWER_SCANS, FOLLOWER_SCANS_SEED)
 
 
 def near_miss_turns(

@@ -12,7 +12,7 @@ from typing import Any
 from controller.cli import arguments
 from controller.cli.commands import SUMMARIES
 from controller.names import TASKS, Task
-from controller.perception.check import FollowerPolicy, door_gate, fit_command, gate
+from controller.perception.check import FOLLOWER_MAP, FollowerPolicy, door_gate, fit_command, gate
 from controller.perception.model import (
     MAX_RANGE_M,
     NEAREST_OF,
@@ -26,7 +26,7 @@ from controller.policy.file import PolicyFile, load_policy
 from controller.policy.greedy import GreedyPolicy
 from controller.runtime.evaluation import BAR_CLEAN, BAR_MINUTES, room_drives
 from controller.runtime.wall_search import WallSearchSettings
-from controller.tasks import ACTIONS_DEG_S, default_map
+from controller.tasks import ACTIONS_DEG_S
 from sim.maps import MapError, MapSpec, load_map
 
 #: The rooms a wall follower's competence bar is judged in.
@@ -120,7 +120,9 @@ def register(subparsers: Any) -> None:
     )
     check.add_argument("--json", action="store_true", help="print one JSON object")
     check.set_defaults(func=check_handler)
-    fit = sub.add_parser("fit", help="gather scans in the training map (or --map) and fit the maps")
+    fit = sub.add_parser(
+        "fit", help="gather scans in the follower's room (or --map) and fit the maps"
+    )
     fit.add_argument("--out", required=True, metavar="FILE", help="model file to write")
     fit.add_argument("--seed", type=arguments.seed, default=0, metavar="N", help="seed")
     fit.add_argument("--ticks", type=int, default=30000, metavar="N", help="scans to gather")
@@ -143,14 +145,14 @@ def register(subparsers: Any) -> None:
         "--task",
         choices=TASKS,
         default=Task.WALL_FOLLOWING,
-        help="whose training map the scans come from",
+        help="whose scans: the follower's in training, or the door scenario's",
     )
     fit.add_argument(
         "--map",
         default=None,
         metavar="M",
         help="wall following: gather the scans in this map (built-in name or file) "
-        "instead of the task's training map",
+        "instead of training",
     )
     fit.add_argument(
         "--groups",
@@ -229,7 +231,7 @@ def check_handler(args: argparse.Namespace) -> int:
         return 2
     try:
         rooms = _rooms(args.rooms) if args.drives else []
-        scans_map = load_map(args.map or default_map(Task.WALL_FOLLOWING))
+        scans_map = load_map(args.map or FOLLOWER_MAP)
     except MapError as exc:
         print(f"nomad-learn: {exc}", file=sys.stderr)
         return 2
