@@ -30,7 +30,7 @@ pytest.importorskip("ray")
 # Short runs: seeds 29 and 31 learn within 6 and 7 robot-minutes (so test drives and
 # re-drives count), seed 30 reaches the 30-minute cap; about a second each.
 BENCH = ["bench", "learning", "--seeds", "3", "--first-seed", "29", "--max-minutes", "30"]
-BENCH += ["--redrives", "1", "--workers", "2", "--quiet"]
+BENCH += ["--map", "training", "--redrives", "1", "--workers", "2", "--quiet"]
 # The Ray processes listen on loopback only and send no usage statistics.
 RAY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
 # The title of a Ray worker while it runs a bench's run.

@@ -130,6 +130,6 @@ def test_a_room_without_a_convex_corner_converges_once_the_wait_is_over() -> Non
     window = plain.ticks - round(plain.learning_time_s / 0.3)
     assert window == settings.cycle.converge_ticks + CORNER_WAIT_TICKS + 1
     # In `training`, which has both kinds, a window converges once it has both.
-    both = run_learning(TASK, "rlga", 1, max_minutes=60.0, settings=settings)
+    both = run_learning(TASK, "rlga", 1, map_name="training", max_minutes=60.0, settings=settings)
     assert both.converged and both.learning_time_s is not None
     assert both.ticks - round(both.learning_time_s / 0.3) < window

@@ -64,7 +64,7 @@ def test_wall_following_straight_along_the_wall_is_clean_then_truncates() -> Non
 
 
 def test_wall_following_drifting_away_fails_after_five_negatives() -> None:
-    env = NomadEnv(noise=False)
+    env = NomadEnv(map_name="training", noise=False)
     env.reset(seed=0, options={"start": (5.0, 0.9, 0.0)})  # 0.9 m: too far from the wall
     rewards, terminated = [], False
     for _ in range(10):

@@ -74,7 +74,13 @@ def test_a_contact_margin_makes_near_misses_failures_of_the_learning_twin(
     wide = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, contact_margin_m=0.15))
     plain, near = (
         run_learning(
-            "wall-following", "rlga", 4, perception=small_perception, max_minutes=4, settings=s
+            "wall-following",
+            "rlga",
+            4,
+            map_name="training",
+            perception=small_perception,
+            max_minutes=4,
+            settings=s,
         )
         for s in (base, wide)
     )
