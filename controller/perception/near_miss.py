@@ -4,8 +4,9 @@ While wall following is learnt, an echo nearer the robot's centre than the near 
 (``TaskSettings.near_miss_m``) is a contact: the episode ends at the first such reading, so
 no learner ever chooses a turn in a state that stands for such scans, and the turn a policy
 file gives it is a guess. A policy meets those states after a turn gone wrong, with a wall
-brushing its side. The follower's scans in the training room (the perception gate's,
-:func:`controller.perception.check.gather_scans`) say which states those are (most of the
+brushing its side. The follower's scans in its room, ``training`` (the perception gate's,
+:func:`controller.perception.check.gather_scans`, whatever room the task is learnt in), say
+which states those are (most of the
 follower's scans in them read a near miss) and the turn it takes there (its most frequent,
 at the nearest of the learner's rates). The states with something close ahead are the
 close-ahead reflex's (:func:`controller.perception.close_ahead.reflex_action`) and are left
