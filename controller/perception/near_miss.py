@@ -6,13 +6,13 @@ no learner ever chooses a turn in a state that stands for such scans, and the tu
 file gives it is a guess. A policy meets those states after a turn gone wrong, with a wall
 brushing its side. The follower's scans in its room, ``training`` (the perception gate's,
 :func:`controller.perception.check.gather_scans`, whatever room the task is learnt in), say
-which states those are (most of the
-follower's scans in them read a near miss) and the turn it takes there (its most frequent,
-at the nearest of the learner's rates). The states with something close ahead are the
-close-ahead reflex's (:func:`controller.perception.close_ahead.reflex_action`) and are left
-out. :meth:`controller.learning.base.LearnerBase.policy_table` gives the follower's turn to
-those of the states that learning left untaught (docs/experiments/competence.md, "The
-near-miss reflex").
+which states those are (most of the follower's scans in them read a near miss) and the turn
+it takes there (its most frequent, at the nearest of the learner's rates). The states with
+something close ahead are the close-ahead reflex's
+(:func:`controller.perception.close_ahead.reflex_action`) and are left out.
+:meth:`controller.learning.base.LearnerBase.policy_table` gives the follower's turn to those
+of the states that learning left untaught (docs/experiments/competence.md, "The near-miss
+reflex").
 """
 
 from __future__ import annotations
