@@ -28,8 +28,9 @@ from controller.tasks import DOOR_ACTIONS_DEG_S
 
 
 def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = False) -> None:
-    """Add ``--extend-pins``, ``--adopt-at-progress``, ``--progress``, ``--contact-margin``,
-    ``--near-miss``, ``--window-segment`` and ``--actions`` to ``parser``.
+    """Add ``--extend-pins``, ``--adopt-at-progress``, ``--reuse-greedy-drive``,
+    ``--progress``, ``--contact-margin``, ``--near-miss``, ``--window-segment`` and
+    ``--actions`` to ``parser``.
 
     With ``resumable``, the help says what a resumed run keeps.
     """
@@ -57,6 +58,14 @@ def add_learner_flags(parser: argparse.ArgumentParser, *, resumable: bool = Fals
         help="RL+GA: a chromosome that gets --progress metres past its local problem "
         "becomes the greedy policy there and then, not after running on (default: on for "
         "wall following, off for door traversal)",
+    )
+    parser.add_argument(
+        "--reuse-greedy-drive",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="RL+GA: a local problem's first generation takes the greedy chromosome's "
+        "fitness from the greedy drive that met the problem instead of driving it there "
+        "again (default: on for wall following, off for door traversal)",
     )
     parser.add_argument(
         "--progress",
@@ -217,6 +226,8 @@ def learner_settings_from_flags(
         cycle["extend_pins"] = bool(args.extend_pins)
     if args.adopt_at_progress is not None:
         cycle["adopt_at_progress"] = bool(args.adopt_at_progress)
+    if args.reuse_greedy_drive is not None:
+        cycle["reuse_greedy_drive"] = bool(args.reuse_greedy_drive)
     if args.progress is not None:
         cycle["progress_m"] = check_progress(args.progress, "--progress")
     if args.contact_margin is not None:

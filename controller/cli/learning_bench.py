@@ -152,6 +152,8 @@ def _cycle_notes(result: dict[str, Any]) -> str:
             f"; a chromosome {result['progress_m']:g} m past its problem becomes the greedy"
             " policy there"
         )
+    if result.get("reuse_greedy_drive"):
+        text += "; a problem's first generation takes the greedy run from the drive that met it"
     margin = result.get("contact_margin_m")
     if margin:
         text += (
@@ -446,6 +448,7 @@ def learning_result(
         "window_segment_ticks": int(args.window_segment or 0),
         "extend_pins": settings.cycle.extend_pins,
         "adopt_at_progress": settings.cycle.adopt_at_progress,
+        "reuse_greedy_drive": settings.cycle.reuse_greedy_drive,
         "progress_m": settings.cycle.progress_m,
         "contact_margin_m": settings.cycle.contact_margin_m,
         "near_miss_m": settings.task.near_miss_m,

@@ -293,6 +293,13 @@ class CycleSettings:
             for door traversal (:func:`default_settings`; ours, measured:
             docs/experiments/door-frame.md).
         early_converge_ticks: the clean ticks an early window must hold.
+        reuse_greedy_drive: a local problem's first generation takes the greedy
+            chromosome's fitness, run and failure from the greedy stage's own drive from the
+            starting position, which has just been made, instead of placing the robot
+            there and driving the greedy policy again; the other chromosomes drive as
+            before. In the paper's reading every chromosome is driven (False). On by
+            default for wall following only (:func:`default_settings`; ours, measured:
+            docs/experiments/greedy-drive-reuse.md).
     """
 
     converge_ticks: int = 2000
@@ -316,6 +323,7 @@ class CycleSettings:
     contact_margin_m: float = 0.0
     early_until_ticks: int = 0
     early_converge_ticks: int = 4000
+    reuse_greedy_drive: bool = False
 
     def window_ticks(self, window_start_tick: int) -> int:
         """The clean ticks a greedy window begun at ``window_start_tick`` must hold."""
@@ -366,10 +374,12 @@ class LearnerSettings:
 def default_settings(task: str) -> LearnerSettings:
     """A task's default settings: docs/method.md's, and for wall following extended pins
     (``CycleSettings.extend_pins``), a solution adopted 0.5 m past its problem
-    (``adopt_at_progress``, ``progress_m``), a near miss counted a contact
-    (:data:`WALL_NEAR_MISS_M`), a window that must take both kinds of corner
-    (:data:`WALL_WINDOW_CORNERS_DEG`) and the reflex (close ahead, near miss) in the states
-    learning left untaught (:data:`WALL_REFLEX_VISITS`), which door traversal does not take;
+    (``adopt_at_progress``, ``progress_m``), the greedy chromosome's first evaluation taken
+    from the greedy drive that met the problem (``reuse_greedy_drive``), a near miss
+    counted a contact (:data:`WALL_NEAR_MISS_M`), a window that must take both kinds of
+    corner (:data:`WALL_WINDOW_CORNERS_DEG`) and the reflex (close ahead, near miss) in the
+    states learning left untaught (:data:`WALL_REFLEX_VISITS`), which door traversal does
+    not take;
     for door traversal a learning twin whose bumpers close 4 cm before the body touches
     (``contact_margin_m``) and a window begun in a run's first 20 minutes twice as long
     (``early_until_ticks``), which wall following does not take, and the task's own turn
@@ -382,6 +392,7 @@ def default_settings(task: str) -> LearnerSettings:
             adopt_at_progress=True,
             progress_m=0.5,
             window_corners_deg=WALL_WINDOW_CORNERS_DEG,
+            reuse_greedy_drive=True,
         )
         rule = dataclasses.replace(s.task, near_miss_m=WALL_NEAR_MISS_M)
         s = dataclasses.replace(s, cycle=cycle, task=rule, reflex_visits=WALL_REFLEX_VISITS)

@@ -10,9 +10,10 @@ a) **Looking for a new starting position** (``greedy``): the greedy policy of Q 
    also occur in the last ``K`` ticks.
 b) **Exploration** (``explore``): each chromosome, the first always the greedy policy,
    drives from the starting position until its first failure or ``max_fitness`` ticks;
-   fitness is the ticks it lasted. All experience feeds TTD; the best chromosome's
-   sequence is then replayed off-line ``replays`` times. A chromosome that lasts
-   ``max_fitness`` ticks solves the local problem: back to a).
+   fitness is the ticks it lasted (with ``reuse_greedy_drive``, the greedy chromosome's
+   first run is the greedy stage's drive that met the problem). All experience feeds TTD;
+   the best chromosome's sequence is then replayed off-line ``replays`` times. A
+   chromosome that lasts ``max_fitness`` ticks solves the local problem: back to a).
 c) **New population**: tournament selection, uniform crossover and Q-biased mutation
    over the mutable genes (active states of the local problem, not learnt), population
    resized by ``clip(round(20 (1 - best/200)), 3, 20)``. After ``max_generations``
@@ -183,7 +184,25 @@ class RLGALearner(LearnerBase):
             # Genes outside the local problem are left unset: met again, they take the
             # greedy action; met for the first time, a Q-biased draw (see below).
             c[~self.mutable] = UNSET
-        return self._begin_exploration(from_index=i)
+        if not cyc.reuse_greedy_drive:
+            return self._begin_exploration(from_index=i)
+        # The greedy chromosome has just been driven from the starting position: the
+        # greedy stage's drive is its run, ending in the failure that opened the problem.
+        # Driving it again there would spend robot time (a fifth of a run's, measured) to
+        # learn its fitness a second time; the first chromosome driven is a mutant.
+        run = (
+            list(self.ep_states[i:]),
+            list(self.ep_actions[i:]),
+            list(self.ep_rewards[i + 1 :]),
+            "failure",
+            None,
+        )
+        decision = self._begin_exploration(from_index=i)
+        self.fitness = [greedy_fitness]
+        self.sequences = [run]
+        self.frontiers = [self.focus.copy()]
+        self.chrom_index = 1
+        return decision
 
     # ----- stage b: exploration -------------------------------------------------------
     def _new_generation_masks(self) -> None:

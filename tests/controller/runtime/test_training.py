@@ -749,6 +749,78 @@ def test_adoption_and_progress_are_wall_following_defaults_and_flags(
     assert main([*argv, "--quiet", "--max-minutes", "1"]) == 0 and (run / CHECKPOINT).exists()
 
 
+def _first_problem(learner: Any, drv: SimDriver) -> tuple[Any, list[Pose], list[int]]:
+    """Drive ``learner`` to its first local problem: the decision that opens it, and the
+    poses and actions of the greedy drive that met it (its failing tick has no action)."""
+    for _ in range(30_000):
+        obs = drv.observe_sync()
+        poses, actions = [*learner.ep_poses, obs.pose], list(learner.ep_actions)
+        d = learner.act(obs)
+        if learner.stage == "explore":
+            return d, poses, actions
+        if isinstance(d, Relocate):
+            drv.place_sync(d.pose)
+        else:
+            drv.command_sync(d)
+    raise AssertionError("no local problem in 30,000 ticks")
+
+
+def test_a_problems_first_generation_takes_the_greedy_run_from_the_drive_that_met_it(
+    small_perception: Perception,
+) -> None:
+    from controller.learning.rlga import RLGALearner
+
+    spec = load_map("training")
+    runs = {}
+    for reuse in (False, True):
+        learner = make_learner(
+            "wall-following",
+            "rlga",
+            2,
+            spec,
+            with_cycle(reuse_greedy_drive=reuse),
+            perception=small_perception,
+        )
+        assert isinstance(learner, RLGALearner)
+        runs[reuse] = (learner, *_first_problem(learner, SimDriver(spec, seed=2)))
+    plain, d_plain, *_ = runs[False]
+    reused, d, poses, actions = runs[True]
+    # The same drive met the same problem: both go back to its starting position.
+    assert isinstance(d, Relocate) and isinstance(d_plain, Relocate)
+    assert d.pose == d_plain.pose == reused.start_pose
+    # Without it the greedy chromosome is driven there first; with it, a mutant is, and the
+    # greedy chromosome's fitness and run are the greedy drive's from the start on.
+    assert (plain.chrom_index, plain.fitness, plain.sequences) == (0, [], [])
+    i = poses.index(reused.start_pose)
+    assert reused.chrom_index == 1 and reused.fitness == [float(len(actions) - i)]
+    run_states, run_actions, run_rewards, outcome, s_last = reused.sequences[0]
+    assert run_actions == actions[i:] and len(run_states) == len(run_rewards) + 1
+    assert (outcome, s_last) == ("failure", None)
+    assert reused.frontiers[0].any() and np.array_equal(reused.frontiers[0], reused.focus)
+    assert reused.population_n == len(reused.population) > 1
+
+
+def test_the_greedy_drive_reused_is_the_wall_following_default_and_a_flag(
+    tmp_path: Path,
+) -> None:
+    from controller.cli.main import main
+    from controller.learning.api import default_settings, paper_settings
+
+    assert default_settings("wall-following").cycle.reuse_greedy_drive is True
+    assert default_settings("door-traversal").cycle.reuse_greedy_drive is False
+    assert paper_settings("wall-following").cycle.reuse_greedy_drive is False
+    out = tmp_path / "bench.json"
+    bench = ["bench", "learning", "--seeds", "1", "--methods", "rlga", "--max-minutes", "1"]
+    for flags, want in (
+        ([], True),
+        (["--no-reuse-greedy-drive"], False),
+        (["--paper"], False),
+        (["--task", "door-traversal", "--reuse-greedy-drive"], True),
+    ):
+        assert main([*bench, *flags, "--json", str(out), "--quiet"]) == 0
+        assert json.loads(out.read_text())["reuse_greedy_drive"] is want, flags
+
+
 def test_bench_refuses_a_bad_test_map_and_search_ticks_before_any_run(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
