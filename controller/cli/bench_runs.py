@@ -56,6 +56,8 @@ RUN_FIELDS = (
     "candidate_genes",
     "kept_genes",
     "repins",
+    "explore_ticks",
+    "greedy_explore_ticks",
 )
 
 

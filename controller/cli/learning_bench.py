@@ -30,6 +30,7 @@ from controller.cli.bench_runner import BenchRuns, run_bench
 from controller.cli.bench_runs import RunSpec, run_row
 from controller.names import Method, Task
 from controller.runtime.evaluation import BAR_CLEAN, room_stats
+from drivers.base import TICK_S
 
 PAPER = {
     Task.WALL_FOLLOWING: {Method.RLGA: (19, 25 * 60 + 9), Method.TTD: (6, 97 * 60 + 30)},
@@ -105,13 +106,31 @@ def _gene_stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Genes a generation could mutate, before and after the steady vector (RL+GA)."""
     masks = sum(r.get("gene_masks", 0) for r in runs)
     if not masks:
-        return {"genes_offered_mean": None, "genes_kept_mean": None, "repins_mean": None}
+        return {
+            "genes_offered_mean": None,
+            "genes_kept_mean": None,
+            "repins_mean": None,
+            "explore_share": None,
+            "greedy_explore_share": None,
+        }
+    # Unknown, not 0, if a run stored before exploring ticks were counted is among them.
+    counted = [r for r in runs if r.get("converged") and "explore_ticks" in r]
+    learning = sum(r["learning_time_s"] for r in counted) / TICK_S
+    known = bool(counted) and len(counted) == sum(bool(r.get("converged")) for r in runs)
     return {
         "genes_offered_mean": sum(r["candidate_genes"] for r in runs) / masks,
         "genes_kept_mean": sum(r["kept_genes"] for r in runs) / masks,
         # Unknown, not 0, if a run stored before pins were counted is among them.
         "repins_mean": sum(r["repins"] for r in runs) / len(runs)
         if all("repins" in r for r in runs)
+        else None,
+        # Of the converged runs' robot time before their windows, the share spent driving
+        # chromosomes (all of it comes before the window), and the greedy chromosome's.
+        "explore_share": sum(r["explore_ticks"] for r in counted) / learning
+        if known and learning
+        else None,
+        "greedy_explore_share": sum(r["greedy_explore_ticks"] for r in counted) / learning
+        if known and learning
         else None,
     }
 
@@ -258,6 +277,18 @@ def markdown(result: dict[str, Any]) -> str:
             "",
             "States a solution gave another action than the solution that pinned them "
             f"before (mean per run): {'; '.join(repins)}.",
+        ]
+    explore = [
+        f"{name} {100 * st['explore_share']:.0f} % (the greedy chromosome "
+        f"{100 * st['greedy_explore_share']:.1f} %)"
+        for name, st in result["methods"].items()
+        if st.get("explore_share") is not None
+    ]
+    if explore:
+        lines += [
+            "",
+            "Robot time before the window spent driving chromosomes (converged runs): "
+            f"{'; '.join(explore)}.",
         ]
     if result.get("rooms"):
         lines += [

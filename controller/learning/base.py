@@ -176,6 +176,10 @@ class LearnerBase:
         self.local_problems = 0
         self.solved_problems = 0
         self.repins = 0
+        # Robot ticks spent driving chromosomes, and of those the greedy chromosome's:
+        # where a run's robot time goes besides the greedy stage.
+        self.explore_ticks = 0
+        self.greedy_explore_ticks = 0
         self.gene_masks = 0
         self.candidate_genes = 0
         self.kept_genes = 0

@@ -425,6 +425,8 @@ class RLGALearner(LearnerBase):
             "solved_problems": self.solved_problems,
             "last_pin": ints_out(self.last_pin),
             "repins": self.repins,
+            "explore_ticks": self.explore_ticks,
+            "greedy_explore_ticks": self.greedy_explore_ticks,
             "gene_masks": self.gene_masks,
             "candidate_genes": self.candidate_genes,
             "kept_genes": self.kept_genes,
@@ -473,6 +475,11 @@ class RLGALearner(LearnerBase):
             self.repins = r.integer("repins")
         else:
             self.last_pin, self.repins = self.pinned.copy(), 0
+        # Nor before exploring ticks were: counted from here on.
+        self.explore_ticks = r.integer("explore_ticks") if "explore_ticks" in r.raw else 0
+        self.greedy_explore_ticks = (
+            r.integer("greedy_explore_ticks") if "greedy_explore_ticks" in r.raw else 0
+        )
         self.gene_masks = r.integer("gene_masks")
         self.candidate_genes = r.integer("candidate_genes")
         self.kept_genes = r.integer("kept_genes")
@@ -528,4 +535,7 @@ class RLGALearner(LearnerBase):
         if not self.focus[s] and not self.met_before[s]:
             # A state first met while exploring joins the local problem's genes.
             self.focus[s] = True
+        self.explore_ticks += 1
+        if self.chrom_index == 0:
+            self.greedy_explore_ticks += 1
         return self.command(s, self._chromosome_action(s))

@@ -91,6 +91,9 @@ class RunResult:
     kept_genes: int = 0
     #: RL+GA: times a solution gave a state another action than its previous pin.
     repins: int = 0
+    #: RL+GA: robot ticks spent driving chromosomes, and of those the greedy chromosome's.
+    explore_ticks: int = 0
+    greedy_explore_ticks: int = 0
     failures: list[tuple[float, int]] = field(default_factory=list)
     policy_file: PolicyFile | None = None
     window_start: tuple[float, float, float] | None = None
@@ -372,6 +375,8 @@ def run_learning(
         candidate_genes=learner.candidate_genes,
         kept_genes=learner.kept_genes,
         repins=learner.repins,
+        explore_ticks=learner.explore_ticks,
+        greedy_explore_ticks=learner.greedy_explore_ticks,
         failures=[(f.robot_time_s, f.run_ticks) for f in learner.failures if f.greedy],
         policy_file=learner.checkpoint() if keep_policy else None,
         window_start=_pose_tuple(learner.converged_from) if learner.converged else None,

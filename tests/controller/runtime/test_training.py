@@ -771,7 +771,7 @@ def test_a_problems_first_generation_takes_the_greedy_run_from_the_drive_that_me
     from controller.learning.rlga import RLGALearner
 
     spec = load_map("training")
-    runs = {}
+    runs: dict[bool, Any] = {}
     for reuse in (False, True):
         learner = make_learner(
             "wall-following",
@@ -782,9 +782,10 @@ def test_a_problems_first_generation_takes_the_greedy_run_from_the_drive_that_me
             perception=small_perception,
         )
         assert isinstance(learner, RLGALearner)
-        runs[reuse] = (learner, *_first_problem(learner, SimDriver(spec, seed=2)))
-    plain, d_plain, *_ = runs[False]
-    reused, d, poses, actions = runs[True]
+        drv = SimDriver(spec, seed=2)
+        runs[reuse] = (learner, drv, *_first_problem(learner, drv))
+    plain, _, d_plain, *_ = runs[False]
+    reused, _, d, poses, actions = runs[True]
     # The same drive met the same problem: both go back to its starting position.
     assert isinstance(d, Relocate) and isinstance(d_plain, Relocate)
     assert d.pose == d_plain.pose == reused.start_pose
@@ -798,6 +799,14 @@ def test_a_problems_first_generation_takes_the_greedy_run_from_the_drive_that_me
     assert (outcome, s_last) == ("failure", None)
     assert reused.frontiers[0].any() and np.array_equal(reused.frontiers[0], reused.focus)
     assert reused.population_n == len(reused.population) > 1
+    # One tick of the first chromosome driven: counted as exploring, and as the greedy
+    # chromosome's only where it is the one driven.
+    for learner, drv, decision, *_ in runs.values():
+        assert (learner.explore_ticks, learner.greedy_explore_ticks) == (0, 0)
+        drv.place_sync(decision.pose)
+        learner.act(drv.observe_sync())
+    assert (plain.explore_ticks, plain.greedy_explore_ticks) == (1, 1)
+    assert (reused.explore_ticks, reused.greedy_explore_ticks) == (1, 0)
 
 
 def test_the_greedy_drive_reused_is_the_wall_following_default_and_a_flag(
@@ -818,7 +827,11 @@ def test_the_greedy_drive_reused_is_the_wall_following_default_and_a_flag(
         (["--task", "door-traversal", "--reuse-greedy-drive"], True),
     ):
         assert main([*bench, *flags, "--json", str(out), "--quiet"]) == 0
-        assert json.loads(out.read_text())["reuse_greedy_drive"] is want, flags
+        got = json.loads(out.read_text())
+        assert got["reuse_greedy_drive"] is want, flags
+        # Where the robot time went is reported, unknown while no run has converged.
+        assert got["methods"]["rlga"]["explore_share"] is None
+        assert got["runs"]["rlga"][0]["explore_ticks"] >= 0
 
 
 def test_bench_refuses_a_bad_test_map_and_search_ticks_before_any_run(
