@@ -33,7 +33,7 @@ from sim.driver import SimDriver
 from sim.maps import load_map
 
 TASK = "wall-following"
-# rlga seed 1 converges at 20.5 robot-minutes (6,104 ticks); ttd is capped short of its
+# rlga seed 1 converges at 17.3 robot-minutes (5,470 ticks); ttd is capped short of its
 # convergence, so that its runs take a fraction of a second.
 RUNS = {"rlga": (1, 300.0), "ttd": (2, 15.0)}
 
