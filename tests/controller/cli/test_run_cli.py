@@ -138,24 +138,25 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     # is backed away from and every relocation is driven.
     out = tmp_path / "out"
     common = ["run", "--driver", "sim", "--fast", "--no-place", "--json"]
-    learn = ["--learn", "--task", "wall-following", "--ticks", "1000", "--out", str(out)]
-    assert main([*common, "--seed", "2", *learn]) == 0
+    learn = ["--learn", "--task", "wall-following", "--ticks", "1000"]
+    assert main([*common, "--seed", "3", *learn, "--out", str(out)]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["end_reason"] == "tick budget reached (1000 ticks)"
     assert summary["backoffs"] > 3 and summary["relocations"] > 3
     assert summary["retrace_ticks"] > 0
-    # The same learning with the reflex off: its file keeps the table's guesses where the
-    # robot brushes a wall, and the drives below are made to meet walls.
+    # Another learning, once with the reflex and once without: the bare file keeps the table's
+    # guesses where the robot brushes a wall, and the drives below are made to meet walls.
     config = tmp_path / "no-reflex.toml"
     config.write_text("[learn.settings]\nreflex_visits = 0\n", "utf-8")
-    out_bare = tmp_path / "bare"
-    bare = [*learn[:-2], "--out", str(out_bare), "--config", str(config)]
-    assert main([*common, "--seed", "2", *bare]) == 0
+    out_reflex, out_bare = tmp_path / "reflex", tmp_path / "bare"
+    assert main([*common, "--seed", "4", *learn, "--out", str(out_reflex)]) == 0
+    bare = [*learn, "--out", str(out_bare), "--config", str(config)]
+    assert main([*common, "--seed", "4", *bare]) == 0
     capsys.readouterr()
     # A barely learnt policy without the guard hits walls often: each time it backs off
-    # and carries on. (Its drive has a seed of its own: from seed 5's start this policy
-    # meets the walls that its 1,000 ticks of learning never reached.)
-    drive = ["--seed", "5", "--ticks", "2000"]
+    # and carries on. (Its drive, in the `test` map and with a seed of its own, meets the
+    # walls that its 1,000 ticks of learning never reached.)
+    drive = ["--seed", "9", "--ticks", "2000", "--map", "test"]
     policy = [*drive, "--policy", str(out_bare / "checkpoint.msgpack")]
     assert main([*common, *policy, "--no-guard"]) == 0
     unguarded = json.loads(capsys.readouterr().out)
@@ -170,7 +171,7 @@ def test_without_place_learning_and_a_policy_run_get_past_collisions(
     assert guarded["bumper_stops"] < unguarded["bumper_stops"]
     # The default's file, from the same learning, turns away where a wall brushes the
     # robot (the reflex) and meets fewer walls on its own.
-    reflex = [*drive, "--policy", str(out / "checkpoint.msgpack"), "--no-guard"]
+    reflex = [*drive, "--policy", str(out_reflex / "checkpoint.msgpack"), "--no-guard"]
     assert main([*common, *reflex]) == 0
     assert json.loads(capsys.readouterr().out)["bumper_stops"] < unguarded["bumper_stops"]
 
