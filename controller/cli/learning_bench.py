@@ -192,6 +192,19 @@ def _cycle_notes(result: dict[str, Any]) -> str:
     return text
 
 
+def _per_method(
+    result: dict[str, Any], figure: Callable[[dict[str, Any]], str | None], sentence: str
+) -> list[str]:
+    """A paragraph of the summary giving ``figure`` for each method that has it (none: no
+    paragraph); ``sentence`` holds one ``{}`` for the list."""
+    parts = [
+        f"{name} {text}"
+        for name, st in result["methods"].items()
+        if (text := figure(st)) is not None
+    ]
+    return ["", sentence.format("; ".join(parts))] if parts else []
+
+
 def collisions_header(task: str) -> str:
     """The tables' contacts column: for door traversal, the runs touching its frame too."""
     if task == Task.DOOR_TRAVERSAL:
@@ -256,40 +269,32 @@ def markdown(result: dict[str, Any]) -> str:
             f" | {fig['collisions']} | {fig['backoffs']} | {fig['guard']} | {fig['redrive']}"
             f" | {ptxt} |"
         )
-    genes = [
-        f"{name} {st['genes_kept_mean']:.0f} of {st['genes_offered_mean']:.0f}"
-        for name, st in result["methods"].items()
-        if st.get("genes_offered_mean")
-    ]
-    if genes:
-        lines += [
-            "",
-            "Genes a generation's chromosomes could mutate, kept by the steady vector of "
-            f"those offered (mean per generation): {'; '.join(genes)}.",
-        ]
-    repins = [
-        f"{name} {st['repins_mean']:.1f}"
-        for name, st in result["methods"].items()
-        if st.get("repins_mean") is not None
-    ]
-    if repins:
-        lines += [
-            "",
-            "States a solution gave another action than the solution that pinned them "
-            f"before (mean per run): {'; '.join(repins)}.",
-        ]
-    explore = [
-        f"{name} {100 * st['explore_share']:.0f} % (the greedy chromosome "
-        f"{100 * st['greedy_explore_share']:.1f} %)"
-        for name, st in result["methods"].items()
-        if st.get("explore_share") is not None
-    ]
-    if explore:
-        lines += [
-            "",
-            "Robot time before the window spent driving chromosomes (converged runs): "
-            f"{'; '.join(explore)}.",
-        ]
+    lines += _per_method(
+        result,
+        lambda st: (
+            f"{st['genes_kept_mean']:.0f} of {st['genes_offered_mean']:.0f}"
+            if st.get("genes_offered_mean")
+            else None
+        ),
+        "Genes a generation's chromosomes could mutate, kept by the steady vector of those "
+        "offered (mean per generation): {}.",
+    )
+    lines += _per_method(
+        result,
+        lambda st: f"{st['repins_mean']:.1f}" if st.get("repins_mean") is not None else None,
+        "States a solution gave another action than the solution that pinned them before "
+        "(mean per run): {}.",
+    )
+    lines += _per_method(
+        result,
+        lambda st: (
+            f"{100 * st['explore_share']:.0f} % (the greedy chromosome "
+            f"{100 * st['greedy_explore_share']:.1f} %)"
+            if st.get("explore_share") is not None
+            else None
+        ),
+        "Robot time before the window spent driving chromosomes (converged runs): {}.",
+    )
     if result.get("rooms"):
         lines += [
             "",

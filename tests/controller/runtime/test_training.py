@@ -67,24 +67,29 @@ def test_a_contact_margin_makes_near_misses_failures_of_the_learning_twin(
     small_perception: Perception,
 ) -> None:
     # A 0.15 m margin: hugging the wall at the band's lower edge (0.125 m of clearance)
-    # becomes a contact, so the same seed fails more often in the same robot time. The
-    # default's near miss already fails a robot that close, so it is off on both sides.
+    # becomes a contact. The default's near miss already fails a robot that close, so it
+    # is off on both sides. The two runs of a seed are the same tick for tick until the
+    # margin first closes the bumpers, so its first failure comes no later, and on the
+    # seeds that brush a wall before they fail otherwise, earlier.
     base = default_settings("wall-following")
     base = dataclasses.replace(base, task=dataclasses.replace(base.task, near_miss_m=None))
     wide = dataclasses.replace(base, cycle=dataclasses.replace(base.cycle, contact_margin_m=0.15))
-    plain, near = (
-        run_learning(
-            "wall-following",
-            "rlga",
-            4,
-            map_name="training",
-            perception=small_perception,
-            max_minutes=4,
-            settings=s,
+    first: list[tuple[float, float]] = []
+    for seed in range(1, 6):
+        plain, near = (
+            run_learning(
+                "wall-following",
+                "rlga",
+                seed,
+                map_name="training",
+                perception=small_perception,
+                max_minutes=4,
+                settings=s,
+            )
+            for s in (base, wide)
         )
-        for s in (base, wide)
-    )
-    assert len(near.failures) > len(plain.failures)
+        first.append((near.failures[0][0], plain.failures[0][0]))
+    assert all(n <= p for n, p in first) and any(n < p for n, p in first)
 
 
 def test_door_traversal_learns_with_a_contact_margin_and_the_paper_reading_without(
