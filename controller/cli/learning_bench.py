@@ -98,12 +98,13 @@ def run_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
         "redrive_windows": windows,
         "redrive_pass_fraction": sum(d["passed"] for d in redrives) / windows if windows else None,
         "redrive_runs_passing_half": sum(1 for d in redrives if 2 * d["passed"] >= d["windows"]),
-        **_gene_stats(runs),
+        **_cycle_stats(runs),
     }
 
 
-def _gene_stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Genes a generation could mutate, before and after the steady vector (RL+GA)."""
+def _cycle_stats(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the RL+GA cycle reports: the genes a generation could mutate, before and after
+    the steady vector; the states re-pinned; the share of robot time spent exploring."""
     masks = sum(r.get("gene_masks", 0) for r in runs)
     if not masks:
         return {
